@@ -48,6 +48,7 @@ from piano.export import export_layer  # noqa: E402
 from piano.layer import PianoLayer  # noqa: E402
 from piano.lbs import NumpyPiano  # noqa: E402
 from piano.model import PianoModel, find_model_file, safe_load_pickle  # noqa: E402
+from piano.runtime import LAYER_CHUNK, OnnxModel  # noqa: E402
 
 BATCHES = (1, 8, 64, 256)
 
@@ -136,6 +137,7 @@ def main() -> None:
     n_nodes = len(onnx.load(str(onnx_path)).graph.node)
     n_optimized = optimized_node_count(onnx_path, folder)
     sessions = {1: session(onnx_path, 1), 2: session(onnx_path, 2)}
+    chunked = OnnxModel(onnx_path, intra_threads=1, chunk=LAYER_CHUNK)  # what the service and library run
 
     rng = np.random.default_rng(0)
     inputs = {
@@ -164,6 +166,7 @@ def main() -> None:
         "ONNX, onnxruntime 1 thread": lambda b: lambda: sessions[1].run(None, inputs[b]),
         "ONNX, onnxruntime 2 threads": lambda b: lambda: sessions[2].run(None, inputs[b]),
         "NumpyPiano (float32, 1 thread)": lambda b: lambda: numpy_layer(inputs[b]["pose"], inputs[b]["beta"]),
+        f"ONNX, piano.runtime.OnnxModel (chunks of {LAYER_CHUNK}), 1 thread": lambda b: lambda: chunked(inputs[b]),
     }
 
     # Agreement with the reference (mm), batch 8.
@@ -194,7 +197,7 @@ def main() -> None:
         return wall, cpu
 
     names = list(impls)
-    ref_name, torch_name, ort1, ort2 = names[0], names[1], names[2], names[3]
+    ref_name, torch_name, ort1, ort2, ort_chunked = names[0], names[1], names[2], names[3], names[5]
     rows = []
     for name in names:
         for b in BATCHES:
@@ -203,8 +206,8 @@ def main() -> None:
             cells = [name, str(b), f"{wall * 1e3:.3f}", f"{cpu * 1e3:.3f}", f"{b / wall:,.0f}", f"{b / cpu:,.0f}"]
             rows.append("| " + " | ".join([*cells, f"{speedup:.1f}x"]) + " |")
 
-    def best_ort(b: int, which: int) -> float:  # which: 0 wall, 1 CPU; the better of 1 and 2 threads
-        return min(stat(ort1, b)[which], stat(ort2, b)[which])
+    def best_ort(b: int, which: int) -> float:  # which: 0 wall, 1 CPU; the best onnxruntime configuration
+        return min(stat(ort1, b)[which], stat(ort2, b)[which], stat(ort_chunked, b)[which])
 
     best_b1, best_b1_cpu = best_ort(1, 0), best_ort(1, 1)
     best_256, best_256_cpu = 256 / best_ort(256, 0), 256 / best_ort(256, 1)

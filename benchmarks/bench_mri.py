@@ -47,12 +47,12 @@ def scan_bytes(cache: Path) -> bytes:
     return path.read_bytes()
 
 
-def run_once(raw: bytes, encoder, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
+def run_once(raw: bytes, encoder, segnet, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
     times = {}
     t0 = time.perf_counter()
     volume = Volume.from_nifti(gzip.decompress(raw))
     t1 = time.perf_counter()
-    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter)
+    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet)
     t2 = time.perf_counter()
     labels = mri.label_volume(model, hand, volume.shape, volume.affine)
     t3 = time.perf_counter()
@@ -74,9 +74,10 @@ def main() -> None:
     model = PianoModel.load()
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
+    segnet = mri.load_segnet(intra_threads=args.threads)
     fitter = Fitter(model, 10)
-    run_once(raw, encoder, model, layer, fitter)  # warm-up
-    runs = [run_once(raw, encoder, model, layer, fitter) for _ in range(args.repeats)]
+    run_once(raw, encoder, segnet, model, layer, fitter)  # warm-up
+    runs = [run_once(raw, encoder, segnet, model, layer, fitter) for _ in range(args.repeats)]
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     keys = ["decode", "predict", "labels", "glb", "total"]
     p50 = {k: statistics.median(r[k] for r in runs) for k in keys}
@@ -98,8 +99,9 @@ def main() -> None:
         f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}.",
         "",
         "`predict` = find the hand, crop/resample, encoder on the crop and its mirror image, PIANO fitted to "
-        "both regressed skeletons (side), re-crop around the estimate, encoder on 4 rotations of the crop "
-        "(test-time augmentation), fit, layer. `labels` = the 20 bones rasterised in the "
+        "both regressed skeletons (side), re-crop around the estimate, SegNet on the crop, PIANO fitted to the "
+        "segmentation's bone moments as a right hand and mirrored (side), a second SegNet pass on a re-centred "
+        "crop when the bones sit off-centre, layer. `labels` = the 20 bones rasterised in the "
         "384x384x128 input grid. `decode` = gunzip + NIfTI parse.",
         "",
     ]

@@ -30,6 +30,9 @@ from piano.model import N_BONES, N_JOINTS, PianoModel
 Residual = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 """``residual(joints [B,25,3], vertices [B,3345,3] or None) -> [B, R]`` in mm (or any consistent unit)."""
 
+ParamResidual = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``residual(theta [B,20,3], beta [B,n], trans [B,3]) -> [B, R]``: for data terms that pose the hand their own way."""
+
 
 @dataclass(frozen=True)
 class Priors:
@@ -77,6 +80,24 @@ class Fitter:
         max_iter: int = 30,
     ) -> FitResult:
         """Minimise ``residual`` plus the priors, starting from ``theta``/``beta``/``trans`` (default: rest pose)."""
+
+        def data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+            out = self.layer(th, b, t, with_vertices=needs_vertices)
+            return np.asarray(residual(out.joints, out.vertices), dtype=np.float64)
+
+        return self.fit_parameters(data, theta=theta, beta=beta, trans=trans, fit_shape=fit_shape, max_iter=max_iter)
+
+    def fit_parameters(
+        self,
+        residual: ParamResidual,
+        *,
+        theta: np.ndarray | None = None,
+        beta: np.ndarray | None = None,
+        trans: np.ndarray | None = None,
+        fit_shape: bool = True,
+        max_iter: int = 30,
+    ) -> FitResult:
+        """As :meth:`fit`, for a data term computed from the parameters themselves (see :data:`ParamResidual`)."""
         theta0 = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64).reshape(N_BONES, 3)
         beta0 = np.zeros(self.n_shape) if beta is None else np.asarray(beta, dtype=np.float64).reshape(self.n_shape)
         trans0 = np.zeros(3) if trans is None else np.asarray(trans, dtype=np.float64).reshape(3)
@@ -102,8 +123,7 @@ class Fitter:
         def residuals(xs: np.ndarray) -> np.ndarray:
             nonlocal n_data
             th, b, t, angles = unpack(xs)
-            out = self.layer(th, b, t, with_vertices=needs_vertices)
-            data = np.asarray(residual(out.joints, out.vertices), dtype=np.float64).reshape(len(xs), -1)
+            data = np.asarray(residual(th, b, t), dtype=np.float64).reshape(len(xs), -1)
             n_data = data.shape[1]
             p = self.priors
             prior = [

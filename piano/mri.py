@@ -36,6 +36,7 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel
+from piano.mri_refine import SegmentationFit, segmentation_moments
 from piano.result import HandResult
 from piano.rotations import matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
@@ -335,6 +336,7 @@ def predict(
     tta: tuple[int, ...] = DEFAULT_TTA,
     fitter: Fitter | None = None,
     refine: bool = True,
+    segnet: Infer | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -353,6 +355,10 @@ def predict(
         fitter: a prebuilt :class:`piano.fitting.Fitter` for ``refine``.
         refine: fit PIANO to the encoder's directly regressed joints (:func:`fit_to_joints`), for encoders
             that have them.
+        segnet: the SegNet (``{"volume": [1,1,G,G,G]} -> logits [1,21,G,G,G]``). With it, the final
+            estimate is PIANO fitted to its bone segmentation (:func:`refine_with_segmentation`), which also
+            decides the side for ``side="auto"``; the encoder then only finds the hand, rejects non-hands
+            and centres the crop (and is the fallback if the segmentation holds too little of a palm).
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``.
@@ -382,9 +388,15 @@ def predict(
         verts = out.vertices[0] * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
         # The bounding box centre of the estimated bones: how the training crops were centred.
         crop, affine = encoder_input(volume, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
-    pred = _run_rotated(encoder, mirror_crop(crop) if mirrored else crop, tta)
-    if refine and pred.joints is not None:
-        pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
+    refined = None
+    if segnet is not None:
+        refined = refine_with_segmentation(segnet, volume, crop, affine, pred, side, SegmentationFit(model, fitter))
+    if refined is not None:
+        mirrored, pred, affine = refined
+    else:
+        pred = _run_rotated(encoder, mirror_crop(crop) if mirrored else crop, tta)
+        if refine and pred.joints is not None:
+            pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
     theta, trans = crop_to_layer_frame(pred, affine, mirrored)
     out = layer(theta[None], pred.beta[None], trans[None])
     mirror = MIRROR.copy() if mirrored else np.eye(4)
@@ -400,9 +412,75 @@ def predict(
             vertices=out.vertices[0] * sign,
             frame="world_ras_mm",
             mirror=mirror,
-            extras={"p_right": pred.p_right, "crop_affine": affine, "foreground_ml": location.volume_ml},
+            extras={
+                "p_right": pred.p_right,
+                "crop_affine": affine,
+                "foreground_ml": location.volume_ml,
+                "refinement": "segmentation" if refined is not None else "joints",
+            },
         )
     ]
+
+
+def segment(segnet: Infer, crops: np.ndarray) -> np.ndarray:
+    """SegNet class probabilities ``[n, 21, G, G, G]`` (float32) of crops ``[n, G, G, G]`` (one model call);
+    class 0 background, ``k`` bone ``k-1``."""
+    logits = np.asarray(segnet({"volume": np.ascontiguousarray(crops[:, None], dtype=np.float32)})["logits"])
+    logits = logits - logits.max(axis=1, keepdims=True)
+    prob = np.exp(logits, dtype=np.float32)
+    prob /= prob.sum(axis=1, keepdims=True)
+    return prob
+
+
+# Re-crop and segment again when the fitted bones' box centre is this far (mm) from the crop centre: the
+# SegNet was trained on crops centred on the bones' box (jitter 6 mm), and an encoder-centred crop can cut
+# fingertips off.
+RECROP_MM = 9.0
+
+
+def refine_with_segmentation(
+    segnet: Infer,
+    volume: Volume,
+    crop: np.ndarray,
+    affine: np.ndarray,
+    pred: CropPrediction,
+    side: str,
+    seg_fit: SegmentationFit,
+) -> tuple[bool, CropPrediction, np.ndarray] | None:
+    """PIANO fitted to the SegNet's bones on ``crop``: ``(mirrored, prediction, crop affine)``, or ``None``.
+
+    The SegNet, like the encoder, segments right hands: for ``side="auto"`` it runs on the crop and on its
+    mirror image (one batch), a right PIANO hand is fitted to each segmentation, and the better fit (lower
+    residual, mm) decides the side. ``None`` when no segmentation holds three palm bones (the caller falls
+    back to the encoder's estimate).
+    """
+    sides = {"auto": (False, True), "right": (False,), "left": (True,)}[side]
+    best = None
+    for attempt in range(2):
+        probs = segment(segnet, np.stack([mirror_crop(crop) if m else crop for m in sides]))
+        fits = []
+        for mirrored, prob in zip(sides, probs, strict=True):
+            try:
+                fit = seg_fit.fit(segmentation_moments(prob, SPACING_MM), np.zeros((N_BONES, 3)), np.zeros(10))
+            except ValueError:
+                continue
+            fits.append((fit.data_rms, mirrored, fit))
+        if not fits:
+            return best
+        _, mirrored, fit = min(fits, key=lambda f: f[0])
+        best = (
+            mirrored,
+            CropPrediction(fit.theta, fit.beta, fit.trans, pred.p_hand, pred.p_right, None, pred.fit_rms),
+            affine,
+        )
+        centre = (fit.vertices.min(axis=0) + fit.vertices.max(axis=0)) / 2.0
+        if attempt == 1 or np.linalg.norm(centre) <= RECROP_MM:
+            break
+        sides = (mirrored,)
+        world_centre = affine[:3, :3] @ (np.array([(GRID - 1) / 2.0] * 3)) + affine[:3, 3]
+        world_centre = world_centre + centre * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
+        crop, affine = encoder_input(volume, world_centre)
+    return best
 
 
 def _project_rotations(m: np.ndarray) -> np.ndarray:
@@ -492,6 +570,11 @@ def default_encoder_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "mri" / "encoder.onnx"
 
 
+def default_segnet_path() -> Path:
+    """The committed SegNet: ``models/mri/segnet.onnx`` (next to its ``segnet.json``)."""
+    return default_encoder_path().with_name("segnet.onnx")
+
+
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
     """Open the MRI encoder; with ``verify``, check its sha256 against ``manifest.json`` beside it.
 
@@ -499,9 +582,22 @@ def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, veri
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
     path = Path(path) if path is not None else default_encoder_path()
+    return _load_checked(path, path.with_name("manifest.json"), intra_threads, verify)
+
+
+def load_segnet(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
+    """Open the MRI SegNet; with ``verify``, check its sha256 against ``segnet.json`` beside it.
+
+    Raises:
+        ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
+    """
+    path = Path(path) if path is not None else default_segnet_path()
+    return _load_checked(path, path.with_name("segnet.json"), intra_threads, verify)
+
+
+def _load_checked(path: Path, manifest_path: Path, intra_threads: int, verify: bool) -> OnnxModel:
     if not path.is_file():
-        raise ModelRuntimeError(f"MRI encoder not found: {path}")
-    manifest_path = path.with_name("manifest.json")
+        raise ModelRuntimeError(f"MRI model not found: {path}")
     if verify and manifest_path.is_file():
         manifest = json.loads(manifest_path.read_text())
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -534,6 +630,7 @@ def process_file(
     layer: NumpyPiano | None = None,
     tta: tuple[int, ...] = DEFAULT_TTA,
     fitter: Fitter | None = None,
+    segnet: Infer | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``.
 
@@ -553,7 +650,7 @@ def process_file(
     t0 = time.perf_counter()
     volume = Volume.from_nifti(path)
     try:
-        (hand,) = predict(volume, encoder, model, side=side, layer=layer, tta=tta, fitter=fitter)
+        (hand,) = predict(volume, encoder, model, side=side, layer=layer, tta=tta, fitter=fitter, segnet=segnet)
     except NoHandFoundError as exc:
         record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))

@@ -20,13 +20,27 @@ class Infer(Protocol):
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
 
-class OnnxModel:
-    """One onnxruntime CPU session; callable as an :class:`Infer`."""
+# Chunk size for the PIANO layer's ONNX graph: its [3, B, 3345] intermediates stay in cache up to ~64 hands
+# (measured: 55,900 hands/s at 64, 42,000 at 256 as one call; benchmarks/results/layer.md).
+LAYER_CHUNK = 64
 
-    def __init__(self, path: str | Path, *, intra_threads: int = 0) -> None:
+_ORT_TYPES = {"tensor(float)": np.float32, "tensor(double)": np.float64, "tensor(int64)": np.int64}
+
+
+class OnnxModel:
+    """One onnxruntime CPU session; callable as an :class:`Infer`.
+
+    With ``chunk``, a batch larger than ``chunk`` runs as several calls of ``chunk`` items whose outputs
+    onnxruntime writes straight into slices of one preallocated array (I/O binding, no concatenation).
+    For memory-bound models this is faster than one call: the PIANO layer's intermediates for 256 hands
+    (~10 MB) fall out of cache, for 64 they do not (see benchmarks/results/layer.md).
+    """
+
+    def __init__(self, path: str | Path, *, intra_threads: int = 0, chunk: int | None = None) -> None:
         import onnxruntime as ort
 
         self.path = Path(path)
+        self.chunk = chunk
         if not self.path.is_file():
             raise ModelRuntimeError(f"ONNX model not found: {self.path}")
         options = ort.SessionOptions()
@@ -39,8 +53,31 @@ class OnnxModel:
             raise ModelRuntimeError(f"cannot load ONNX model {self.path}: {exc}") from exc
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
+        # Chunked runs need every output's shape but the batch known in advance, and a numpy dtype.
+        self._static_outputs = {
+            o.name: (tuple(o.shape[1:]), _ORT_TYPES[o.type])
+            for o in self.session.get_outputs()
+            if o.type in _ORT_TYPES and all(isinstance(d, int) for d in o.shape[1:])
+        }
 
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         feed = {name: inputs[name] for name in self.input_names if name in inputs}
+        batch = len(next(iter(feed.values()))) if feed else 0
+        if self.chunk and batch > self.chunk and len(self._static_outputs) == len(self.output_names):
+            return self._run_chunked(feed, batch)
         outputs = self.session.run(self.output_names, feed)
         return dict(zip(self.output_names, outputs, strict=True))
+
+    def _run_chunked(self, feed: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
+        feed = {k: np.ascontiguousarray(v) for k, v in feed.items()}
+        outputs = {name: np.empty((batch, *shape), dtype) for name, (shape, dtype) in self._static_outputs.items()}
+        for start in range(0, batch, self.chunk):  # type: ignore[arg-type]
+            binding = self.session.io_binding()
+            for name, array in feed.items():
+                part = array[start : start + self.chunk]
+                binding.bind_input(name, "cpu", 0, part.dtype, list(part.shape), part.ctypes.data)
+            for name, array in outputs.items():
+                part = array[start : start + self.chunk]
+                binding.bind_output(name, "cpu", 0, part.dtype, list(part.shape), part.ctypes.data)
+            self.session.run_with_iobinding(binding)
+        return outputs

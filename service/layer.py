@@ -18,7 +18,7 @@ import numpy as np
 
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, ROOT_JOINT, PianoModel
-from piano.runtime import Infer, OnnxModel
+from piano.runtime import LAYER_CHUNK, Infer, OnnxModel
 from service.errors import model_unavailable
 from service.schemas import MAX_ANGLE_RAD, MAX_BETA, MAX_TRANSLATION_MM
 
@@ -61,7 +61,7 @@ def load_layer(model: PianoModel, backend: str, onnx_path: Path, threads: int) -
         raise model_unavailable(
             f"PIANO layer ONNX not found at {onnx_path}; run `piano export-layer --out {onnx_path}`"
         )
-    session = OnnxModel(onnx_path, intra_threads=threads)
+    session = OnnxModel(onnx_path, intra_threads=threads, chunk=LAYER_CHUNK)
     missing = {"pose", "beta"} - set(session.input_names) or {"vertices", "joints"} - set(session.output_names)
     if missing:
         raise model_unavailable(f"{onnx_path} is not the PIANO layer (lacks {sorted(missing)})")

@@ -26,6 +26,7 @@ from service.errors import model_unavailable
 log = logging.getLogger("piano_serve")
 
 MRI_ENCODER = "encoder.onnx"
+MRI_SEGNET = "segnet.onnx"
 Progress = Callable[[str, float], None]
 
 
@@ -60,6 +61,7 @@ class Pipelines:
         self.errors: dict[str, str] = {}
         self.info: dict[str, Any] = {}
         self._mri_encoder = None
+        self._mri_segnet = None
         self._mri_layer = None
         self._rgb_models = None
         self._local = threading.local()
@@ -96,6 +98,22 @@ class Pipelines:
             "sha256": _sha256(path),
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
+        self._load_segnet(directory / MRI_SEGNET)
+
+    def _load_segnet(self, path: Path) -> None:
+        # Optional: without it the MRI route still answers, with the encoder's own (coarser) estimate.
+        from piano.mri import load_segnet
+
+        if not path.is_file():
+            self.info["mri_segnet"] = {"file": path.name, "status": "missing: encoder-only estimates"}
+            return
+        try:
+            session = load_segnet(path, intra_threads=self.settings.onnx_threads)
+        except PianoError as exc:
+            self.errors["mri_segnet"] = exc.message
+            return
+        self._mri_segnet = self.make_batcher(session, "mri_segnet")
+        self.info["mri_segnet"] = {"file": path.name, "sha256": _sha256(path)}
 
     @property
     def mri_available(self) -> bool:
@@ -113,7 +131,15 @@ class Pipelines:
             from piano.fitting import Fitter
 
             fitter = self._local.mri_fitter = Fitter(self.model, 10)
-        return mri.predict(volume, self._mri_encoder, self.model, side=side, layer=self._mri_layer, fitter=fitter)
+        return mri.predict(
+            volume,
+            self._mri_encoder,
+            self.model,
+            side=side,
+            layer=self._mri_layer,
+            fitter=fitter,
+            segnet=self._mri_segnet,
+        )
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:
         """The hand's bones as a uint8 label volume in the input's own grid."""

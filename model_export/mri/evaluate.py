@@ -63,7 +63,7 @@ def _sample(seed: int, shifted: bool, cache: Path | None) -> dict:
 
 
 def evaluate_set(
-    name: str, n: int, encoder_path: Path, cache: Path | None, examples: int = 0
+    name: str, n: int, encoder_path: Path, cache: Path | None, examples: int = 0, segnet_path: Path | None = None
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on ``n`` scans of set ``name``; returns (summary, per-case rows, example slices)."""
     from piano.volume import Volume
@@ -73,13 +73,14 @@ def evaluate_set(
     layer = NumpyPiano(model, 10)
     fitter = Fitter(model, 10)
     encoder = mri.load_encoder(encoder_path)
+    segnet = mri.load_segnet(segnet_path) if segnet_path else None
     rows, shown = [], []
     for seed in tqdm(range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
         volume = Volume(s["data"], s["affine"])
         t0 = time.perf_counter()
         try:
-            (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter)
+            (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet)
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
             continue
@@ -146,7 +147,7 @@ NO_HAND_FILES = ("example4d.nii.gz", "anatomical.nii", "functional.nii", "reorie
                  "resampled_anat_moved.nii", "standard.nii.gz", "example_nifti2.nii.gz")  # fmt: skip
 
 
-def no_hand_check(encoder_path: Path) -> dict[str, float | None]:
+def no_hand_check(encoder_path: Path, segnet_path: Path | None = None) -> dict[str, float | None]:
     """Run the whole pipeline on nibabel's own test images (brains, toy volumes): the confidence each got
     (``None``: a hand was reported, which would be a failure)."""
     from nibabel.testing import data_path
@@ -155,12 +156,13 @@ def no_hand_check(encoder_path: Path) -> dict[str, float | None]:
 
     model = PianoModel.load()
     encoder = mri.load_encoder(encoder_path)
+    segnet = mri.load_segnet(segnet_path) if segnet_path else None
     out: dict[str, float | None] = {}
     for name in NO_HAND_FILES:
         img = __import__("nibabel").load(Path(data_path) / name)
         arr = np.asarray(img.dataobj)
         try:
-            mri.predict(Volume(arr[..., 0] if arr.ndim == 4 else arr, img.affine), encoder, model)
+            mri.predict(Volume(arr[..., 0] if arr.ndim == 4 else arr, img.affine), encoder, model, segnet=segnet)
             out[name] = None
         except NoHandFoundError as exc:
             out[name] = exc.confidence
@@ -350,6 +352,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=32, help="scans per set")
     parser.add_argument("--encoder", type=Path, default=mri.default_encoder_path())
+    parser.add_argument("--segnet", default=str(mri.default_segnet_path()), help="'' to evaluate without it")
     parser.add_argument("--cache", type=Path, default=Path("artifacts/mri/eval_cache"), help="'' for none")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--run-dir", type=Path, default=Path("artifacts/mri/run1"), help="training logs to plot")
@@ -363,6 +366,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     cache = args.cache if str(args.cache) else None
+    segnet_path = Path(args.segnet) if args.segnet else None
     if args.calibrate:
         result = calibrate(args.encoder, args.val_cache)
         hands = result["val_hands_fit_rms_mm"]
@@ -381,7 +385,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     results, examples = {}, []
     for name in SETS:
-        summary, rows, shown = evaluate_set(name, args.n, args.encoder, cache, args.examples if not examples else 0)
+        summary, rows, shown = evaluate_set(
+            name, args.n, args.encoder, cache, args.examples if not examples else 0, segnet_path
+        )
         results[name] = (summary, rows)
         examples += shown
         print(name, json.dumps({k: v for k, v in summary.items() if k != "dice_per_bone"}))
@@ -392,7 +398,7 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "mri_eval.json").write_text(
         json.dumps({name: {"summary": s, "cases": r} for name, (s, r) in results.items()}, indent=1)
     )
-    no_hand = no_hand_check(args.encoder)
+    no_hand = no_hand_check(args.encoder, segnet_path)
     print("no hand:", no_hand)
     print(write_report(args.out, results, figures, manifest, command, no_hand))
     if manifest and not args.no_manifest:

@@ -251,3 +251,51 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     np.testing.assert_allclose(labels.affine, volume.affine, atol=1e-4)
     truth = rasterize_bones(model, verts, volume.shape, volume.affine)
     assert np.mean(labels.data[truth > 0] == truth[truth > 0]) > 0.99
+
+
+class OracleSegNet:
+    """Answers the true bones on whatever crop the pipeline made (crop and affine recorded by a spy): as
+    they are, or mirrored for the crop's mirror image."""
+
+    def __init__(self, model, verts: np.ndarray, crops: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.model, self.verts, self.crops = model, verts, crops
+
+    def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        x = inputs["volume"]
+        assert x.shape[1:] == (1, mri.GRID, mri.GRID, mri.GRID) and len(x) in (1, 2)
+        crop, affine = self.crops[-1]
+        labels = rasterize_bones(self.model, self.verts, (mri.GRID,) * 3, affine)
+        out = []
+        for item in x[:, 0]:
+            mirrored = not np.array_equal(item, crop)
+            assert not mirrored or np.array_equal(item, mri.mirror_crop(crop))
+            onehot = np.eye(21, dtype=np.float32)[mri.mirror_crop(labels) if mirrored else labels]
+            soft = ndimage.gaussian_filter(onehot.transpose(3, 0, 1, 2), (0, 0.6, 0.6, 0.6))
+            out.append(np.log(soft + 1e-4))  # a softmax gives back the soft labels
+        return {"logits": np.stack(out)}
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_segmentation_refinement_recovers_hand_and_side(model, demo_poses, side: str, monkeypatch) -> None:
+    """The encoder knows only where the hand is (rest pose, wrong side logits); the segmentation fixes the rest."""
+    theta = demo_poses[4].copy()
+    theta[0] = [1.2, -0.4, 0.9]
+    beta = np.linspace(-150, 150, 10)
+    volume, joints, verts, trans = _phantom(model, theta, beta, side)
+    crops: list[tuple[np.ndarray, np.ndarray]] = []
+    original = mri.encoder_input
+
+    def spy(vol: Volume, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        crop, affine = original(vol, center)
+        crops.append((crop, affine))
+        return crop, affine
+
+    monkeypatch.setattr(mri, "encoder_input", spy)
+    wrong_side = "left" if side == "right" else "right"
+    encoder = OracleEncoder(volume, np.zeros((20, 3)), np.zeros(10), trans, verts, wrong_side)
+    (result,) = mri.predict(volume, encoder, model, segnet=OracleSegNet(model, verts, crops))
+    assert result.side == side
+    assert result.extras["refinement"] == "segmentation"
+    assert np.linalg.norm(result.joints - joints, axis=1).mean() < 2.5
+    again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
+    np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)
