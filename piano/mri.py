@@ -423,15 +423,25 @@ def predict(
 
 
 def segment(segnet: Infer, crops: np.ndarray) -> np.ndarray:
-    """SegNet class probabilities ``[n, 21, G, G, G]`` (float32) of crops ``[n, G, G, G]`` (one model call);
+    """SegNet class probabilities ``[n, 21, g, g, g]`` (float32) of crops ``[n, G, G, G]`` (one model call),
+    on the crop grid box-downsampled by :data:`SEG_DOWNSAMPLE` (``g = G / SEG_DOWNSAMPLE``, same centre);
     class 0 background, ``k`` bone ``k-1``."""
-    logits = np.asarray(segnet({"volume": np.ascontiguousarray(crops[:, None], dtype=np.float32)})["logits"])
+    f = (SEG_DOWNSAMPLE,) * 3
+    x = np.stack([box_downsample(c, f) for c in crops])[:, None]
+    logits = np.asarray(segnet({"volume": np.ascontiguousarray(x, dtype=np.float32)})["logits"])
     logits = logits - logits.max(axis=1, keepdims=True)
     prob = np.exp(logits, dtype=np.float32)
     prob /= prob.sum(axis=1, keepdims=True)
     return prob
 
 
+# The SegNet segments the encoder crop box-downsampled by this factor (GRID / 2 = 32^3 voxels of 6 mm): on a
+# 2-core CPU the whole training budget buys 8x as many crops at half the resolution, and telling the fingers
+# apart is what needs them; the moments still place each bone to a fraction of a voxel.
+SEG_DOWNSAMPLE = 2
+# A segmentation PIANO cannot fit better than this (moment residual rms, mm) is not trusted: the encoder's
+# estimate is kept. Calibrated on validation hands (`python -m model_export.mri.evaluate --calibrate`).
+SEGMENTATION_RMS_MAX_MM = 3.0
 # Re-crop and segment again when the fitted bones' box centre is this far (mm) from the crop centre: the
 # SegNet was trained on crops centred on the bones' box (jitter 6 mm), and an encoder-centred crop can cut
 # fingertips off.
@@ -452,7 +462,7 @@ def refine_with_segmentation(
     The SegNet, like the encoder, segments right hands: for ``side="auto"`` it runs on the crop and on its
     mirror image (one batch), a right PIANO hand is fitted to each segmentation, and the better fit (lower
     residual, mm) decides the side. ``None`` when no segmentation holds three palm bones (the caller falls
-    back to the encoder's estimate).
+    back to the encoder's estimate), or when the best fit's residual exceeds :data:`SEGMENTATION_RMS_MAX_MM`.
     """
     sides = {"auto": (False, True), "right": (False,), "left": (True,)}[side]
     best = None
@@ -461,13 +471,16 @@ def refine_with_segmentation(
         fits = []
         for mirrored, prob in zip(sides, probs, strict=True):
             try:
-                fit = seg_fit.fit(segmentation_moments(prob, SPACING_MM), np.zeros((N_BONES, 3)), np.zeros(10))
+                moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
+                fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)), np.zeros(10))
             except ValueError:
                 continue
             fits.append((fit.data_rms, mirrored, fit))
         if not fits:
             return best
-        _, mirrored, fit = min(fits, key=lambda f: f[0])
+        rms, mirrored, fit = min(fits, key=lambda f: f[0])
+        if rms > SEGMENTATION_RMS_MAX_MM:
+            return best
         best = (
             mirrored,
             CropPrediction(fit.theta, fit.beta, fit.trans, pred.p_hand, pred.p_right, None, pred.fit_rms),
@@ -589,10 +602,16 @@ def load_segnet(path: str | Path | None = None, *, intra_threads: int = 0, verif
     """Open the MRI SegNet; with ``verify``, check its sha256 against ``segnet.json`` beside it.
 
     Raises:
-        ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
+        ModelRuntimeError: missing file, checksum mismatch, a file onnxruntime cannot load, or a SegNet
+            for another grid than ``GRID / SEG_DOWNSAMPLE``.
     """
     path = Path(path) if path is not None else default_segnet_path()
-    return _load_checked(path, path.with_name("segnet.json"), intra_threads, verify)
+    session = _load_checked(path, path.with_name("segnet.json"), intra_threads, verify)
+    g = GRID // SEG_DOWNSAMPLE
+    shape = session.session.get_inputs()[0].shape
+    if list(shape[1:]) != [1, g, g, g]:
+        raise ModelRuntimeError(f"{path} takes volumes of {shape[1:]}, not the [1, {g}, {g}, {g}] this pipeline makes")
+    return session
 
 
 def _load_checked(path: Path, manifest_path: Path, intra_threads: int, verify: bool) -> OnnxModel:

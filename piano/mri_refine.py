@@ -30,25 +30,27 @@ from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 # A bone enters the fit with weight min(1, seen / expected mass): a bone cut by the FOV or missed by the
 # SegNet pulls less; under this share it is left out (its moments would be noise).
 _MIN_MASS_SHARE = 0.15
-# The segmentation's second moments include the blur of 3 mm voxels and soft boundaries: an isotropic
-# variance (mm^2) added to the solid's before comparing. A 3 mm box has variance 9/12.
-BLUR_VAR_MM2 = 0.75
+# The segmentation's second moments include the blur of its voxels and soft boundaries: an isotropic variance,
+# in voxels^2 (a box one voxel wide has 1/12), added to the solid's before comparing.
+BLUR_VAR_VOXELS = 1.0 / 12.0
 PROBABILITY_FLOOR = 0.05
 PALM_BONES = np.array([0, 1, 5, 9, 13, 17])  # carpal and the five metacarpals (official bone order)
 
 
 @dataclass(frozen=True)
 class BoneMoments:
-    """Per-bone moments ``[20]``: ``mass`` (ml), ``centroid [20,3]`` (mm), ``cov [20,3,3]`` (mm^2)."""
+    """Per-bone moments ``[20]``: ``mass`` (ml), ``centroid [20,3]`` (mm), ``cov [20,3,3]`` (mm^2), and the
+    isotropic variance (mm^2) by which a segmentation's voxels blur its covariances (0 for a solid)."""
 
     mass: np.ndarray
     centroid: np.ndarray
     cov: np.ndarray
+    blur_var_mm2: float = 0.0
 
     def mirrored(self) -> BoneMoments:
         """The same segmentation seen in the crop mirrored in x (a left hand as a right one)."""
         f = np.diag([-1.0, 1.0, 1.0])
-        return BoneMoments(self.mass, self.centroid @ f, f @ self.cov @ f)
+        return BoneMoments(self.mass, self.centroid @ f, f @ self.cov @ f, self.blur_var_mm2)
 
 
 def segmentation_moments(prob: np.ndarray, spacing_mm: float, floor: float = PROBABILITY_FLOOR) -> BoneMoments:
@@ -78,7 +80,7 @@ def segmentation_moments(prob: np.ndarray, spacing_mm: float, floor: float = PRO
         / safe[:, None, None]
     )
     cov = second - centroid[:, :, None] * centroid[:, None, :]
-    return BoneMoments(mass * voxel_ml, centroid, cov)
+    return BoneMoments(mass * voxel_ml, centroid, cov, BLUR_VAR_VOXELS * spacing_mm**2)
 
 
 class SolidMoments:
@@ -213,7 +215,7 @@ class SegmentationFit:
         w = self.weights(seg)
         scale = np.sqrt(np.maximum(np.linalg.eigvalsh(seg.cov)[:, -1], 1.0))  # ~ bone length / sqrt(12)
         iu = np.triu_indices(3)
-        target_cov = seg.cov - BLUR_VAR_MM2 * np.eye(3)
+        target_cov = seg.cov - seg.blur_var_mm2 * np.eye(3)
         layer = self.fitter.layer
 
         def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:

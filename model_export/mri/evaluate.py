@@ -96,6 +96,7 @@ def evaluate_set(
                 "hd95_mm": lab["mean_hd95_mm"], "missing_bones": lab["missing_bones"], "seconds": seconds,
                 "shape": list(volume.shape), "spacing": volume.spacing.round(3).tolist(),
                 "contrast": str(s["contrast"]), "generator_version": str(s.get("generator_version", "?")),
+                "refinement": str(hand.extras.get("refinement", "joints")),
             }
         )  # fmt: skip
         if len(shown) < examples:
@@ -186,6 +187,7 @@ def summarise(rows: list[dict]) -> dict:
         "hd95_mm": float(np.nanmean([r["hd95_mm"] for r in found])) if found else float("nan"),
         "seconds_p50": float(np.median([r["seconds"] for r in found])) if found else float("nan"),
         "generator_versions": sorted({r.get("generator_version", "?") for r in found}),
+        "refined_by_segmentation": sum(r.get("refinement") == "segmentation" for r in found),
     }
 
 
@@ -281,7 +283,13 @@ def _fmt(x: float, digits: int = 2) -> str:
 
 
 def write_report(
-    out: Path, results: dict, figures: list[str], manifest: dict, command: str, no_hand: dict | None = None
+    out: Path,
+    results: dict,
+    figures: list[str],
+    manifest: dict,
+    command: str,
+    no_hand: dict | None = None,
+    segnet_manifest: dict | None = None,
 ) -> Path:
     ho, sh = results["held-out"][0], results["shifted"][0]
     lines = [
@@ -293,7 +301,15 @@ def write_report(
         " works end to end and how it degrades outside its training ranges; they are not a claim about real MRI.",
         "",
         f"Command: `{command}`. Encoder `models/mri/encoder.onnx` (sha256 `{manifest.get('sha256', '?')[:16]}...`),"
-        f" trained with `{manifest.get('training_command', '?')}`.",
+        f" trained with `{manifest.get('training_command', '?')}`."
+        + (
+            f" SegNet `models/mri/segnet.onnx` (sha256 `{segnet_manifest.get('sha256', '?')[:16]}...`), trained with"
+            f" `{segnet_manifest.get('training_command', '?')}`; the segmentation refined "
+            f"{ho['refined_by_segmentation']} of {ho['found']} held-out and {sh['refined_by_segmentation']} of "
+            f"{sh['found']} shifted results (the others kept the encoder's estimate)."
+            if segnet_manifest
+            else " No SegNet: the encoder's estimate, fitted to its regressed joints."
+        ),
         "",
         "| metric | held-out (ours) | shifted (ours) | paper (real MRI) | target held-out / shifted |",
         "|---|---|---|---|---|",
@@ -400,7 +416,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     no_hand = no_hand_check(args.encoder, segnet_path)
     print("no hand:", no_hand)
-    print(write_report(args.out, results, figures, manifest, command, no_hand))
+    segnet_manifest_path = segnet_path.with_name("segnet.json") if segnet_path else None
+    segnet_manifest = (
+        json.loads(segnet_manifest_path.read_text()) if segnet_manifest_path and segnet_manifest_path.exists() else None
+    )
+    print(write_report(args.out, results, figures, manifest, command, no_hand, segnet_manifest))
     if manifest and not args.no_manifest:
         manifest["metrics"] = {
             name: {k: round(v, 4) for k, v in s.items() if isinstance(v, float)} | {"n": s["n"], "found": s["found"]}

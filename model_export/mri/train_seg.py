@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import hashlib
 import json
 import signal
@@ -60,6 +61,25 @@ def item_labels(layer: NumpyPiano, model: PianoModel, store: Store) -> np.ndarra
     return out
 
 
+@functools.cache
+def _block_index(n: int, factor: int) -> np.ndarray:
+    """For each voxel of an ``n^3`` grid (C order), ``N_CLASSES`` times the index of its ``factor^3`` block."""
+    g = n // factor
+    i, j, k = np.unravel_index(np.arange(n**3), (n, n, n))
+    return (((i // factor) * g + j // factor) * g + k // factor) * N_CLASSES
+
+
+def soft_labels(labels: np.ndarray, factor: int) -> np.ndarray:
+    """``float32 [21, g, g, g]``: the share of each class in every ``factor^3`` block of ``labels [G, G, G]``.
+
+    Mass-preserving: a phalanx thinner than a coarse voxel keeps its volume, and its centroid to half a fine
+    voxel; labels taken at coarse voxel centres would lose it altogether.
+    """
+    g = labels.shape[0] // factor
+    counts = np.bincount(_block_index(labels.shape[0], factor) + labels.ravel(), minlength=g**3 * N_CLASSES)
+    return (counts.reshape(g, g, g, N_CLASSES).transpose(3, 0, 1, 2) / factor**3).astype(np.float32)
+
+
 def make_batch(
     store: Store,
     labels: np.ndarray,
@@ -67,8 +87,10 @@ def make_batch(
     rng: np.random.Generator,
     augment_data: bool = True,
     mirror_prob: float = 0.0,
+    downsample: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Crops ``[B,1,G,G,G]`` and labels ``[B,G,G,G]`` (int64) of items ``idx``, augmented alike."""
+    """Crops ``[B,1,g,g,g]`` and class shares ``[B,21,g,g,g]`` of items ``idx``, augmented alike, on the
+    crop grid box-downsampled by ``downsample`` (``g = G / downsample``; see :func:`soft_labels`)."""
     q = store.get("crop")
     crops, targets = [], []
     for i in idx:
@@ -80,13 +102,14 @@ def make_batch(
             if rng.random() < mirror_prob:
                 crop, lab = mri.mirror_crop(crop), mri.mirror_crop(lab)
             crop = augment.intensity_jitter(crop, rng)
-        crops.append(crop)
-        targets.append(lab)
-    return torch.from_numpy(np.stack(crops)[:, None]), torch.from_numpy(np.stack(targets).astype(np.int64))
+        crops.append(mri.box_downsample(crop, (downsample,) * 3))
+        targets.append(soft_labels(lab, downsample))
+    return torch.from_numpy(np.stack(crops)[:, None]), torch.from_numpy(np.stack(targets))
 
 
 def seg_loss(logits: torch.Tensor, target: torch.Tensor, bone_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """(cross-entropy + soft Dice loss, soft Dice of the bone classes present in the batch).
+    """(cross-entropy + soft Dice loss, soft Dice of the bone classes present in the batch); ``target``
+    holds class shares ``[B, 21, g, g, g]``.
 
     ``bone_weight`` weighs the bone classes' cross-entropy against the background's: bones are ~0.3% of
     the voxels, and unweighted the net first settles on "all background" (seen: Dice 0.000 after 200 steps).
@@ -95,7 +118,7 @@ def seg_loss(logits: torch.Tensor, target: torch.Tensor, bone_weight: float = 1.
     weight[0] = 1.0
     ce = F.cross_entropy(logits, target, weight=weight)
     prob = torch.softmax(logits, dim=1)[:, 1:]
-    onehot = F.one_hot(target, N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float()
+    onehot = target[:, 1:]
     dims = (0, 2, 3, 4)
     inter = (prob * onehot).sum(dims)
     size = prob.sum(dims) + onehot.sum(dims)
@@ -112,8 +135,8 @@ def bone_weight_at(step: int, steps: int, start: float) -> float:
 
 
 def hard_dice(logits: torch.Tensor, target: torch.Tensor) -> list[float]:
-    """Per-item mean Dice over the bones present in the target (argmax labels)."""
-    pred = logits.argmax(dim=1)
+    """Per-item mean Dice over the bones present in the target (argmax labels of both)."""
+    pred, target = logits.argmax(dim=1), target.argmax(dim=1)
     out = []
     for p, t in zip(pred, target, strict=True):
         scores = []
@@ -154,7 +177,8 @@ def train(args: argparse.Namespace) -> Path:
         bar = tqdm(range(start, args.steps), desc="train_seg", mininterval=10, initial=start, total=args.steps)
         for step in bar:
             rng = np.random.default_rng([args.seed, step])
-            x, target = make_batch(store, labels, rng.integers(0, store.n, args.batch), rng, True, args.mirror_prob)
+            idx = rng.integers(0, store.n, args.batch)
+            x, target = make_batch(store, labels, idx, rng, True, args.mirror_prob, args.downsample)
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, args.steps, args.lr, warmup=100)
             loss, dice = seg_loss(net(x), target, bone_weight_at(step, args.steps, args.bone_weight))
@@ -172,7 +196,8 @@ def train(args: argparse.Namespace) -> Path:
                 bar.set_postfix(dice=f"{row['soft_dice']:.3f}", loss=f"{row['loss']:.3f}")
                 running = {}
             if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
-                metrics = {"dice": validate(net, val_store, val_labels), "step": step + 1, "time_s": time.time() - t0}
+                dice = validate(net, val_store, val_labels, args.downsample)
+                metrics = {"dice": dice, "step": step + 1, "time_s": time.time() - t0}
                 with open(out / "val.jsonl", "a") as f:
                     f.write(json.dumps(metrics) + "\n")
                 torch.save(
@@ -184,21 +209,23 @@ def train(args: argparse.Namespace) -> Path:
     return out / "final.pt"
 
 
-def validate(net: SegNet, store: Store, labels: np.ndarray, batch: int = 4) -> float:
+def validate(net: SegNet, store: Store, labels: np.ndarray, downsample: int = 1, batch: int = 4) -> float:
     """Mean per-item Dice (argmax labels) on the validation items, unaugmented."""
     net.eval()
     scores: list[float] = []
     rng = np.random.default_rng(0)
     with torch.no_grad():
         for start in range(0, store.n, batch):
-            x, target = make_batch(store, labels, np.arange(start, min(store.n, start + batch)), rng, False)
+            idx = np.arange(start, min(store.n, start + batch))
+            x, target = make_batch(store, labels, idx, rng, False, downsample=downsample)
             scores.extend(hard_dice(net(x), target))
     net.train()
     return float(np.mean(scores)) if scores else float("nan")
 
 
 def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
-    """Write ``segnet.onnx`` (``volume [B,1,G,G,G]`` -> ``logits [B,21,G,G,G]``) and ``segnet.json``."""
+    """Write ``segnet.onnx`` (``volume [B,1,g,g,g]`` -> ``logits [B,21,g,g,g]``, ``g`` the downsampled
+    crop grid) and ``segnet.json``."""
     import onnxruntime as ort
 
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -207,7 +234,8 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
     net.eval()
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / ONNX_NAME
-    g = mri.GRID
+    downsample = int(ckpt["args"].get("downsample", 1))
+    g = mri.GRID // downsample
     dummy = torch.randn(1, 1, g, g, g)
     torch.onnx.export(
         net, (dummy,), str(path), input_names=["volume"], output_names=["logits"],
@@ -229,7 +257,7 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
         "inputs": {"volume": ["batch", 1, g, g, g]},
         "outputs": {"logits": ["batch", N_CLASSES, g, g, g]},
         "classes": "0 background, k = bone k-1 (piano.labels)",
-        "grid": {"shape": g, "spacing_mm": mri.SPACING_MM},
+        "grid": {"shape": g, "spacing_mm": mri.SPACING_MM * downsample, "downsample": downsample},
         "training_command": command,
         "training_args": ckpt["args"],
         "training_steps": ckpt["step"],
@@ -254,6 +282,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--width", type=int, default=8)
+    p.add_argument(
+        "--downsample", type=int, default=mri.SEG_DOWNSAMPLE, help="segment the crop box-downsampled by this factor"
+    )
     p.add_argument("--mirror-prob", type=float, default=0.0, help="share of mirrored (left-hand) crops")
     p.add_argument("--bone-weight", type=float, default=20.0, help="initial cross-entropy weight of bone classes")
     p.add_argument("--threads", type=int, default=1)

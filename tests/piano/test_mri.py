@@ -255,23 +255,26 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
 
 class OracleSegNet:
     """Answers the true bones on whatever crop the pipeline made (crop and affine recorded by a spy): as
-    they are, or mirrored for the crop's mirror image."""
+    they are, or mirrored for the crop's mirror image; each class's share of every coarse voxel, as the
+    SegNet is trained to (``model_export.mri.train_seg.soft_labels``)."""
 
     def __init__(self, model, verts: np.ndarray, crops: list[tuple[np.ndarray, np.ndarray]]) -> None:
         self.model, self.verts, self.crops = model, verts, crops
 
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         x = inputs["volume"]
-        assert x.shape[1:] == (1, mri.GRID, mri.GRID, mri.GRID) and len(x) in (1, 2)
+        f, g = mri.SEG_DOWNSAMPLE, mri.GRID // mri.SEG_DOWNSAMPLE
+        assert x.shape[1:] == (1, g, g, g) and len(x) in (1, 2)
         crop, affine = self.crops[-1]
         labels = rasterize_bones(self.model, self.verts, (mri.GRID,) * 3, affine)
+        small = mri.box_downsample(crop, (f,) * 3)
         out = []
         for item in x[:, 0]:
-            mirrored = not np.array_equal(item, crop)
-            assert not mirrored or np.array_equal(item, mri.mirror_crop(crop))
+            mirrored = not np.allclose(item, small, atol=1e-6)  # (downsampling sums in another order)
+            assert not mirrored or np.allclose(item, mri.mirror_crop(small), atol=1e-6)
             onehot = np.eye(21, dtype=np.float32)[mri.mirror_crop(labels) if mirrored else labels]
-            soft = ndimage.gaussian_filter(onehot.transpose(3, 0, 1, 2), (0, 0.6, 0.6, 0.6))
-            out.append(np.log(soft + 1e-4))  # a softmax gives back the soft labels
+            share = onehot.reshape(g, f, g, f, g, f, 21).mean(axis=(1, 3, 5)).transpose(3, 0, 1, 2)
+            out.append(np.log(share + 1e-4))  # a softmax gives back the shares
         return {"logits": np.stack(out)}
 
 
