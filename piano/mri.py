@@ -33,7 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
-from piano.fitting import Fitter
+from piano.fitting import FitResult, Fitter
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel
 from piano.mri_refine import SegmentationFit, segmentation_moments
@@ -448,6 +448,24 @@ SEGMENTATION_RMS_MAX_MM = 3.0
 RECROP_MM = 9.0
 
 
+def fit_segmentations(
+    segnet: Infer, crop: np.ndarray, sides: tuple[bool, ...], seg_fit: SegmentationFit
+) -> list[tuple[float, bool, FitResult]]:
+    """``(residual rms mm, mirrored, fit)`` of a right PIANO hand fitted to the SegNet's segmentation of the
+    crop (``mirrored=False``) and/or of its mirror image (``True``), in the crop frame of each; crops whose
+    segmentation holds fewer than three palm bones are left out."""
+    probs = segment(segnet, np.stack([mirror_crop(crop) if m else crop for m in sides]))
+    fits = []
+    for mirrored, prob in zip(sides, probs, strict=True):
+        try:
+            moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
+            fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)), np.zeros(10))
+        except ValueError:
+            continue
+        fits.append((fit.data_rms, mirrored, fit))
+    return fits
+
+
 def refine_with_segmentation(
     segnet: Infer,
     volume: Volume,
@@ -467,15 +485,7 @@ def refine_with_segmentation(
     sides = {"auto": (False, True), "right": (False,), "left": (True,)}[side]
     best = None
     for attempt in range(2):
-        probs = segment(segnet, np.stack([mirror_crop(crop) if m else crop for m in sides]))
-        fits = []
-        for mirrored, prob in zip(sides, probs, strict=True):
-            try:
-                moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
-                fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)), np.zeros(10))
-            except ValueError:
-                continue
-            fits.append((fit.data_rms, mirrored, fit))
+        fits = fit_segmentations(segnet, crop, sides, seg_fit)
         if not fits:
             return best
         rms, mirrored, fit = min(fits, key=lambda f: f[0])

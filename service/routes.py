@@ -143,7 +143,8 @@ async def _run_job(
             not_started()
         raise
     try:
-        state.store.create(job_id)
+        # Off the event loop: an S3-compatible store makes this a network round trip.
+        await asyncio.to_thread(state.store.create, job_id)
     except BaseException:
         state.end_job(job_id)
         if not_started is not None:

@@ -144,6 +144,55 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
     }
 
 
+def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Path) -> dict:
+    """:data:`piano.mri.SEGMENTATION_RMS_MAX_MM` from validation hands: per hand the SegNet fit's residual
+    and joint error against the encoder's (both sides tried, as the pipeline does); the threshold is the
+    residual below which trusting the segmentation gives the lowest mean joint error."""
+    from model_export.mri import data
+    from model_export.mri.train import Store
+    from piano.mri_refine import SegmentationFit
+    from piano.rotations import matrix_to_axis_angle
+
+    model = PianoModel.load()
+    layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
+    seg_fit = SegmentationFit(model, fitter)
+    encoder, segnet = mri.load_encoder(encoder_path), mri.load_segnet(segnet_path)
+    store = Store(val_cache, 128)
+    store.ensure(128, None)
+    mirror = np.array([-1.0, 1.0, 1.0])
+    rows = []
+    for i in tqdm(np.flatnonzero(store.get("present") > 0), desc="calibrate segmentation", mininterval=5):
+        crop = data.dequantise(store.get("crop")[i])
+        theta = matrix_to_axis_angle(store.get("rot")[i].astype(np.float64))
+        beta, trans = store.get("beta")[i] * mri.BETA_SCALE, store.get("trans")[i] * mri.TRANS_SCALE_MM
+        truth = layer(theta[None], beta[None], trans[None]).joints[0]
+        fits = [(rms, m, fit.joints) for rms, m, fit in mri.fit_segmentations(segnet, crop, (False, True), seg_fit)]
+        mirrored, pred = mri._run(encoder, crop, "auto", fitter)
+        enc = layer(pred.theta[None], pred.beta[None], pred.trans[None]).joints[0] * (mirror if mirrored else 1.0)
+        row = {"encoder_mm": float(np.linalg.norm(enc - truth, axis=1).mean()), "rms": float("inf")}
+        if fits:
+            rms, mirrored, joints = min(fits, key=lambda f: f[0])
+            row.update(
+                rms=rms, seg_mm=float(np.linalg.norm(joints * (mirror if mirrored else 1.0) - truth, axis=1).mean())
+            )
+        rows.append(row)
+
+    def hybrid(limit: float) -> float:
+        return float(np.mean([r["seg_mm"] if r["rms"] <= limit else r["encoder_mm"] for r in rows]))
+
+    candidates = [0.0, *sorted({r["rms"] for r in rows if np.isfinite(r["rms"])})]  # 0: trust no segmentation
+    best = min(candidates, key=hybrid)
+    return {
+        "val_hands": len(rows),
+        "encoder_only_joint_mm": float(np.mean([r["encoder_mm"] for r in rows])),
+        "segmentation_where_fitted_joint_mm": float(np.mean([r["seg_mm"] for r in rows if "seg_mm" in r] or [np.nan])),
+        "fitted": sum("seg_mm" in r for r in rows),
+        "segmentation_rms_max_mm": round(best, 2),
+        "hybrid_joint_mm": hybrid(best),
+        "trusted_at_that_limit": sum(r["rms"] <= best for r in rows),
+    }
+
+
 NO_HAND_FILES = ("example4d.nii.gz", "anatomical.nii", "functional.nii", "reoriented_anat_moved.nii",
                  "resampled_anat_moved.nii", "standard.nii.gz", "example_nifti2.nii.gz")  # fmt: skip
 
@@ -379,6 +428,9 @@ def main(argv: list[str] | None = None) -> None:
         "--calibrate", action="store_true", help="fit_rms of validation hands for piano.mri.FIT_RMS_PLAUSIBLE_MM"
     )
     parser.add_argument("--val-cache", type=Path, default=Path("artifacts/mri/cache_val"))
+    parser.add_argument(
+        "--calibrate-segnet", action="store_true", help="residual limit for piano.mri.SEGMENTATION_RMS_MAX_MM"
+    )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     cache = args.cache if str(args.cache) else None
@@ -393,6 +445,15 @@ def main(argv: list[str] | None = None) -> None:
             manifest = json.loads(manifest_path.read_text())
             manifest["no_hand_calibration"] = result
             manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+        return
+    if args.calibrate_segnet:
+        result = calibrate_segmentation(args.encoder, segnet_path, args.val_cache)
+        print(json.dumps(result, indent=1))
+        segnet_manifest = segnet_path.with_name("segnet.json")
+        if segnet_manifest.exists() and not args.no_manifest:
+            manifest = json.loads(segnet_manifest.read_text())
+            manifest["rms_calibration"] = result
+            segnet_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
         return
     if args.prepare:
         for name, (first, shifted) in SETS.items():

@@ -272,16 +272,16 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="artifacts/mri/seg")
+    p.add_argument("--out", default="artifacts/mri/seg2")
     p.add_argument("--cache", default="artifacts/mri/cache_train")
     p.add_argument("--val-cache", default="artifacts/mri/cache_val")
     p.add_argument("--items", type=int, default=3072)
     p.add_argument("--val-items", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=2400)
-    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--steps", type=int, default=7000)
+    p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--width", type=int, default=8)
+    p.add_argument("--width", type=int, default=12)
     p.add_argument(
         "--downsample", type=int, default=mri.SEG_DOWNSAMPLE, help="segment the crop box-downsampled by this factor"
     )
@@ -289,7 +289,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--bone-weight", type=float, default=20.0, help="initial cross-entropy weight of bone classes")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--log-every", type=int, default=25)
-    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--export", default="models/mri", help="where segnet.onnx + segnet.json go ('' to skip)")
     return p
