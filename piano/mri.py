@@ -449,17 +449,22 @@ RECROP_MM = 9.0
 
 
 def fit_segmentations(
-    segnet: Infer, crop: np.ndarray, sides: tuple[bool, ...], seg_fit: SegmentationFit
+    segnet: Infer,
+    crop: np.ndarray,
+    sides: tuple[bool, ...],
+    seg_fit: SegmentationFit,
+    theta: np.ndarray | None = None,
 ) -> list[tuple[float, bool, FitResult]]:
     """``(residual rms mm, mirrored, fit)`` of a right PIANO hand fitted to the SegNet's segmentation of the
     crop (``mirrored=False``) and/or of its mirror image (``True``), in the crop frame of each; crops whose
-    segmentation holds fewer than three palm bones are left out."""
+    segmentation holds fewer than three palm bones are left out. Bones the segmentation misses keep their
+    rotations from ``theta`` (the encoder's estimate; default the rest pose)."""
     probs = segment(segnet, np.stack([mirror_crop(crop) if m else crop for m in sides]))
     fits = []
     for mirrored, prob in zip(sides, probs, strict=True):
         try:
             moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
-            fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)), np.zeros(10))
+            fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)) if theta is None else theta, np.zeros(10))
         except ValueError:
             continue
         fits.append((fit.data_rms, mirrored, fit))
@@ -485,7 +490,7 @@ def refine_with_segmentation(
     sides = {"auto": (False, True), "right": (False,), "left": (True,)}[side]
     best = None
     for attempt in range(2):
-        fits = fit_segmentations(segnet, crop, sides, seg_fit)
+        fits = fit_segmentations(segnet, crop, sides, seg_fit, pred.theta)
         if not fits:
             return best
         rms, mirrored, fit = min(fits, key=lambda f: f[0])

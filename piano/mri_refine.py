@@ -146,7 +146,9 @@ class SegmentationFit:
         self.parent_bone = np.where(parent_joint >= 0, np.asarray(model.joint_bone)[np.maximum(parent_joint, 0)], -1)
         if np.any(self.parent_bone >= np.arange(N_BONES)):
             raise ValueError("bones are not in tree order")
-        self.rest_mass = self.rest_moments(np.zeros((1, self.fitter.n_shape)))[0].mass[0]
+        rest = self.rest_moments(np.zeros((1, self.fitter.n_shape)))[0]
+        self.rest_mass = rest.mass[0]
+        self.rest_spread = np.sqrt(np.linalg.eigvalsh(rest.cov[0]))  # [20, 3] ascending, mm
 
     def rest_moments(self, betas: np.ndarray) -> tuple[BoneMoments, np.ndarray]:
         """Rest-pose moments for ``betas [K, n]`` and the rest joints ``[K, 25, 3]``."""
@@ -166,7 +168,11 @@ class SegmentationFit:
     def weights(self, seg: BoneMoments) -> np.ndarray:
         """Per-bone weight in [0, 1] from how much of the bone the segmentation holds."""
         share = seg.mass / np.maximum(self.rest_mass, 1e-6)
-        return np.where(share >= _MIN_MASS_SHARE, np.minimum(share, 1.0), 0.0)
+        # A class the SegNet spreads over several bones is wider than any one bone: trust it less.
+        spread = np.sqrt(np.maximum(np.linalg.eigvalsh(seg.cov - seg.blur_var_mm2 * np.eye(3)), 0.0))
+        excess = np.max(spread / (self.rest_spread + 2.0), axis=1)
+        compact = np.clip(1.0 / np.maximum(excess, 1e-9), 0.0, 1.0) ** 2
+        return np.where(share >= _MIN_MASS_SHARE, np.minimum(share, 1.0) * compact, 0.0)
 
     def rigid_start(self, seg: BoneMoments, theta: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta with a new global rotation, root position) placing the palm bones on the segmentation's."""
@@ -181,14 +187,20 @@ class SegmentationFit:
         local[0] = matrix_to_axis_angle(r)
         return local, t
 
-    def ik_start(self, seg: BoneMoments, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(theta, root) from the segmentation alone: the palm by Kabsch, then each bone down the tree turned
-        (by the smallest rotation) so the direction from its joint to its centroid is the segmentation's."""
+    def ik_start(
+        self, seg: BoneMoments, beta: np.ndarray, theta: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(theta, root) from the segmentation: the palm by Kabsch, then each bone down the tree, from its
+        rotation in ``theta`` (default: the rest pose), turned by the smallest rotation that points the
+        direction from its joint to its centroid at the segmentation's. Bones the segmentation does not
+        hold keep their rotation from ``theta``."""
         beta = np.asarray(beta, dtype=np.float64)
         rest, joints = self.rest_moments(beta[None])
         joints = joints[0]
         offset = rest.centroid[0] - joints[self.bone_joint]
-        theta, trans = self.rigid_start(seg, np.zeros((N_BONES, 3)), beta)
+        start = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64)
+        theta, trans = self.rigid_start(seg, start, beta)
+        local = axis_angle_to_matrix(start)
         w = self.weights(seg)
         world = np.empty((N_BONES, 3, 3))
         posed = np.empty((N_BONES, 3))  # posed joint of each bone
@@ -196,10 +208,9 @@ class SegmentationFit:
         for b in range(1, N_BONES):
             p = self.parent_bone[b]
             posed[b] = world[p] @ (joints[self.bone_joint[b]] - joints[self.bone_joint[p]]) + posed[p]
-            turn = np.eye(3)
+            world[b] = world[p] @ local[b]
             if w[b] > 0:
-                turn = _align(world[p] @ offset[b], seg.centroid[b] - posed[b])
-            world[b] = turn @ world[p]
+                world[b] = _align(world[b] @ offset[b], seg.centroid[b] - posed[b]) @ world[b]
             theta[b] = matrix_to_axis_angle(world[p].T @ world[b])
         return theta, trans
 
@@ -236,14 +247,14 @@ class SegmentationFit:
     def fit(
         self, seg: BoneMoments, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray | None = None, max_iter: int = 30
     ) -> FitResult:
-        """Fit from the encoder's estimate ``theta``/``beta``; the palm's Kabsch start unless ``trans`` is given.
+        """Fit from ``theta``/``beta`` (e.g. the encoder's); the start of :meth:`ik_start` unless ``trans`` is given.
 
         Two stages: centroids alone (smooth, wide basin: every bone is pulled to its own class), then
         centroids and covariances (the bone axes and thickness: twist, flexion, shape).
         """
         beta = np.asarray(beta, dtype=np.float64)
         if trans is None:
-            theta, trans = self.ik_start(seg, beta)
+            theta, trans = self.ik_start(seg, beta, theta)
         first = self.fitter.fit_parameters(
             self.residual(seg, beta, covariance=False), theta=theta, beta=beta, trans=trans, max_iter=max_iter
         )
