@@ -166,8 +166,9 @@ def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Pat
         theta = matrix_to_axis_angle(store.get("rot")[i].astype(np.float64))
         beta, trans = store.get("beta")[i] * mri.BETA_SCALE, store.get("trans")[i] * mri.TRANS_SCALE_MM
         truth = layer(theta[None], beta[None], trans[None]).joints[0]
-        fits = [(rms, m, fit.joints) for rms, m, fit in mri.fit_segmentations(segnet, crop, (False, True), seg_fit)]
         mirrored, pred = mri._run(encoder, crop, "auto", fitter)
+        fitted = mri.fit_segmentations(segnet, crop, (False, True), seg_fit, pred.theta)
+        fits = [(rms, m, fit.joints) for rms, m, fit in fitted]
         enc = layer(pred.theta[None], pred.beta[None], pred.trans[None]).joints[0] * (mirror if mirrored else 1.0)
         row = {"encoder_mm": float(np.linalg.norm(enc - truth, axis=1).mean()), "rms": float("inf")}
         if fits:
