@@ -16,6 +16,7 @@ mean, symmetric Hausdorff max and HD95 per bone (mm, averaged over bones). Write
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import time
 from pathlib import Path
@@ -144,13 +145,16 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
     }
 
 
-def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Path) -> dict:
+def calibrate_segmentation(
+    encoder_path: Path, segnet_path: Path, val_cache: Path, max_hands: int | None = None
+) -> dict:
     """:data:`piano.mri.SEGMENTATION_RMS_MAX_MM` from validation hands: per hand the SegNet fit's residual
     and joint error against the encoder's (both sides tried, as the pipeline does); the threshold is the
     residual below which trusting the segmentation gives the lowest mean joint error."""
     from model_export.mri import data
     from model_export.mri.train import Store
-    from piano.mri_refine import SegmentationFit
+    from model_export.mri.train_seg import item_labels, soft_labels
+    from piano.mri_refine import SegmentationFit, segmentation_moments
     from piano.rotations import matrix_to_axis_angle
 
     model = PianoModel.load()
@@ -159,9 +163,11 @@ def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Pat
     encoder, segnet = mri.load_encoder(encoder_path), mri.load_segnet(segnet_path)
     store = Store(val_cache, 128)
     store.ensure(128, None)
+    labels = item_labels(layer, model, store)
     mirror = np.array([-1.0, 1.0, 1.0])
     rows = []
-    for i in tqdm(np.flatnonzero(store.get("present") > 0), desc="calibrate segmentation", mininterval=5):
+    hands = np.flatnonzero(store.get("present") > 0)[:max_hands]
+    for i in tqdm(hands, desc="calibrate segmentation", mininterval=5):
         crop = data.dequantise(store.get("crop")[i])
         theta = matrix_to_axis_angle(store.get("rot")[i].astype(np.float64))
         beta, trans = store.get("beta")[i] * mri.BETA_SCALE, store.get("trans")[i] * mri.TRANS_SCALE_MM
@@ -171,6 +177,16 @@ def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Pat
         fits = [(rms, m, fit.joints) for rms, m, fit in fitted]
         enc = layer(pred.theta[None], pred.beta[None], pred.trans[None]).joints[0] * (mirror if mirrored else 1.0)
         row = {"encoder_mm": float(np.linalg.norm(enc - truth, axis=1).mean()), "rms": float("inf")}
+        # The ceiling: the same fit to the true bones, averaged into the SegNet's voxels, both sides tried.
+        oracle = []
+        for mirrored in (False, True):
+            shares = soft_labels(mri.mirror_crop(labels[i]) if mirrored else labels[i], mri.SEG_DOWNSAMPLE)
+            moments = segmentation_moments(shares, mri.SPACING_MM * mri.SEG_DOWNSAMPLE)
+            fit = seg_fit.fit(moments, np.zeros((20, 3)), np.zeros(10))
+            oracle.append((fit.data_rms, mirrored, fit.joints))
+        rms, mirrored, joints = min(oracle, key=lambda f: f[0])
+        row["oracle_mm"] = float(np.linalg.norm(joints * (mirror if mirrored else 1.0) - truth, axis=1).mean())
+        row["oracle_side_ok"] = not mirrored
         if fits:
             rms, mirrored, joints = min(fits, key=lambda f: f[0])
             row.update(
@@ -188,6 +204,8 @@ def calibrate_segmentation(encoder_path: Path, segnet_path: Path, val_cache: Pat
         "encoder_only_joint_mm": float(np.mean([r["encoder_mm"] for r in rows])),
         "segmentation_where_fitted_joint_mm": float(np.mean([r["seg_mm"] for r in rows if "seg_mm" in r] or [np.nan])),
         "fitted": sum("seg_mm" in r for r in rows),
+        "oracle_segmentation_joint_mm": float(np.mean([r["oracle_mm"] for r in rows])),
+        "oracle_side_accuracy": float(np.mean([r["oracle_side_ok"] for r in rows])),
         "segmentation_rms_max_mm": round(best, 2),
         "hybrid_joint_mm": hybrid(best),
         "trusted_at_that_limit": sum(r["rms"] <= best for r in rows),
@@ -409,6 +427,45 @@ def write_report(
     return path
 
 
+def write_segnet_report(out: Path, result: dict, segnet_path: Path) -> Path:
+    """``mri_segnet.md``: what the segmentation refinement gives on validation hands (``--calibrate-segnet``)."""
+    manifest_path = segnet_path.with_name("segnet.json")
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    limit = result["segmentation_rms_max_mm"]
+    lines = [
+        "# MRI refinement by segmentation: validation hands (synthetic)",
+        "",
+        f"Command: `python -m model_export.mri.evaluate --calibrate-segnet --segnet {segnet_path}`, "
+        f"{dt.date.today().isoformat()}. {result['val_hands']} validation hands (`artifacts/mri/cache_val`, data "
+        "seed 1, never trained on), crops as the encoder sees them; joints in mm, mean over the 25 joints and "
+        "the hands. SegNet: "
+        + (
+            f"sha256 `{manifest.get('sha256', '?')[:16]}...`, `{manifest.get('training_command', '?')}`, "
+            f"{manifest.get('training_steps', '?')} steps, validation Dice on its 6 mm grid "
+            f"{manifest.get('validation_dice_crop_grid', float('nan')):.3f}."
+            if manifest
+            else "no manifest."
+        ),
+        "",
+        "| estimate | mean joint error (mm) |",
+        "|---|---:|",
+        f"| encoder, fitted to its regressed joints (first pass) | {result['encoder_only_joint_mm']:.2f} |",
+        f"| PIANO fitted to the SegNet's segmentation ({result['fitted']} hands with a palm) |"
+        f" {result['segmentation_where_fitted_joint_mm']:.2f} |",
+        f"| segmentation where its residual is at most {limit:.2f} mm ({result['trusted_at_that_limit']} hands),"
+        f" else the encoder | {result['hybrid_joint_mm']:.2f} |",
+        f"| PIANO fitted to the *true* bones on the same 6 mm grid (the ceiling of this refinement) |"
+        f" {result['oracle_segmentation_joint_mm']:.2f} (side right: {result['oracle_side_accuracy']:.0%}) |",
+        "",
+        f"Best residual limit: {limit:.2f} mm"
+        + (" (0: the segmentation should not be trusted at all)." if limit == 0 else "."),
+        "",
+    ]
+    path = out / "mri_segnet.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
 def _meets(summary: dict, key: str, bound: float) -> bool:
     value = summary[key]
     return bool(np.isfinite(value) and (value >= bound if key == "dice" else value <= bound))
@@ -450,6 +507,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.calibrate_segnet:
         result = calibrate_segmentation(args.encoder, segnet_path, args.val_cache)
         print(json.dumps(result, indent=1))
+        print(write_segnet_report(args.out, result, segnet_path))
         segnet_manifest = segnet_path.with_name("segnet.json")
         if segnet_manifest.exists() and not args.no_manifest:
             manifest = json.loads(segnet_manifest.read_text())
