@@ -440,8 +440,10 @@ def segment(segnet: Infer, crops: np.ndarray) -> np.ndarray:
 # apart is what needs them; the moments still place each bone to a fraction of a voxel.
 SEG_DOWNSAMPLE = 2
 # A segmentation PIANO cannot fit better than this (moment residual rms, mm) is not trusted: the encoder's
-# estimate is kept. Calibrated on validation hands (`python -m model_export.mri.evaluate --calibrate`).
-SEGMENTATION_RMS_MAX_MM = 3.0
+# estimate is kept. Fits to the true bones of validation hands stay under 0.8 mm; for a given SegNet,
+# `python -m model_export.mri.evaluate --calibrate-segnet` prints the limit that minimises the validation
+# joint error (and writes it to its segnet.json).
+SEGMENTATION_RMS_MAX_MM = 1.0
 # Re-crop and segment again when the fitted bones' box centre is this far (mm) from the crop centre: the
 # SegNet was trained on crops centred on the bones' box (jitter 6 mm), and an encoder-centred crop can cut
 # fingertips off.
