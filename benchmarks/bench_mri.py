@@ -74,7 +74,7 @@ def main() -> None:
     model = PianoModel.load()
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
-    segnet = mri.load_segnet(intra_threads=args.threads)
+    segnet = mri.load_segnet(intra_threads=args.threads) if mri.default_segnet_path().is_file() else None
     fitter = Fitter(model, 10)
     run_once(raw, encoder, segnet, model, layer, fitter)  # warm-up
     runs = [run_once(raw, encoder, segnet, model, layer, fitter) for _ in range(args.repeats)]
@@ -99,9 +99,14 @@ def main() -> None:
         f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}.",
         "",
         "`predict` = find the hand, crop/resample, encoder on the crop and its mirror image, PIANO fitted to "
-        "both regressed skeletons (side), re-crop around the estimate, SegNet on the crop, PIANO fitted to the "
-        "segmentation's bone moments as a right hand and mirrored (side), a second SegNet pass on a re-centred "
-        "crop when the bones sit off-centre, layer. `labels` = the 20 bones rasterised in the "
+        "both regressed skeletons (side), re-crop around the estimate, "
+        + (
+            "SegNet on the crop and its mirror image, PIANO fitted to each segmentation's bone moments (side), "
+            "a second SegNet pass on a re-centred crop when the bones sit off-centre, layer."
+            if segnet is not None
+            else "encoder on 4 rotations of the crop (test-time augmentation), fit, layer (no SegNet committed)."
+        )
+        + " `labels` = the 20 bones rasterised in the "
         "384x384x128 input grid. `decode` = gunzip + NIfTI parse.",
         "",
     ]
