@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -266,16 +267,27 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> None:
-    # SIGTERM -> SystemExit, so the generator subprocesses are stopped by train()'s finally.
+def run_cli(
+    argv: list[str] | None,
+    make_parser: Callable[[], argparse.ArgumentParser],
+    train_fn: Callable[[argparse.Namespace], Path],
+    export_fn: Callable[..., Path],
+    module: str,
+) -> None:
+    """Parse, train, then export to ``--export`` (unless empty) recording the command that was run."""
+    # SIGTERM -> SystemExit, so subprocesses (the encoder's data generators) are stopped by train's finally.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    args = parser().parse_args(argv)
-    final = train(args)
+    args = make_parser().parse_args(argv)
+    final = train_fn(args)
     if args.export:
-        from model_export.mri.export import export
+        command = f"python -m {module} " + " ".join(argv if argv is not None else sys.argv[1:])
+        export_fn(final, Path(args.export), command=command.strip())
 
-        command = "python -m model_export.mri.train " + " ".join(argv if argv is not None else sys.argv[1:])
-        export(final, Path(args.export), command=command.strip())
+
+def main(argv: list[str] | None = None) -> None:
+    from model_export.mri.export import export
+
+    run_cli(argv, parser, train, export, "model_export.mri.train")
 
 
 if __name__ == "__main__":

@@ -21,8 +21,6 @@ import datetime as dt
 import functools
 import hashlib
 import json
-import signal
-import sys
 import time
 from pathlib import Path
 
@@ -33,7 +31,7 @@ from tqdm import tqdm
 
 from model_export.mri import augment, data
 from model_export.mri.segnet import N_CLASSES, SegNet
-from model_export.mri.train import Store, lr_at
+from model_export.mri.train import Store, lr_at, run_cli
 from piano import mri
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
@@ -296,12 +294,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    args = parser().parse_args(argv)
-    final = train(args)
-    if args.export:
-        command = "python -m model_export.mri.train_seg " + " ".join(argv if argv is not None else sys.argv[1:])
-        export(final, Path(args.export), command=command.strip())
+    run_cli(argv, parser, train, export, "model_export.mri.train_seg")
 
 
 if __name__ == "__main__":
