@@ -38,7 +38,7 @@ from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel
 from piano.mri_refine import SegmentationFit, segmentation_moments
 from piano.result import HandResult
-from piano.rotations import matrix_to_axis_angle, rot6d_to_matrix
+from piano.rotations import kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
 from piano.volume import Volume
 
@@ -267,15 +267,6 @@ def decode_outputs(outputs: dict[str, np.ndarray], index: int) -> CropPrediction
 _PALM_JOINTS = np.array([0, 1, 5, 10, 15, 20, 6, 11, 16, 21])
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation ``R`` and translation ``t`` minimising ``|R src + t - dst|`` (proper rotation)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((dst - cd).T @ (src - cs))
-    d = np.sign(np.linalg.det(u @ vt))
-    r = u @ np.diag([1.0, 1.0, d]) @ vt
-    return r, cd - r @ cs
-
-
 def fit_to_joints(pred: CropPrediction, fitter: Fitter, max_iter: int = 25) -> CropPrediction:
     """Replace the encoder's parameters by PIANO fitted to its directly regressed joints (crop frame).
 
@@ -290,7 +281,7 @@ def fit_to_joints(pred: CropPrediction, fitter: Fitter, max_iter: int = 25) -> C
     local = pred.theta.copy()
     local[0] = 0.0
     rest = layer(local[None], pred.beta[None]).joints[0]
-    r, t = _kabsch(rest[_PALM_JOINTS] - rest[0], target[_PALM_JOINTS])
+    r, t = kabsch(rest[_PALM_JOINTS] - rest[0], target[_PALM_JOINTS])
     kabsch_theta = local.copy()
     kabsch_theta[0] = matrix_to_axis_angle(r)
     starts = [(pred.theta, pred.trans), (kabsch_theta, t)]
@@ -313,15 +304,19 @@ def hand_confidence(pred: CropPrediction) -> float:
     return pred.p_hand * plausible
 
 
+def crop_centre(affine: np.ndarray) -> np.ndarray:
+    """World position (mm) of the centre of an encoder-grid crop with voxel -> world ``affine``: the crop
+    frame's origin."""
+    return (np.asarray(affine, dtype=np.float64) @ np.array([(GRID - 1) / 2.0] * 3 + [1.0]))[:3]
+
+
 def crop_to_layer_frame(pred: CropPrediction, affine: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray]:
     """(theta, translation) in the layer frame of the result: the world, or the world with x negated if mirrored.
 
     The crop's axes are world-aligned, so the rotation is unchanged and only the origin moves: the crop
     centre is ``c`` in the world, ``Mx c`` in the mirrored world (crop mirroring is about ``c``).
     """
-    grid = GRID
-    center = np.asarray(affine, dtype=np.float64) @ np.array([(grid - 1) / 2.0] * 3 + [1.0])
-    c = center[:3] * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
+    c = crop_centre(affine) * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
     return pred.theta.copy(), pred.trans + c
 
 
@@ -337,6 +332,7 @@ def predict(
     fitter: Fitter | None = None,
     refine: bool = True,
     segnet: Infer | None = None,
+    seg_fit: SegmentationFit | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -355,10 +351,12 @@ def predict(
         fitter: a prebuilt :class:`piano.fitting.Fitter` for ``refine``.
         refine: fit PIANO to the encoder's directly regressed joints (:func:`fit_to_joints`), for encoders
             that have them.
-        segnet: the SegNet (``{"volume": [1,1,G,G,G]} -> logits [1,21,G,G,G]``). With it, the final
-            estimate is PIANO fitted to its bone segmentation (:func:`refine_with_segmentation`), which also
-            decides the side for ``side="auto"``; the encoder then only finds the hand, rejects non-hands
-            and centres the crop (and is the fallback if the segmentation holds too little of a palm).
+        segnet: the SegNet (``{"volume": [n,1,g,g,g]} -> logits [n,21,g,g,g]``, see :func:`segment`). With
+            it, the final estimate is PIANO fitted to its bone segmentation (:func:`refine_with_segmentation`),
+            which also decides the side for ``side="auto"``; the encoder then only finds the hand, rejects
+            non-hands and centres the crop (and is the fallback if the segmentation cannot be fitted).
+        seg_fit: a prebuilt :class:`piano.mri_refine.SegmentationFit` for ``segnet`` (built from ``fitter``
+            when not given).
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``.
@@ -390,7 +388,8 @@ def predict(
         crop, affine = encoder_input(volume, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
     refined = None
     if segnet is not None:
-        refined = refine_with_segmentation(segnet, volume, crop, affine, pred, side, SegmentationFit(model, fitter))
+        seg_fit = seg_fit or SegmentationFit(model, fitter)
+        refined = refine_with_segmentation(segnet, volume, crop, affine, pred, side, seg_fit)
     if refined is not None:
         mirrored, pred, affine = refined
     else:
@@ -507,9 +506,9 @@ def refine_with_segmentation(
         if attempt == 1 or np.linalg.norm(centre) <= RECROP_MM:
             break
         sides = (mirrored,)
-        world_centre = affine[:3, :3] @ (np.array([(GRID - 1) / 2.0] * 3)) + affine[:3, 3]
-        world_centre = world_centre + centre * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
-        crop, affine = encoder_input(volume, world_centre)
+        crop, affine = encoder_input(
+            volume, crop_centre(affine) + centre * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
+        )
     return best
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from piano.fitting import FitResult, Fitter, ParamResidual
 from piano.model import N_BONES, PianoModel
-from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle
 
 # A bone enters the fit with weight min(1, seen / expected mass): a bone cut by the FOV or missed by the
 # SegNet pulls less; under this share it is left out (its moments would be noise).
@@ -107,16 +107,6 @@ class SolidMoments:
         return BoneMoments(mass / 1000.0, centroid, cov)
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted proper rotation ``R`` and translation ``t`` minimising ``sum w |R src + t - dst|^2``."""
-    w = w / w.sum()
-    cs, cd = w @ src, w @ dst
-    u, _, vt = np.linalg.svd(((dst - cd) * w[:, None]).T @ (src - cs))
-    d = np.sign(np.linalg.det(u @ vt))
-    r = u @ np.diag([1.0, 1.0, d]) @ vt
-    return r, cd - r @ cs
-
-
 def _align(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """The smallest rotation turning direction ``u`` onto direction ``v``."""
     u, v = u / max(np.linalg.norm(u), 1e-9), v / max(np.linalg.norm(v), 1e-9)
@@ -183,7 +173,7 @@ class SegmentationFit:
         local[0] = 0.0
         out = self.fitter.layer(local[None], np.asarray(beta)[None], with_vertices=True)
         src = self.solid(out.vertices).centroid[0][PALM_BONES] - out.joints[0, 0]
-        r, t = _kabsch(src, seg.centroid[PALM_BONES], w)
+        r, t = kabsch(src, seg.centroid[PALM_BONES], w)
         local[0] = matrix_to_axis_angle(r)
         return local, t
 

@@ -108,3 +108,15 @@ def matrix_to_axis_angle(m: np.ndarray) -> np.ndarray:
     m = np.asarray(m, dtype=np.float64)
     flat = Rotation.from_matrix(m.reshape(-1, 3, 3)).as_rotvec()
     return flat.reshape(*m.shape[:-2], 3)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Proper rotation ``R`` and translation ``t`` minimising ``sum_i w_i |R src_i + t - dst_i|^2`` (numpy)."""
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    cs, cd = w @ src, w @ dst
+    u, _, vt = np.linalg.svd(((dst - cd) * w[:, None]).T @ (src - cs))
+    d = np.sign(np.linalg.det(u @ vt))
+    r = u @ np.diag([1.0, 1.0, d]) @ vt
+    return r, cd - r @ cs

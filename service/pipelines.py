@@ -126,19 +126,20 @@ class Pipelines:
         from piano import mri
 
         progress("inference", 0.3)
-        fitter = getattr(self._local, "mri_fitter", None)
-        if fitter is None:  # one per job thread, built once (layer tables, anatomical frames)
-            from piano.fitting import Fitter
+        seg_fit = getattr(self._local, "mri_seg_fit", None)
+        if seg_fit is None:  # one per job thread, built once (layer tables, anatomical frames, face tables)
+            from piano.mri_refine import SegmentationFit
 
-            fitter = self._local.mri_fitter = Fitter(self.model, 10)
+            seg_fit = self._local.mri_seg_fit = SegmentationFit(self.model)
         return mri.predict(
             volume,
             self._mri_encoder,
             self.model,
             side=side,
             layer=self._mri_layer,
-            fitter=fitter,
+            fitter=seg_fit.fitter,
             segnet=self._mri_segnet,
+            seg_fit=seg_fit,
         )
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:

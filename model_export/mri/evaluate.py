@@ -30,6 +30,7 @@ from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
+from piano.mri_refine import SegmentationFit
 
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True)}
 PAPER = {"joint_mm": 4.607, "pck_auc": 0.907, "dice": 0.717, "hausdorff_mm": 4.02}
@@ -75,13 +76,14 @@ def evaluate_set(
     fitter = Fitter(model, 10)
     encoder = mri.load_encoder(encoder_path)
     segnet = mri.load_segnet(segnet_path) if segnet_path else None
+    seg_fit = SegmentationFit(model, fitter)
     rows, shown = [], []
     for seed in tqdm(range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
         volume = Volume(s["data"], s["affine"])
         t0 = time.perf_counter()
         try:
-            (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet)
+            (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet, seg_fit=seg_fit)
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
             continue
@@ -154,7 +156,7 @@ def calibrate_segmentation(
     from model_export.mri import data
     from model_export.mri.train import Store
     from model_export.mri.train_seg import item_labels, soft_labels
-    from piano.mri_refine import SegmentationFit, segmentation_moments
+    from piano.mri_refine import segmentation_moments
     from piano.rotations import matrix_to_axis_angle
 
     model = PianoModel.load()
@@ -466,6 +468,14 @@ def write_segnet_report(out: Path, result: dict, segnet_path: Path) -> Path:
     return path
 
 
+def _add_to_manifest(path: Path, key: str, value: object) -> None:
+    """Set ``key`` in the model manifest at ``path`` (if there is one)."""
+    if path.exists():
+        manifest = json.loads(path.read_text())
+        manifest[key] = value
+        path.write_text(json.dumps(manifest, indent=2) + "\n")
+
+
 def _meets(summary: dict, key: str, bound: float) -> bool:
     value = summary[key]
     return bool(np.isfinite(value) and (value >= bound if key == "dice" else value <= bound))
@@ -498,21 +508,15 @@ def main(argv: list[str] | None = None) -> None:
         hands = result["val_hands_fit_rms_mm"]
         result["fit_rms_plausible_mm"] = [round(hands[95], 2), round(hands[99.5], 2)]
         print(json.dumps(result, indent=1))
-        manifest_path = args.encoder.with_name("manifest.json")
-        if manifest_path.exists() and not args.no_manifest:
-            manifest = json.loads(manifest_path.read_text())
-            manifest["no_hand_calibration"] = result
-            manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+        if not args.no_manifest:
+            _add_to_manifest(args.encoder.with_name("manifest.json"), "no_hand_calibration", result)
         return
     if args.calibrate_segnet:
         result = calibrate_segmentation(args.encoder, segnet_path, args.val_cache)
         print(json.dumps(result, indent=1))
         print(write_segnet_report(args.out, result, segnet_path))
-        segnet_manifest = segnet_path.with_name("segnet.json")
-        if segnet_manifest.exists() and not args.no_manifest:
-            manifest = json.loads(segnet_manifest.read_text())
-            manifest["rms_calibration"] = result
-            segnet_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
+        if not args.no_manifest:
+            _add_to_manifest(segnet_path.with_name("segnet.json"), "rms_calibration", result)
         return
     if args.prepare:
         for name, (first, shifted) in SETS.items():

@@ -165,6 +165,27 @@ def lr_at(step: int, steps: int, lr: float, warmup: int = 200) -> float:
     return lr * (0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * progress)))
 
 
+def resume_checkpoint(out: Path, net: torch.nn.Module, opt: torch.optim.Optimizer) -> int:
+    """Load ``out/ckpt.pt`` (weights and optimiser state) if it exists; returns the step to continue from."""
+    path = out / "ckpt.pt"
+    if not path.exists():
+        return 0
+    ckpt = torch.load(path, weights_only=False)
+    net.load_state_dict(ckpt["net"])
+    opt.load_state_dict(ckpt["opt"])
+    return int(ckpt["step"])
+
+
+def save_checkpoint(
+    out: Path, net: torch.nn.Module, opt: torch.optim.Optimizer, step: int, args: argparse.Namespace, metrics: dict
+) -> None:
+    """Append the validation ``metrics`` to ``out/val.jsonl`` and write ``out/ckpt.pt`` for ``--resume``."""
+    with open(out / "val.jsonl", "a") as f:
+        f.write(json.dumps(metrics) + "\n")
+    torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "step": step, "args": vars(args)}, out / "ckpt.pt")
+    tqdm.write(f"step {step}: val {metrics}")
+
+
 def train(args: argparse.Namespace) -> Path:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -180,13 +201,7 @@ def train(args: argparse.Namespace) -> Path:
     if args.joints_head == "heatmap":
         net.set_lattice(mri.SPACING_MM, mri.TRANS_SCALE_MM)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
-    start = 0
-    ckpt_path = out / "ckpt.pt"
-    if args.resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        net.load_state_dict(ckpt["net"])
-        opt.load_state_dict(ckpt["opt"])
-        start = ckpt["step"]
+    start = resume_checkpoint(out, net, opt) if args.resume else 0
     (out / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
     store = Store(cache, args.items)
     val_store = Store(val_cache, args.val_items)
@@ -223,12 +238,7 @@ def train(args: argparse.Namespace) -> Path:
                 val_store.ensure(args.val_items, val_gen)
                 metrics = evaluate_store(net, layer, val_store)
                 metrics.update(step=step + 1, time_s=time.time() - t0)
-                with open(out / "val.jsonl", "a") as f:
-                    f.write(json.dumps(metrics) + "\n")
-                torch.save(
-                    {"net": net.state_dict(), "opt": opt.state_dict(), "step": step + 1, "args": vars(args)}, ckpt_path
-                )
-                tqdm.write(f"step {step + 1}: val {metrics}")
+                save_checkpoint(out, net, opt, step + 1, args, metrics)
         bar.close()
     finally:
         for proc in (generator, val_gen):

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from model_export.mri import augment, data
 from model_export.mri.segnet import N_CLASSES, SegNet
-from model_export.mri.train import Store, lr_at, run_cli
+from model_export.mri.train import Store, lr_at, resume_checkpoint, run_cli, save_checkpoint
 from piano import mri
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
@@ -161,13 +161,7 @@ def train(args: argparse.Namespace) -> Path:
     labels, val_labels = item_labels(layer, model, store), item_labels(layer, model, val_store)
     net = SegNet(args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
-    start = 0
-    ckpt_path = out / "ckpt.pt"
-    if args.resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        net.load_state_dict(ckpt["net"])
-        opt.load_state_dict(ckpt["opt"])
-        start = ckpt["step"]
+    start = resume_checkpoint(out, net, opt) if args.resume else 0
     (out / "config.json").write_text(json.dumps(vars(args), indent=2, default=str))
     t0 = time.time()
     with open(out / "log.jsonl", "a") as log:
@@ -196,12 +190,7 @@ def train(args: argparse.Namespace) -> Path:
             if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
                 dice = validate(net, val_store, val_labels, args.downsample)
                 metrics = {"dice": dice, "step": step + 1, "time_s": time.time() - t0}
-                with open(out / "val.jsonl", "a") as f:
-                    f.write(json.dumps(metrics) + "\n")
-                torch.save(
-                    {"net": net.state_dict(), "opt": opt.state_dict(), "step": step + 1, "args": vars(args)}, ckpt_path
-                )
-                tqdm.write(f"step {step + 1}: val {metrics}")
+                save_checkpoint(out, net, opt, step + 1, args, metrics)
         bar.close()
     torch.save({"net": net.state_dict(), "step": args.steps, "args": vars(args)}, out / "final.pt")
     return out / "final.pt"
