@@ -98,13 +98,14 @@ def main() -> None:
         f"Peak resident memory of the whole process: {peak_mib:.0f} MiB (target < 2048). "
         f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}.",
         "",
-        "`predict` = find the hand, crop/resample, encoder on the crop and its mirror image, PIANO fitted to "
+        "`predict` = find the hand, crop/resample, the principal-axes views of the crop and its mirror image, "
+        "the encoder on both, PIANO fitted to "
         "both regressed skeletons (side), re-crop around the estimate, "
         + (
             "SegNet on the crop and its mirror image, PIANO fitted to each segmentation's bone moments (side), "
             "a second SegNet pass on a re-centred crop when the bones sit off-centre, layer."
             if segnet is not None
-            else "encoder on 4 rotations of the crop (test-time augmentation), fit, layer (no SegNet committed)."
+            else "encoder on its principal-axes view, fit, layer (no SegNet committed)."
         )
         + " `labels` = the 20 bones rasterised in the "
         "384x384x128 input grid. `decode` = gunzip + NIfTI parse.",

@@ -10,8 +10,10 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    aliasing from 0.3 mm in-plane data), intensities scaled by robust percentiles. Left hands are mirrored
    (``x -> -x`` about the grid centre) so the encoder only ever sees right hands.
 3. The encoder, through a :class:`~piano.runtime.Infer` callable (the service may batch it): both the crop and
-   its mirror image go in as one batch of two; the encoder's "right hand" logit decides the side when
-   ``side="auto"``; its "hand present" logit is the confidence.
+   its mirror image go in as one batch of two, each turned into its tissue's principal-axes frame
+   (:func:`canonical_crop`), where hands lie alike whatever their orientation in the scanner; the
+   encoder's "right hand" logit decides the side when ``side="auto"``; its "hand present" logit is the
+   confidence.
 4. :func:`decode` — 6D rotations to axis-angle, de-normalised beta and translation, mapped from the crop frame
    back to the input's world (for left hands the layer frame is the world with x negated:
    ``HandResult.mirror = diag(-1, 1, 1, 1)``).
@@ -23,8 +25,8 @@ predicts the root position divided by :data:`TRANS_SCALE_MM` and beta divided by
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import itertools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +40,7 @@ from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel
 from piano.mri_refine import SegmentationFit, segmentation_moments
 from piano.result import HandResult
-from piano.rotations import kabsch, matrix_to_axis_angle, rot6d_to_matrix
+from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
 from piano.volume import Volume
 
@@ -47,8 +49,6 @@ SPACING_MM = 3.0
 TRANS_SCALE_MM = 100.0
 BETA_SCALE = 300.0
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
-# Test-time augmentation of the final pass (cube rotations, see CUBE_ROTATIONS): identity + 3 others.
-DEFAULT_TTA = (0, 7, 14, 21)
 
 # A hand's soft tissue is a few hundred cm^3; anything far outside is not a hand (or not a whole one).
 _MIN_FOREGROUND_ML = 40.0
@@ -59,7 +59,7 @@ _MIN_CONFIDENCE = 0.5
 # `python -m model_export.mri.evaluate --calibrate` (95th and 99.5th percentile of their fit_rms; written to
 # models/mri/manifest.json "no_hand_calibration"): a brain makes the encoder output joints no hand fits well.
 # The encoder's own "hand present" logit rejects blobs and noise but not small brain images.
-FIT_RMS_PLAUSIBLE_MM = (7.8, 9.33)
+FIT_RMS_PLAUSIBLE_MM = (6.57, 8.51)
 
 
 @dataclass(frozen=True)
@@ -196,35 +196,51 @@ def encoder_input(volume: Volume, center: np.ndarray | None = None) -> tuple[np.
     return crop, affine
 
 
-def _cube_rotations() -> list[tuple[tuple[int, ...], tuple[bool, ...], np.ndarray]]:
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for flips in itertools.product((False, True), repeat=3):
-            m = np.zeros((3, 3))
-            for k in range(3):
-                m[k, perm[k]] = -1.0 if flips[k] else 1.0
-            if np.linalg.det(m) > 0:
-                out.append((perm, flips, m))
-    return out
+VIEW = "principal_axes"
+"""How the encoder and the SegNet see a crop (:func:`canonical_crop`); their manifests must say the same."""
 
 
-CUBE_ROTATIONS = _cube_rotations()
-"""The 24 proper rotations of the cube: ``(perm, flips, P)``; index 0 is the identity."""
+def principal_axes(crop: np.ndarray) -> np.ndarray:
+    """``Q [3,3]``, a proper rotation whose rows are the principal axes of the tissue in a normalised crop.
 
+    The tissue is the crop's Otsu foreground (skin, fat, muscle and bone alike); its axes by decreasing
+    spread are, for most poses, along the fingers (or the forearm), across the palm and the palm normal. Each
+    eigenvector's sign is an arbitrary choice of the solver, so the first and third are turned toward the
+    side with the longer tail (third moment): toward the fingertips or the forearm stump, and toward the
+    palmar side, whose soft tissue is thicker. The second is their cross product (``det Q = +1``, so a left
+    hand never turns into a right one).
 
-def rotate_crop(crop: np.ndarray, which: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate a cubic crop by cube rotation ``which``; returns ``(crop', P)`` with crop-frame coordinates ``P @ old``.
-
-    ``np.transpose(crop, perm)`` puts old axis ``perm[k]`` at new axis ``k`` (``u'_k = u_perm[k]``), then
-    flipping axis ``k`` negates it about the centre: together ``u' = P u``. Exact, because the grid is
-    symmetric about its centre (the crop frame's origin).
+    Why: the encoder regresses far better in a frame where hands lie alike than from any of the scanner's
+    orientations (see :func:`canonical_crop`).
     """
-    perm, flips, m = CUBE_ROTATIONS[which]
-    out = np.transpose(crop, perm)
-    axes = tuple(k for k in range(3) if flips[k])
-    if axes:
-        out = np.flip(out, axes)
-    return np.ascontiguousarray(out), m
+    g = crop.shape[0]
+    ax = (np.arange(g) - (g - 1) / 2.0) * SPACING_MM
+    idx = np.argwhere(crop > otsu_threshold(crop.ravel()))
+    if len(idx) < 10:
+        return np.eye(3)
+    pts = ax[idx]
+    d = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(d.T @ d)
+    e = vecs[:, ::-1].copy()
+    for k in (0, 2):
+        if np.sum((d @ e[:, k]) ** 3) < 0:
+            e[:, k] = -e[:, k]
+    e[:, 1] = np.cross(e[:, 2], e[:, 0])
+    return e.T
+
+
+def rotate_crop_by(crop: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The crop resampled (trilinear) so that crop-frame coordinates become ``q @ old``; outside is 0."""
+    c = (np.asarray(crop.shape, dtype=np.float64) - 1.0) / 2.0
+    m = np.asarray(q, dtype=np.float64).T  # output voxel -> input voxel (the grid spacing is isotropic)
+    return ndimage.affine_transform(crop, m, offset=c - m @ c, order=1, mode="constant", cval=0.0).astype(np.float32)
+
+
+def canonical_crop(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The crop turned into its principal-axes frame (:func:`principal_axes`): ``(crop', Q)``, new
+    crop-frame coordinates ``Q @ old``."""
+    q = principal_axes(crop)
+    return rotate_crop_by(crop, q), q
 
 
 def mirror_crop(crop: np.ndarray) -> np.ndarray:
@@ -328,7 +344,6 @@ def predict(
     side: str = "auto",
     layer: NumpyPiano | None = None,
     recenter: bool = True,
-    tta: tuple[int, ...] = DEFAULT_TTA,
     fitter: Fitter | None = None,
     refine: bool = True,
     segnet: Infer | None = None,
@@ -345,9 +360,6 @@ def predict(
         recenter: crop a second time around the first estimate's hand centre and predict again
             (the encoder was trained on crops centred on the tissue centroid ± jitter; the second crop puts
             the bones where the encoder is most accurate).
-        tta: test-time augmentation of the final pass: indices into :data:`CUBE_ROTATIONS`; the encoder
-            runs on each rotated crop (one batch) and the predictions, rotated back, are averaged
-            (rotations by their chordal mean). ``(0,)`` disables it.
         fitter: a prebuilt :class:`piano.fitting.Fitter` for ``refine``.
         refine: fit PIANO to the encoder's directly regressed joints (:func:`fit_to_joints`), for encoders
             that have them.
@@ -393,7 +405,7 @@ def predict(
     if refined is not None:
         mirrored, pred, affine = refined
     else:
-        pred = _run_rotated(encoder, mirror_crop(crop) if mirrored else crop, tta)
+        (pred,) = encode(encoder, [mirror_crop(crop) if mirrored else crop])
         if refine and pred.joints is not None:
             pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
     theta, trans = crop_to_layer_frame(pred, affine, mirrored)
@@ -459,17 +471,32 @@ def fit_segmentations(
     """``(residual rms mm, mirrored, fit)`` of a right PIANO hand fitted to the SegNet's segmentation of the
     crop (``mirrored=False``) and/or of its mirror image (``True``), in the crop frame of each; crops whose
     segmentation holds fewer than three palm bones are left out. Bones the segmentation misses keep their
-    rotations from ``theta`` (the encoder's estimate; default the rest pose)."""
-    probs = segment(segnet, np.stack([mirror_crop(crop) if m else crop for m in sides]))
+    rotations from ``theta`` (the encoder's estimate; default the rest pose).
+
+    Like the encoder, the SegNet sees each crop in its principal-axes frame (:func:`canonical_crop`); the fit
+    runs there and is turned back."""
+    views = [canonical_crop(mirror_crop(crop) if m else crop) for m in sides]
+    probs = segment(segnet, np.stack([v for v, _ in views]))
+    start = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64)
     fits = []
-    for mirrored, prob in zip(sides, probs, strict=True):
+    for mirrored, (_, q), prob in zip(sides, views, probs, strict=True):
+        seen = start.copy()
+        seen[0] = matrix_to_axis_angle(q @ axis_angle_to_matrix(start[0]))
         try:
             moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
-            fit = seg_fit.fit(moments, np.zeros((N_BONES, 3)) if theta is None else theta, np.zeros(10))
+            fit = seg_fit.fit(moments, seen, np.zeros(10))
         except ValueError:
             continue
-        fits.append((fit.data_rms, mirrored, fit))
+        fits.append((fit.data_rms, mirrored, _fit_from_principal_frame(fit, q)))
     return fits
+
+
+def _fit_from_principal_frame(fit: FitResult, q: np.ndarray) -> FitResult:
+    theta = fit.theta.copy()
+    theta[0] = matrix_to_axis_angle(q.T @ axis_angle_to_matrix(theta[0]))
+    return dataclasses.replace(
+        fit, theta=theta, trans=q.T @ fit.trans, joints=fit.joints @ q, vertices=fit.vertices @ q
+    )
 
 
 def refine_with_segmentation(
@@ -512,78 +539,54 @@ def refine_with_segmentation(
     return best
 
 
-def _project_rotations(m: np.ndarray) -> np.ndarray:
-    """Nearest rotation matrices (SVD) of ``[..., 3, 3]`` matrices: the chordal mean of averaged rotations."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    u[..., :, 2] *= d[..., None]
-    return u @ vt
+def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:
+    """A prediction made in a crop's principal-axes frame (coordinates ``Q u``) back in the crop frame: the
+    global rotation and the root turn by ``Q^T``; bone rotations are relative to their parents and do not."""
+    theta = pred.theta.copy()
+    theta[0] = matrix_to_axis_angle(q.T @ axis_angle_to_matrix(theta[0]))
+    joints = None if pred.joints is None else pred.joints @ q  # rows: (Q^T j)^T
+    return CropPrediction(theta, pred.beta, q.T @ pred.trans, pred.p_hand, pred.p_right, joints, pred.fit_rms)
 
 
-def merge_rotated(outputs: dict[str, np.ndarray], rotations: tuple[int, ...]) -> CropPrediction:
-    """Average the encoder's predictions for crops rotated by ``rotations`` (item ``k`` by ``rotations[k]``).
-
-    Item ``k`` saw coordinates ``P u``: its global rotation and root position are rotated back by ``P^T``;
-    bone rotations are relative to their parents and do not change.
-    """
-    rots, trans, betas, p_hand, p_right, joints = [], [], [], [], [], []
-    for k, which in enumerate(rotations):
-        p = CUBE_ROTATIONS[which][2]
-        rot = rot6d_to_matrix(np.asarray(outputs["rot6d"][k], dtype=np.float64).reshape(N_BONES, 6))
-        rot[0] = p.T @ rot[0]
-        rots.append(rot)
-        trans.append(p.T @ (np.asarray(outputs["trans"][k], dtype=np.float64) * TRANS_SCALE_MM))
-        betas.append(np.asarray(outputs["beta"][k], dtype=np.float64) * BETA_SCALE)
-        if "joints" in outputs:
-            joints.append(np.asarray(outputs["joints"][k], dtype=np.float64) @ p * TRANS_SCALE_MM)  # (P^T j)^T
-        logits = np.asarray(outputs["logits"][k], dtype=np.float64).reshape(2)
-        p_hand.append(float(_sigmoid(logits[0])))
-        p_right.append(float(_sigmoid(logits[1])))
-    rot = _project_rotations(np.mean(rots, axis=0))
-    return CropPrediction(
-        theta=matrix_to_axis_angle(rot),
-        beta=np.mean(betas, axis=0),
-        trans=np.mean(trans, axis=0),
-        p_hand=float(np.mean(p_hand)),
-        p_right=float(np.mean(p_right)),
-        joints=np.mean(joints, axis=0) if joints else None,
-    )
+def encode(encoder: Infer, crops: list[np.ndarray]) -> list[CropPrediction]:
+    """The encoder on each crop turned into its principal-axes frame (:func:`canonical_crop`; one batch), the
+    predictions back in each crop's own frame. The encoder was trained on such views: hands lie alike in
+    them, whatever their orientation in the scanner."""
+    views = [canonical_crop(c) for c in crops]
+    batch = np.stack([v for v, _ in views])[:, None]
+    outputs = encoder({"volume": np.ascontiguousarray(batch, dtype=np.float32)})
+    return [from_principal_frame(decode_outputs(outputs, k), q) for k, (_, q) in enumerate(views)]
 
 
-def _run_rotated(encoder: Infer, crop: np.ndarray, rotations: tuple[int, ...]) -> CropPrediction:
-    batch = np.stack([rotate_crop(crop, which)[0] for which in rotations])[:, None]
-    return merge_rotated(encoder({"volume": np.ascontiguousarray(batch, dtype=np.float32)}), rotations)
+# Side evidence: the difference of the "right hand" logits of the crop and its mirror image, plus this weight
+# times the difference of their skeleton fit residuals (mm): a left hand seen as it is gives joints no right
+# hand fits as well as its mirror image's. Chosen on the validation hands (116): the logits alone pick the
+# side for 72%, the residuals alone for 59%, both with weight 0.5 for 78% (0.25: 76%, 1: 78%, 2: 76%).
+SIDE_RMS_WEIGHT = 0.5
 
 
-# Below this difference in "right hand" probability between the crop and its mirror, the side is decided by
-# which of the two regressed skeletons a right PIANO hand fits better.
-SIDE_LOGIT_MARGIN = 0.5
+def _logit(p: float) -> float:
+    p = min(max(p, 1e-9), 1.0 - 1e-9)
+    return float(np.log(p / (1.0 - p)))
 
 
 def _run(encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = None) -> tuple[bool, CropPrediction]:
     """Run the encoder on the crop and/or its mirror; returns (mirrored, prediction) of the chosen side.
 
     With a ``fitter`` (and an encoder that regresses joints) the predictions are fitted (:func:`fit_to_joints`),
-    and for ``side="auto"`` an unconfident side logit defers to the fit residual: a left hand seen as it is
-    gives joints no right hand fits as well as its mirror image's.
+    and for ``side="auto"`` the side logits and the fit residuals decide together (:data:`SIDE_RMS_WEIGHT`).
     """
-    if side == "right":
-        batch = crop[None, None]
-    elif side == "left":
-        batch = mirror_crop(crop)[None, None]
-    else:
-        batch = np.stack([crop, mirror_crop(crop)])[:, None]
-    outputs = encoder({"volume": np.ascontiguousarray(batch, dtype=np.float32)})
-    preds = [decode_outputs(outputs, k) for k in range(batch.shape[0])]
+    crops = {"right": [crop], "left": [mirror_crop(crop)], "auto": [crop, mirror_crop(crop)]}[side]
+    preds = encode(encoder, crops)
     if fitter is not None and preds[0].joints is not None:
         preds = [fit_to_joints(p, fitter, max_iter=12) for p in preds]
     if side != "auto":
         return side == "left", preds[0]
     plain, mirrored = preds
-    if abs(mirrored.p_right - plain.p_right) < SIDE_LOGIT_MARGIN and plain.fit_rms is not None:
-        use_mirror = (mirrored.fit_rms or 0.0) < plain.fit_rms
-    else:
-        use_mirror = mirrored.p_right > plain.p_right
+    evidence = _logit(mirrored.p_right) - _logit(plain.p_right)  # > 0: the mirror image is the right hand
+    if plain.fit_rms is not None and mirrored.fit_rms is not None:
+        evidence += SIDE_RMS_WEIGHT * (plain.fit_rms - mirrored.fit_rms)
+    use_mirror = evidence > 0
     return use_mirror, (mirrored if use_mirror else plain)
 
 
@@ -638,6 +641,11 @@ def _load_checked(path: Path, manifest_path: Path, intra_threads: int, verify: b
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         if manifest.get("file") == path.name and manifest.get("sha256") != digest:
             raise ModelRuntimeError(f"{path} does not match the sha256 in {manifest_path}")
+        if manifest.get("view", "world_axes") != VIEW:
+            raise ModelRuntimeError(
+                f"{path} was trained on {manifest.get('view', 'world_axes')} crops, this pipeline shows it {VIEW} "
+                "views (see piano.mri.canonical_crop): train it again with model_export.mri"
+            )
     return OnnxModel(path, intra_threads=intra_threads)
 
 
@@ -663,7 +671,6 @@ def process_file(
     *,
     side: str = "auto",
     layer: NumpyPiano | None = None,
-    tta: tuple[int, ...] = DEFAULT_TTA,
     fitter: Fitter | None = None,
     segnet: Infer | None = None,
 ) -> dict:
@@ -685,7 +692,7 @@ def process_file(
     t0 = time.perf_counter()
     volume = Volume.from_nifti(path)
     try:
-        (hand,) = predict(volume, encoder, model, side=side, layer=layer, tta=tta, fitter=fitter, segnet=segnet)
+        (hand,) = predict(volume, encoder, model, side=side, layer=layer, fitter=fitter, segnet=segnet)
     except NoHandFoundError as exc:
         record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))

@@ -1,21 +1,18 @@
 """Cheap, exact augmentations of cached training items (numpy).
 
-* The 24 proper rotations of the cube (axis permutations and flips with determinant +1,
-  :func:`piano.mri.rotate_crop`, shared with test-time augmentation): the crop is permuted/flipped and the
-  targets rotated with the same matrix, so they stay exact (the grid is symmetric about its centre).
-* Mirroring in x turns a right hand into a left one: such an item only trains the "right hand" logit
-  (its parameters would be those of a left hand, which PIANO cannot represent).
+The crops are not rotated: the encoder and the SegNet see every crop in its principal-axes frame
+(:func:`piano.mri.canonical_crop`), where hands lie alike, and the scanner orientations of the generator
+(:mod:`model_export.synth`) already vary what that frame has to absorb.
+
+* Mirroring turns a right hand into a left one (in the principal-axes view: the second axis flipped):
+  such an item only trains the "right hand" logit (its parameters would be those of a left hand, which
+  PIANO cannot represent).
 * Intensity: gamma and contrast jitter on the normalised crop.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from piano import mri
-
-CUBE_ROTATIONS = mri.CUBE_ROTATIONS
-rotate_crop = mri.rotate_crop
 
 
 def intensity_jitter(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:

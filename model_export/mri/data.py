@@ -97,9 +97,14 @@ def make_item(index: int, base_seed: int, synth_config: object) -> Item:
     return Item(crop, rot, beta / mri.BETA_SCALE, trans / mri.TRANS_SCALE_MM, 1.0)
 
 
+def quantise(crop: np.ndarray) -> np.ndarray:
+    """float32 normalised crop(s) -> uint8 (the inverse of :func:`dequantise`, to 1/127.5)."""
+    return np.clip(np.round((crop - _Q_LO) * _Q_SCALE), 0, 255).astype(np.uint8)
+
+
 def write_shard(path: Path, items: list[Item]) -> None:
     """Store items (crops quantised to uint8); written to a temporary name first, so readers never see half."""
-    q = np.stack([np.clip(np.round((it.crop - _Q_LO) * _Q_SCALE), 0, 255).astype(np.uint8) for it in items])
+    q = np.stack([quantise(it.crop) for it in items])
     tmp = path.with_suffix(".tmp.npz")
     np.savez(
         tmp,

@@ -165,7 +165,7 @@ def calibrate_segmentation(
     encoder, segnet = mri.load_encoder(encoder_path), mri.load_segnet(segnet_path)
     store = Store(val_cache, 128)
     store.ensure(128, None)
-    labels = item_labels(layer, model, store)
+    labels = item_labels(layer, model, store, "world")  # the ceiling does not depend on the frame
     mirror = np.array([-1.0, 1.0, 1.0])
     rows = []
     hands = np.flatnonzero(store.get("present") > 0)[:max_hands]
@@ -485,7 +485,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=32, help="scans per set")
     parser.add_argument("--encoder", type=Path, default=mri.default_encoder_path())
-    parser.add_argument("--segnet", default=str(mri.default_segnet_path()), help="'' to evaluate without it")
+    segnet_default = mri.default_segnet_path()
+    parser.add_argument(
+        "--segnet",
+        default=str(segnet_default) if segnet_default.is_file() else "",
+        help="the SegNet (default: the committed one if there is one; '' to evaluate without it)",
+    )
     parser.add_argument("--cache", type=Path, default=Path("artifacts/mri/eval_cache"), help="'' for none")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--run-dir", type=Path, default=Path("artifacts/mri/run1"), help="training logs to plot")

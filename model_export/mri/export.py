@@ -83,6 +83,7 @@ def export(checkpoint: Path, out_dir: Path, *, command: str = "") -> Path:
             "joints": ["batch", 25, 3],
         },
         "grid": {"shape": g, "spacing_mm": mri.SPACING_MM},
+        "view": mri.VIEW,
         "scales": {"beta": mri.BETA_SCALE, "trans_mm": mri.TRANS_SCALE_MM},
         "training_command": command or old.get("training_command", ""),
         "training_args": args,

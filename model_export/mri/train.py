@@ -69,25 +69,40 @@ class Store:
     def get(self, key: str) -> np.ndarray:
         return self.arrays[key][: self.n]
 
+    def principal(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Item ``i``'s crop in its principal-axes frame and ``Q`` (:func:`piano.mri.canonical_crop`), computed
+        once (18 ms) and kept quantised like the crops."""
+        if "pa_crop" not in self.arrays:
+            self.arrays["pa_crop"] = np.zeros_like(self.arrays["crop"])
+            self.arrays["pa_q"] = np.zeros((self.capacity, 3, 3), np.float32)
+            self.arrays["pa_done"] = np.zeros(self.capacity, bool)
+        if not self.arrays["pa_done"][i]:
+            crop, q = mri.canonical_crop(data.dequantise(self.arrays["crop"][i]))
+            self.arrays["pa_crop"][i] = data.quantise(crop)
+            self.arrays["pa_q"][i] = q
+            self.arrays["pa_done"][i] = True
+        return data.dequantise(self.arrays["pa_crop"][i]), self.arrays["pa_q"][i].astype(np.float64)
+
 
 def make_batch(
     store: Store, idx: np.ndarray, rng: np.random.Generator, wrong_prob: float, augment_data: bool = True
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Crops and targets for items ``idx`` with augmentation (see :mod:`model_export.mri.augment`)."""
+    """Crops and targets for items ``idx``, every crop in its principal-axes frame as the pipeline feeds the
+    encoder (:func:`piano.mri.canonical_crop`), with augmentation (see :mod:`model_export.mri.augment`)."""
     crops, rots, betas, transs, present, right = [], [], [], [], [], []
-    q, rot_all, beta_all, trans_all, pres_all = (store.get(k) for k in ("crop", "rot", "beta", "trans", "present"))
+    rot_all, beta_all, trans_all, pres_all = (store.get(k) for k in ("rot", "beta", "trans", "present"))
     for i in idx:
-        crop = data.dequantise(q[i])
-        rot, trans = rot_all[i].astype(np.float64), trans_all[i].astype(np.float64)
+        crop, p = store.principal(int(i))
+        rot = rot_all[i].astype(np.float64).copy()
+        rot[0] = p @ rot[0]
+        trans = p @ trans_all[i].astype(np.float64)
         if augment_data:
-            crop, p = augment.rotate_crop(crop, int(rng.integers(24)))
-            rot = rot.copy()
-            rot[0] = p @ rot[0]
-            trans = p @ trans
             crop = augment.intensity_jitter(crop, rng)
         is_right = 1.0
         if pres_all[i] > 0 and rng.random() < wrong_prob:
-            crop, is_right = mri.mirror_crop(crop), 0.0
+            # canonical_crop(mirror_crop(c)) is canonical_crop(c) flipped along its second axis: mirroring
+            # keeps the first and third principal axes (and their third-moment signs) and negates the second.
+            crop, is_right = np.ascontiguousarray(crop[:, ::-1]), 0.0
         crops.append(crop)
         rots.append(rot)
         betas.append(beta_all[i])
@@ -127,7 +142,7 @@ def evaluate_store(net: MriEncoder, layer: PianoLayer, store: Store, batch: int 
             add_geometry(layer, target)
             outputs = net(x)
             rot6d, beta, trans, logits = outputs[:4]
-            xm = torch.flip(x, dims=[2])
+            xm = torch.flip(x, dims=[3])  # the mirror image (see make_batch)
             logits_m = net(xm)[3]
             joints, _ = pose_from_matrices(
                 layer, rot6d_to_matrix(rot6d), beta * mri.BETA_SCALE, trans * mri.TRANS_SCALE_MM, with_vertices=False

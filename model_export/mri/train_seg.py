@@ -3,8 +3,10 @@
 It reads the encoder's item cache (:mod:`model_export.mri.data`; ``python -m model_export.mri.train`` fills
 it, or ``python -m model_export.mri.generate``) and derives each item's target label volume from its PIANO
 parameters: the posed bones rasterised on the crop grid (:func:`piano.labels.rasterize_bones`), so the
-labels are exactly the generator's bones. Augmentation: the 24 cube rotations, applied to crop and labels
-alike, plus intensity jitter. Like the encoder, the SegNet sees right hands only (the cache holds left hands
+labels are exactly the generator's bones. Like the encoder, the SegNet sees each crop in its principal-axes
+frame (:func:`piano.mri.canonical_crop`; the labels are rasterised in that frame), with intensity jitter.
+(Before, it saw world-axes crops under the 24 cube rotations: after 7000 steps its validation Dice was
+0.199, and which finger is which was what it had not learnt.) It sees right hands only (the cache holds left hands
 mirrored): the pipeline segments the crop and its mirror image and keeps the side PIANO fits better. (With
 mirrored crops in training too, which finger is which took far longer to learn: mean validation Dice
 0.008 after 400 steps.)
@@ -29,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from model_export.mri import augment, data
+from model_export.mri import augment
 from model_export.mri.segnet import N_CLASSES, SegNet
 from model_export.mri.train import Store, lr_at, resume_checkpoint, run_cli, save_checkpoint
 from piano import mri
@@ -42,8 +44,10 @@ ONNX_NAME = "segnet.onnx"
 MANIFEST_NAME = "segnet.json"
 
 
-def item_labels(layer: NumpyPiano, model: PianoModel, store: Store) -> np.ndarray:
-    """``uint8 [n, G, G, G]`` target labels of every item in ``store`` (zeros for negatives)."""
+def item_labels(layer: NumpyPiano, model: PianoModel, store: Store, frame: str = "principal") -> np.ndarray:
+    """``uint8 [n, G, G, G]`` target labels of every item in ``store`` (zeros for negatives), on the grid of
+    its crop in ``frame``: ``"principal"`` the view the SegNet sees (:meth:`Store.principal`), ``"world"``
+    the cached crop."""
     g = mri.GRID
     affine = mri.crop_affine(np.zeros(3))
     rot, beta, trans, present = (store.get(k) for k in ("rot", "beta", "trans", "present"))
@@ -51,9 +55,12 @@ def item_labels(layer: NumpyPiano, model: PianoModel, store: Store) -> np.ndarra
     for i in tqdm(range(store.n), desc="labels", mininterval=10):
         if present[i] <= 0:
             continue
-        theta = matrix_to_axis_angle(rot[i].astype(np.float64))
+        r = rot[i].astype(np.float64)
+        q = store.principal(i)[1] if frame == "principal" else np.eye(3)
+        r[0] = q @ r[0]
+        theta = matrix_to_axis_angle(r)
         verts = layer(
-            theta[None], beta[i][None] * mri.BETA_SCALE, trans[i][None] * mri.TRANS_SCALE_MM, with_vertices=True
+            theta[None], beta[i][None] * mri.BETA_SCALE, (q @ trans[i])[None] * mri.TRANS_SCALE_MM, with_vertices=True
         ).vertices[0]
         out[i] = rasterize_bones(model, verts, (g, g, g), affine)
     return out
@@ -88,17 +95,15 @@ def make_batch(
     downsample: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Crops ``[B,1,g,g,g]`` and class shares ``[B,21,g,g,g]`` of items ``idx``, augmented alike, on the
-    crop grid box-downsampled by ``downsample`` (``g = G / downsample``; see :func:`soft_labels`)."""
-    q = store.get("crop")
+    principal-axes view of each crop (the pipeline's, :func:`piano.mri.canonical_crop`; ``labels`` from
+    :func:`item_labels` in that frame) box-downsampled by ``downsample`` (``g = G / downsample``; see
+    :func:`soft_labels`)."""
     crops, targets = [], []
     for i in idx:
-        crop, lab = data.dequantise(q[i]), labels[i]
+        crop, lab = store.principal(int(i))[0], labels[i]
         if augment_data:
-            which = int(rng.integers(24))
-            crop, _ = augment.rotate_crop(crop, which)
-            lab, _ = augment.rotate_crop(lab, which)
-            if rng.random() < mirror_prob:
-                crop, lab = mri.mirror_crop(crop), mri.mirror_crop(lab)
+            if rng.random() < mirror_prob:  # the view of the mirror image: the second axis flipped
+                crop, lab = np.ascontiguousarray(crop[:, ::-1]), np.ascontiguousarray(lab[:, ::-1])
             crop = augment.intensity_jitter(crop, rng)
         crops.append(mri.box_downsample(crop, (downsample,) * 3))
         targets.append(soft_labels(lab, downsample))
@@ -245,6 +250,7 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
         "outputs": {"logits": ["batch", N_CLASSES, g, g, g]},
         "classes": "0 background, k = bone k-1 (piano.labels)",
         "grid": {"shape": g, "spacing_mm": mri.SPACING_MM * downsample, "downsample": downsample},
+        "view": mri.VIEW,
         "training_command": command,
         "training_args": ckpt["args"],
         "training_steps": ckpt["step"],

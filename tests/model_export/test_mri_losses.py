@@ -7,7 +7,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_export.mri import augment  # noqa: E402
 from model_export.mri.losses import encoder_losses, pose_from_matrices  # noqa: E402
 from piano import mri  # noqa: E402
 from piano.layer import PianoLayer  # noqa: E402
@@ -30,21 +29,6 @@ def test_matrix_forward_matches_layer(layer: PianoLayer) -> None:
     joints, vertices = pose_from_matrices(layer, axis_angle_to_matrix(pose), beta, trans)
     assert torch.allclose(joints, want.joints, atol=1e-8)
     assert torch.allclose(vertices, want.vertices, atol=1e-8)
-
-
-def test_cube_rotation_moves_targets_with_the_crop(layer: PianoLayer) -> None:
-    """A marker voxel at a joint's position moves where ``P`` sends the joint."""
-    g, s = mri.GRID, mri.SPACING_MM
-    point = np.array([12.0, -30.0, 21.0])  # mm in the crop frame (multiples of the spacing)
-    crop = np.zeros((g, g, g), np.float32)
-    idx = np.round(point / s + (g - 1) / 2.0).astype(int)
-    crop[tuple(idx)] = 1.0
-    for which in range(24):
-        out, p = augment.rotate_crop(crop, which)
-        got = (np.argwhere(out == 1.0)[0] - (g - 1) / 2.0) * s
-        want = p @ ((idx - (g - 1) / 2.0) * s)
-        assert np.allclose(got, want), which
-        assert np.isclose(np.linalg.det(p), 1.0)
 
 
 def test_losses_are_zero_at_the_target_and_have_gradients(layer: PianoLayer) -> None:

@@ -13,14 +13,15 @@ from model_export.mri import data, train  # noqa: E402
 from model_export.mri.generate import synth_config  # noqa: E402
 from piano import mri  # noqa: E402
 from piano.errors import NoHandFoundError  # noqa: E402
+from piano.layer import PianoLayer  # noqa: E402
+from piano.lbs import NumpyPiano  # noqa: E402
 from piano.model import PianoModel  # noqa: E402
+from piano.rotations import matrix_to_axis_angle  # noqa: E402
 from piano.volume import Volume  # noqa: E402
 
 
 def test_items_are_deterministic_and_targets_match_the_generator() -> None:
     from model_export.synth import generate_sample
-    from piano.lbs import NumpyPiano
-    from piano.rotations import matrix_to_axis_angle
 
     cfg = synth_config()
     a, b = data.make_item(3, 0, cfg), data.make_item(3, 0, cfg)
@@ -46,6 +47,20 @@ def test_smoke_training_exports_a_working_encoder(tmp_path) -> None:
     cache.mkdir()
     items = [data.make_item(i, 0, cfg) for i in range(12)]
     data.write_shard(data.shard_path(cache, 0), items)
+    # Batches show each crop in its principal-axes view, with the targets turned into the same frame.
+    store = train.Store(cache, 12)
+    store.ensure(12, None)
+    idx = np.flatnonzero(store.get("present") > 0)[:3]
+    x, target = train.make_batch(store, idx, np.random.default_rng(0), 0.0, augment_data=False)
+    layer = PianoLayer(PianoModel.load(), 10)
+    train.add_geometry(layer, target)
+    for row, i in enumerate(idx):
+        view, q = mri.canonical_crop(data.dequantise(store.get("crop")[i]))
+        np.testing.assert_allclose(x[row, 0].numpy(), view, atol=0.5 / 127.5 + 1e-6)
+        theta = matrix_to_axis_angle(store.get("rot")[i].astype(np.float64))
+        beta, trans = store.get("beta")[i] * mri.BETA_SCALE, store.get("trans")[i] * mri.TRANS_SCALE_MM
+        joints = NumpyPiano(layer.model, 10)(theta[None], beta[None], trans[None]).joints[0]
+        np.testing.assert_allclose(target["joints"][row].numpy(), joints @ q.T, atol=0.01)
     out = tmp_path / "run"
     args = train.parser().parse_args(
         ["--out", str(out), "--cache", str(cache), "--val-cache", str(cache), "--items", "12", "--val-items", "12",

@@ -42,15 +42,20 @@ def test_smoke_training_exports_a_segnet_the_pipeline_loads(tmp_path, model) -> 
     data.write_shard(data.shard_path(cache, 0), items)
     store = train_seg.Store(cache, 8)
     store.ensure(8, None)
-    labels = train_seg.item_labels(NumpyPiano(model, 10), model, store)
-    # Labels are the items' bones: rasterised from their own targets.
+    # Labels are the items' bones: rasterised from their own targets, on the crop's grid in either frame.
     layer = NumpyPiano(model, 10)
     k = int(np.flatnonzero(store.get("present") > 0)[0])
     theta = matrix_to_axis_angle(store.get("rot")[k].astype(float))
     beta, trans = store.get("beta")[k] * mri.BETA_SCALE, store.get("trans")[k] * mri.TRANS_SCALE_MM
     out = layer(theta[None], beta[None], trans[None])
-    want = rasterize_bones(model, out.vertices[0], (mri.GRID,) * 3, mri.crop_affine(np.zeros(3)))
-    np.testing.assert_array_equal(labels[k], want)
+    grid, at_centre = (mri.GRID,) * 3, mri.crop_affine(np.zeros(3))
+    world = train_seg.item_labels(layer, model, store, "world")
+    np.testing.assert_array_equal(world[k], rasterize_bones(model, out.vertices[0], grid, at_centre))
+    labels = train_seg.item_labels(layer, model, store, "principal")
+    view, q = store.principal(k)
+    cached = data.dequantise(data.quantise(items[k].crop))
+    np.testing.assert_allclose(view, mri.canonical_crop(cached)[0], atol=0.5 / 127.5 + 1e-6)
+    np.testing.assert_array_equal(labels[k], rasterize_bones(model, out.vertices[0] @ q.T, grid, at_centre))
     run = tmp_path / "run"
     args = train_seg.parser().parse_args(
         ["--out", str(run), "--cache", str(cache), "--val-cache", str(cache), "--items", "8", "--val-items", "8",
@@ -67,8 +72,14 @@ def test_smoke_training_exports_a_segnet_the_pipeline_loads(tmp_path, model) -> 
     g = mri.GRID // mri.SEG_DOWNSAMPLE
     assert prob.shape == (1, 21, g, g, g)
     np.testing.assert_allclose(prob.sum(axis=1), 1.0, atol=1e-4)
-    # A SegNet for another grid is refused, and so is one that does not match its manifest.
-    manifest["sha256"] = "0" * 64
-    (tmp_path / "export" / "segnet.json").write_text(json.dumps(manifest))
-    with pytest.raises(ModelRuntimeError, match="sha256"):
-        mri.load_segnet(onnx_path)
+    # A SegNet that does not match its manifest is refused, and so is one trained on other views of the crop.
+    assert manifest["view"] == mri.VIEW
+    for key, value, message in (("sha256", "0" * 64, "sha256"), ("view", None, "trained on world_axes crops")):
+        changed = dict(manifest)
+        if value is None:
+            del changed[key]
+        else:
+            changed[key] = value
+        (tmp_path / "export" / "segnet.json").write_text(json.dumps(changed))
+        with pytest.raises(ModelRuntimeError, match=message):
+            mri.load_segnet(onnx_path)

@@ -52,13 +52,15 @@ def _phantom(model, theta, beta, side: str) -> tuple[Volume, np.ndarray, np.ndar
 
 
 class OracleEncoder:
-    """Returns the true parameters in the crop frame of whatever crop centre the pipeline chose.
+    """Returns the true parameters in the principal-axes frame of whatever crop the pipeline chose.
 
     It recomputes the crop centres the pipeline uses (``find_hand``, then the true bones' box centre,
-    since its first answer is exact), and answers "right hand" only for the correctly mirrored crop.
+    since its first answer is exact) and each crop's principal axes (the views it is shown carry no trace of
+    them), and answers "right hand" only for the correctly mirrored crop.
     """
 
     def __init__(self, volume: Volume, theta, beta, trans, verts, side: str, joints: np.ndarray | None = None) -> None:
+        self.volume = volume
         self.centres = [mri.find_hand(volume).center, (verts.min(0) + verts.max(0)) / 2]
         self.theta, self.beta, self.trans, self.side = theta, beta, trans, side
         self.joints = joints  # world; when given, also answer a "joints" output (and a wrong global rotation)
@@ -74,18 +76,28 @@ class OracleEncoder:
         theta = self.theta.copy()
         if self.joints is not None:
             theta[0] = 0.0  # the fit to the joints must recover the global rotation (Kabsch start)
-        rot6d = matrix_to_rot6d(axis_angle_to_matrix(theta))
         n = x.shape[0]
+        crop = mri.normalise(mri.resample(self.volume, mri.crop_affine(c), (mri.GRID,) * 3))
+        # A single crop is the correctly mirrored one; a pair is (as it is, mirrored).
+        views = [mri.mirror_crop(crop) if self.side == "left" else crop] if n == 1 else [crop, mri.mirror_crop(crop)]
+        qs = [mri.principal_axes(v) for v in views]
         right_logit = 10.0 if (n == 1 or self.side == "right") else -10.0
         logits = np.array([[10.0, right_logit], [10.0, -right_logit]])[:n]
+        rot = axis_angle_to_matrix(theta)
+        rot6d, trans = [], []
+        for q in qs:
+            r = rot.copy()
+            r[0] = q @ r[0]
+            rot6d.append(matrix_to_rot6d(r))
+            trans.append(q @ (self.trans - c_layer) / mri.TRANS_SCALE_MM)
         extra = {}
         if self.joints is not None:
             j = (self.joints - c) * (MX if self.side == "left" else 1.0) / mri.TRANS_SCALE_MM
-            extra["joints"] = np.repeat(j[None], n, 0).astype(np.float32)
+            extra["joints"] = np.stack([j @ q.T for q in qs]).astype(np.float32)
         return extra | {
-            "rot6d": np.repeat(rot6d[None], n, 0).astype(np.float32),
+            "rot6d": np.array(rot6d, np.float32),
             "beta": np.repeat((self.beta / mri.BETA_SCALE)[None], n, 0).astype(np.float32),
-            "trans": np.repeat(((self.trans - c_layer) / mri.TRANS_SCALE_MM)[None], n, 0).astype(np.float32),
+            "trans": np.array(trans, np.float32),
             "logits": logits.astype(np.float32),
         }
 
@@ -97,7 +109,7 @@ def test_oracle_encoder_round_trips_to_world(model, demo_poses, side: str) -> No
     beta = np.linspace(-200, 200, 10)
     volume, joints, verts, trans = _phantom(model, theta, beta, side)
     oracle = OracleEncoder(volume, theta, beta, trans, verts, side)
-    (result,) = mri.predict(volume, oracle, model, tta=(0,))
+    (result,) = mri.predict(volume, oracle, model)
     assert result.side == side
     assert result.frame == "world_ras_mm"
     np.testing.assert_allclose(result.joints, joints, atol=1e-3)
@@ -107,7 +119,7 @@ def test_oracle_encoder_round_trips_to_world(model, demo_poses, side: str) -> No
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, joints, atol=1e-3)
     # An explicit side skips the mirrored pass and gives the same hand.
     oracle.calls = 0
-    (forced,) = mri.predict(volume, oracle, model, side=side, tta=(0,))
+    (forced,) = mri.predict(volume, oracle, model, side=side)
     np.testing.assert_allclose(forced.joints, joints, atol=1e-3)
 
 
@@ -130,38 +142,46 @@ def test_fit_to_regressed_joints_recovers_the_hand(model, demo_poses, side: str,
 
     monkeypatch.setattr(mri, "encoder_input", spy)
     oracle.centres = centres
-    (result,) = mri.predict(volume, oracle, model, tta=(0,))
+    (result,) = mri.predict(volume, oracle, model)
     assert result.side == side
     assert np.linalg.norm(result.joints - joints, axis=1).mean() < 1.5
 
 
-def test_test_time_augmentation_rotates_predictions_back() -> None:
+def test_principal_frame_predictions_rotate_back() -> None:
+    """What the encoder says in a crop's principal-axes frame is mapped back exactly (rotation, root, joints)."""
     rng = np.random.default_rng(5)
     theta = rng.normal(0, 0.4, (20, 3))
-    rot = axis_angle_to_matrix(theta)
-    trans_mm = np.array([10.0, -35.0, 22.0])
-    rotations = (0, 3, 7, 14, 21)
-    rot6d, trans = [], []
-    for which in rotations:
-        p = mri.CUBE_ROTATIONS[which][2]
-        r = rot.copy()
-        r[0] = p @ r[0]
-        rot6d.append(matrix_to_rot6d(r))
-        trans.append(p @ trans_mm / mri.TRANS_SCALE_MM)
-    n = len(rotations)
-    outputs = {"rot6d": np.array(rot6d), "trans": np.array(trans), "beta": np.ones((n, 10)), "logits": np.zeros((n, 2))}
-    merged = mri.merge_rotated(outputs, rotations)
-    np.testing.assert_allclose(axis_angle_to_matrix(merged.theta), rot, atol=1e-9)
-    np.testing.assert_allclose(merged.trans, trans_mm, atol=1e-9)
-    np.testing.assert_allclose(merged.beta, np.full(10, mri.BETA_SCALE))
-    # And the crops themselves: a marker moves where P sends it.
+    q = axis_angle_to_matrix(rng.normal(0, 1.0, 3))
+    seen = mri.CropPrediction(
+        theta.copy(), np.zeros(10), np.array([10.0, -35.0, 22.0]), 1.0, 1.0, rng.normal(size=(25, 3))
+    )
+    seen.theta[0] = mri.matrix_to_axis_angle(q @ axis_angle_to_matrix(theta[0]))
+    back = mri.from_principal_frame(seen, q)
+    np.testing.assert_allclose(axis_angle_to_matrix(back.theta), axis_angle_to_matrix(theta), atol=1e-9)
+    np.testing.assert_allclose(back.trans, q.T @ seen.trans, atol=1e-9)
+    np.testing.assert_allclose(back.joints, seen.joints @ q, atol=1e-9)
+
+
+def test_principal_axes_frame_of_a_hand_crop(model, demo_poses) -> None:
+    """The principal-axes view: a proper rotation, the same view whatever the crop's orientation (up to
+    resampling), and mirroring the crop flips the view's second axis (what training relies on)."""
+    volume, *_ = _phantom(model, demo_poses[2], np.zeros(10), "right")
+    crop, _ = mri.encoder_input(volume)
+    view, q = mri.canonical_crop(crop)
+    np.testing.assert_allclose(q @ q.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(q) == pytest.approx(1.0)
+    for k, axes in ((1, (0, 1)), (2, (1, 2)), (3, (0, 2))):
+        again, _ = mri.canonical_crop(np.ascontiguousarray(np.rot90(crop, k, axes)))
+        assert np.abs(again - view).mean() < 0.02 * np.abs(view).mean()
+    mirrored, _ = mri.canonical_crop(mri.mirror_crop(crop))
+    np.testing.assert_allclose(mirrored, view[:, ::-1], atol=1e-5)
+    # A marker moves where Q sends it.
     g = mri.GRID
-    crop = np.zeros((g, g, g), np.float32)
-    crop[40, 20, 33] = 1.0
-    for which in range(24):
-        out, p = mri.rotate_crop(crop, which)
-        got = np.argwhere(out == 1.0)[0] - (g - 1) / 2.0
-        np.testing.assert_allclose(got, p @ (np.array([40, 20, 33]) - (g - 1) / 2.0))
+    marker = np.zeros((g, g, g), np.float32)
+    marker[40, 20, 33] = 1.0
+    moved = mri.rotate_crop_by(marker, q)
+    got = np.unravel_index(np.argmax(moved), moved.shape) - np.full(3, (g - 1) / 2.0)
+    assert np.linalg.norm(got - q @ (np.array([40, 20, 33]) - (g - 1) / 2.0)) < 1.0
 
 
 def test_label_volume_in_the_input_grid(model, demo_poses) -> None:
@@ -240,7 +260,7 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     volume.to_nifti(path)
     reread = Volume.from_nifti(path)
     oracle = OracleEncoder(reread, theta, beta, trans, verts, "left")
-    record = mri.process_file(path, tmp_path / "out", oracle, model, layer=NumpyPiano(model, 10), tta=(0,))
+    record = mri.process_file(path, tmp_path / "out", oracle, model, layer=NumpyPiano(model, 10))
     assert record["files"] == ["scan.json", "scan.glb", "scan_labels.nii.gz"]
     written = json.loads((tmp_path / "out" / "scan.json").read_text())
     (hand,) = written["hands"]
@@ -254,9 +274,9 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
 
 
 class OracleSegNet:
-    """Answers the true bones on whatever crop the pipeline made (crop and affine recorded by a spy): as
-    they are, or mirrored for the crop's mirror image; each class's share of every coarse voxel, as the
-    SegNet is trained to (``model_export.mri.train_seg.soft_labels``)."""
+    """Answers the true bones on whatever crop the pipeline made (crop and affine recorded by a spy), as the
+    SegNet sees it: in the principal-axes frame of the crop or of its mirror image; each class's share of
+    every coarse voxel, as the SegNet is trained to (``model_export.mri.train_seg.soft_labels``)."""
 
     def __init__(self, model, verts: np.ndarray, crops: list[tuple[np.ndarray, np.ndarray]]) -> None:
         self.model, self.verts, self.crops = model, verts, crops
@@ -266,13 +286,17 @@ class OracleSegNet:
         f, g = mri.SEG_DOWNSAMPLE, mri.GRID // mri.SEG_DOWNSAMPLE
         assert x.shape[1:] == (1, g, g, g) and len(x) in (1, 2)
         crop, affine = self.crops[-1]
-        labels = rasterize_bones(self.model, self.verts, (mri.GRID,) * 3, affine)
-        small = mri.box_downsample(crop, (f,) * 3)
         out = []
         for item in x[:, 0]:
-            mirrored = not np.allclose(item, small, atol=1e-6)  # (downsampling sums in another order)
-            assert not mirrored or np.allclose(item, mri.mirror_crop(small), atol=1e-6)
-            onehot = np.eye(21, dtype=np.float32)[mri.mirror_crop(labels) if mirrored else labels]
+            for mirrored in (False, True):
+                view, q = mri.canonical_crop(mri.mirror_crop(crop) if mirrored else crop)
+                if np.allclose(item, mri.box_downsample(view, (f,) * 3), atol=1e-6):
+                    break
+            else:
+                raise AssertionError("the SegNet got a view of neither the crop nor its mirror image")
+            local = (self.verts - mri.crop_centre(affine)) * (MX if mirrored else 1.0)
+            labels = rasterize_bones(self.model, local @ q.T, (mri.GRID,) * 3, mri.crop_affine(np.zeros(3)))
+            onehot = np.eye(21, dtype=np.float32)[labels]
             share = onehot.reshape(g, f, g, f, g, f, 21).mean(axis=(1, 3, 5)).transpose(3, 0, 1, 2)
             out.append(np.log(share + 1e-4))  # a softmax gives back the shares
         return {"logits": np.stack(out)}
