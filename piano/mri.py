@@ -57,9 +57,10 @@ _MIN_CONFIDENCE = 0.5
 # Hand plausibility from how well a PIANO right hand fits the encoder's regressed skeleton (fit_rms, mm):
 # 1 up to the first value, falling linearly to 0 at the second. Calibrated on validation hands only by
 # `python -m model_export.mri.evaluate --calibrate` (95th and 99.5th percentile of their fit_rms; written to
-# models/mri/manifest.json "no_hand_calibration"): a brain makes the encoder output joints no hand fits well.
-# The encoder's own "hand present" logit rejects blobs and noise but not small brain images.
-FIT_RMS_PLAUSIBLE_MM = (6.57, 8.51)
+# models/mri/manifest.json "no_hand_calibration"). On its own this does not reject small brain images (the
+# encoder regresses skeletons for them that fit as well as a hard hand's, 5.6 to 9 mm): the encoder's "hand
+# present" logit does, refitted on head phantoms (model_export.mri.presence).
+FIT_RMS_PLAUSIBLE_MM = (6.55, 10.45)
 
 
 @dataclass(frozen=True)
@@ -405,7 +406,9 @@ def predict(
     if refined is not None:
         mirrored, pred, affine = refined
     else:
+        p_hand = pred.p_hand  # the first pass saw both views (see _run)
         (pred,) = encode(encoder, [mirror_crop(crop) if mirrored else crop])
+        pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
         if refine and pred.joints is not None:
             pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
     theta, trans = crop_to_layer_frame(pred, affine, mirrored)
@@ -560,9 +563,10 @@ def encode(encoder: Infer, crops: list[np.ndarray]) -> list[CropPrediction]:
 
 # Side evidence: the difference of the "right hand" logits of the crop and its mirror image, plus this weight
 # times the difference of their skeleton fit residuals (mm): a left hand seen as it is gives joints no right
-# hand fits as well as its mirror image's. Chosen on the validation hands (116): the logits alone pick the
-# side for 72%, the residuals alone for 59%, both with weight 0.5 for 78% (0.25: 76%, 1: 78%, 2: 76%).
-SIDE_RMS_WEIGHT = 0.5
+# hand fits as well as its mirror image's. Chosen on the validation hands (116) for the committed encoder:
+# the logits alone pick the side for 77%, the residuals alone for 72%, both with weight 1 for 80%
+# (0.5: 78%, 2: 78%, 4: 75%).
+SIDE_RMS_WEIGHT = 1.0
 
 
 def _logit(p: float) -> float:
@@ -587,7 +591,9 @@ def _run(encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = No
     if plain.fit_rms is not None and mirrored.fit_rms is not None:
         evidence += SIDE_RMS_WEIGHT * (plain.fit_rms - mirrored.fit_rms)
     use_mirror = evidence > 0
-    return use_mirror, (mirrored if use_mirror else plain)
+    # Whether there is a hand does not depend on the side: either view may show it best.
+    chosen = dataclasses.replace(mirrored if use_mirror else plain, p_hand=max(plain.p_hand, mirrored.p_hand))
+    return use_mirror, chosen
 
 
 def label_volume(model: PianoModel, result: HandResult, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:

@@ -81,6 +81,44 @@ def negative_crop(rng: np.random.Generator, grid: int = mri.GRID) -> np.ndarray:
     return mri.normalise(vol.astype(np.float32))
 
 
+def head_crop(rng: np.random.Generator, grid: int = mri.GRID) -> np.ndarray:
+    """A crop with a head in it and no hand (the scan most often sent to the wrong service): an ellipsoidal
+    head with scalp (fat, bright), skull (dark), CSF and a brain of two tissues with smooth folds and dark
+    ventricles, any orientation, often seen through a small or cut field of view, at coarse resolution."""
+    ax = (np.arange(grid) - (grid - 1) / 2.0) * mri.SPACING_MM
+    pts = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    local = (pts - rng.normal(0, 15, 3)) @ q
+    rho = np.linalg.norm(local / rng.uniform([60, 50, 45], [95, 80, 75]), axis=1).reshape((grid,) * 3)
+    shells = np.cumsum([0.0, rng.uniform(0.05, 0.1), rng.uniform(0.04, 0.08), rng.uniform(0.01, 0.04)])
+    scalp, skull, csf = 1.0 - shells[1:]
+    folds = ndimage.gaussian_filter(rng.normal(size=(grid,) * 3), rng.uniform(1.0, 2.5))
+    grey, white = rng.uniform(0.25, 0.75, 2)
+    brain = np.where(folds > np.percentile(folds, rng.uniform(30, 70)), grey, white)
+    vent = np.linalg.norm(local / rng.uniform([8, 15, 8], [20, 35, 15]), axis=1).reshape((grid,) * 3) < 1.0
+    vol = np.select(
+        [rho > 1.0, rho > scalp, rho > skull, rho > csf, vent],
+        [0.0, rng.uniform(0.5, 1.0), rng.uniform(0.0, 0.2), rng.uniform(0.0, 0.3), rng.uniform(0.0, 0.3)],
+        brain,
+    ).astype(np.float32)
+    if rng.random() < 0.7:  # a small or cut field of view: only a box of the head was scanned
+        lo = rng.uniform(-100, 30, 3)
+        hi = lo + rng.uniform(40, 200, 3)
+        box = np.all((pts >= lo) & (pts <= hi), axis=1).reshape((grid,) * 3)
+        vol = np.where(box, vol, 0.0).astype(np.float32)
+    inside = np.argwhere(vol > 0.05)
+    if len(inside) < 500:  # hardly any head in the crop: draw again (find_hand would not get this far)
+        return head_crop(rng, grid)
+    # Centred on what is there, as the pipeline centres its crops on the foreground (find_hand).
+    shift = np.round((grid - 1) / 2.0 - (inside.min(axis=0) + inside.max(axis=0)) / 2.0)
+    vol = ndimage.shift(vol, shift, order=0, mode="constant", cval=0.0)
+    sigma = rng.uniform(0.3, 1.5, 3)
+    sigma[rng.integers(3)] *= rng.uniform(1.0, 3.0)  # thick slices
+    vol = ndimage.gaussian_filter(vol, sigma)
+    vol = vol + np.abs(rng.normal(0, rng.uniform(0.005, 0.05), vol.shape)).astype(np.float32)
+    return mri.normalise(vol.astype(np.float32))
+
+
 def make_item(index: int, base_seed: int, synth_config: object) -> Item:
     """Item ``index`` of the dataset with ``base_seed``: deterministic."""
     if index % NEGATIVE_EVERY == NEGATIVE_EVERY - 1:

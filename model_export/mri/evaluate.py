@@ -142,7 +142,7 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
         _, pred = mri._run(encoder, crop, "auto", fitter)
         others[name] = pred.fit_rms
     return {
-        "val_hands_fit_rms_mm": {p: float(np.percentile(hands, p)) for p in (5, 50, 95, 99.5, 100)},
+        "val_hands_fit_rms_mm": {p: float(np.percentile(hands, p)) for p in (5, 50, 80, 90, 95, 99.5, 100)},
         "no_hand_images_fit_rms_mm": others,
     }
 
