@@ -244,6 +244,27 @@ def canonical_crop(crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rotate_crop_by(crop, q), q
 
 
+def mirror_view(view: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``canonical_crop(mirror_crop(crop))`` from ``(view, Q) = canonical_crop(crop)``, without resampling:
+    mirroring keeps the first and third principal axes and their third-moment signs and negates the second,
+    so the view is flipped along its second axis and ``Q' = diag(1, -1, 1) Q diag(-1, 1, 1)``. (Works for
+    any array on the view's grid, e.g. labels.)"""
+    return np.ascontiguousarray(view[:, ::-1]), np.diag([1.0, -1.0, 1.0]) @ q @ np.diag([-1.0, 1.0, 1.0])
+
+
+def side_views(crop: np.ndarray, mirrored: tuple[bool, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(view, Q)`` of the crop (``False``) and/or of its mirror image (``True``): one resampling for both."""
+    view, q = canonical_crop(crop)
+    return [mirror_view(view, q) if m else (view, q) for m in mirrored]
+
+
+def _turn_global(theta: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``theta`` with its global rotation turned by ``r`` (bone rotations are relative to their parents)."""
+    out = np.array(theta, dtype=np.float64)
+    out[0] = matrix_to_axis_angle(r @ axis_angle_to_matrix(out[0]))
+    return out
+
+
 def mirror_crop(crop: np.ndarray) -> np.ndarray:
     """The crop mirrored in x about its centre (a left hand becomes a right hand)."""
     return np.ascontiguousarray(crop[::-1])
@@ -407,7 +428,7 @@ def predict(
         mirrored, pred, affine = refined
     else:
         p_hand = pred.p_hand  # the first pass saw both views (see _run)
-        (pred,) = encode(encoder, [mirror_crop(crop) if mirrored else crop])
+        (pred,) = encode(encoder, side_views(crop, (mirrored,)))
         pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
         if refine and pred.joints is not None:
             pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
@@ -478,28 +499,22 @@ def fit_segmentations(
 
     Like the encoder, the SegNet sees each crop in its principal-axes frame (:func:`canonical_crop`); the fit
     runs there and is turned back."""
-    views = [canonical_crop(mirror_crop(crop) if m else crop) for m in sides]
+    views = side_views(crop, sides)
     probs = segment(segnet, np.stack([v for v, _ in views]))
-    start = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64)
+    start = np.zeros((N_BONES, 3)) if theta is None else theta
     fits = []
     for mirrored, (_, q), prob in zip(sides, views, probs, strict=True):
-        seen = start.copy()
-        seen[0] = matrix_to_axis_angle(q @ axis_angle_to_matrix(start[0]))
         try:
             moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
-            fit = seg_fit.fit(moments, seen, np.zeros(10))
+            fit = seg_fit.fit(moments, _turn_global(start, q), np.zeros(10))
         except ValueError:
             continue
-        fits.append((fit.data_rms, mirrored, _fit_from_principal_frame(fit, q)))
+        back = dataclasses.replace(
+            fit, theta=_turn_global(fit.theta, q.T), trans=q.T @ fit.trans, joints=fit.joints @ q,
+            vertices=fit.vertices @ q,
+        )  # fmt: skip
+        fits.append((fit.data_rms, mirrored, back))
     return fits
-
-
-def _fit_from_principal_frame(fit: FitResult, q: np.ndarray) -> FitResult:
-    theta = fit.theta.copy()
-    theta[0] = matrix_to_axis_angle(q.T @ axis_angle_to_matrix(theta[0]))
-    return dataclasses.replace(
-        fit, theta=theta, trans=q.T @ fit.trans, joints=fit.joints @ q, vertices=fit.vertices @ q
-    )
 
 
 def refine_with_segmentation(
@@ -545,17 +560,14 @@ def refine_with_segmentation(
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:
     """A prediction made in a crop's principal-axes frame (coordinates ``Q u``) back in the crop frame: the
     global rotation and the root turn by ``Q^T``; bone rotations are relative to their parents and do not."""
-    theta = pred.theta.copy()
-    theta[0] = matrix_to_axis_angle(q.T @ axis_angle_to_matrix(theta[0]))
     joints = None if pred.joints is None else pred.joints @ q  # rows: (Q^T j)^T
-    return CropPrediction(theta, pred.beta, q.T @ pred.trans, pred.p_hand, pred.p_right, joints, pred.fit_rms)
+    return dataclasses.replace(pred, theta=_turn_global(pred.theta, q.T), trans=q.T @ pred.trans, joints=joints)
 
 
-def encode(encoder: Infer, crops: list[np.ndarray]) -> list[CropPrediction]:
-    """The encoder on each crop turned into its principal-axes frame (:func:`canonical_crop`; one batch), the
+def encode(encoder: Infer, views: list[tuple[np.ndarray, np.ndarray]]) -> list[CropPrediction]:
+    """The encoder on principal-axes views ``(view, Q)`` of crops (:func:`side_views`; one batch), the
     predictions back in each crop's own frame. The encoder was trained on such views: hands lie alike in
     them, whatever their orientation in the scanner."""
-    views = [canonical_crop(c) for c in crops]
     batch = np.stack([v for v, _ in views])[:, None]
     outputs = encoder({"volume": np.ascontiguousarray(batch, dtype=np.float32)})
     return [from_principal_frame(decode_outputs(outputs, k), q) for k, (_, q) in enumerate(views)]
@@ -580,8 +592,7 @@ def _run(encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = No
     With a ``fitter`` (and an encoder that regresses joints) the predictions are fitted (:func:`fit_to_joints`),
     and for ``side="auto"`` the side logits and the fit residuals decide together (:data:`SIDE_RMS_WEIGHT`).
     """
-    crops = {"right": [crop], "left": [mirror_crop(crop)], "auto": [crop, mirror_crop(crop)]}[side]
-    preds = encode(encoder, crops)
+    preds = encode(encoder, side_views(crop, {"right": (False,), "left": (True,), "auto": (False, True)}[side]))
     if fitter is not None and preds[0].joints is not None:
         preds = [fit_to_joints(p, fitter, max_iter=12) for p in preds]
     if side != "auto":

@@ -47,8 +47,8 @@ def features(net: MriEncoder, views: list[np.ndarray], batch: int = 16) -> np.nd
 def hand_views(store: Store, n: int, rng: np.random.Generator) -> list[np.ndarray]:
     """``n`` principal-axes views of cached hands, half of them of the mirror image (a left hand)."""
     idx = rng.choice(np.flatnonzero(store.get("present") > 0), size=n, replace=n > store.n)
-    views = [store.principal(int(i))[0] for i in idx]
-    return [np.ascontiguousarray(v[:, ::-1]) if k % 2 else v for k, v in enumerate(views)]
+    views = [store.principal(int(i)) for i in idx]
+    return [(mri.mirror_view(*v) if k % 2 else v)[0] for k, v in enumerate(views)]
 
 
 def scan_views(n: int, seed: int) -> list[np.ndarray]:
@@ -62,7 +62,7 @@ def scan_views(n: int, seed: int) -> list[np.ndarray]:
     for k in tqdm(range(n), desc="scans", mininterval=10):
         sample = generate_sample(seed + k, SynthConfig())
         crop, _ = mri.encoder_input(Volume(sample.volume.data, sample.volume.affine))
-        views += [mri.canonical_crop(crop)[0], mri.canonical_crop(mri.mirror_crop(crop))[0]]
+        views += [v for v, _ in mri.side_views(crop, (False, True))]
     return views
 
 

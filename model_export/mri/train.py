@@ -100,9 +100,7 @@ def make_batch(
             crop = augment.intensity_jitter(crop, rng)
         is_right = 1.0
         if pres_all[i] > 0 and rng.random() < wrong_prob:
-            # canonical_crop(mirror_crop(c)) is canonical_crop(c) flipped along its second axis: mirroring
-            # keeps the first and third principal axes (and their third-moment signs) and negates the second.
-            crop, is_right = np.ascontiguousarray(crop[:, ::-1]), 0.0
+            crop, is_right = mri.mirror_view(crop, p)[0], 0.0
         crops.append(crop)
         rots.append(rot)
         betas.append(beta_all[i])

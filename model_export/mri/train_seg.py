@@ -100,10 +100,10 @@ def make_batch(
     :func:`soft_labels`)."""
     crops, targets = [], []
     for i in idx:
-        crop, lab = store.principal(int(i))[0], labels[i]
+        (crop, q), lab = store.principal(int(i)), labels[i]
         if augment_data:
-            if rng.random() < mirror_prob:  # the view of the mirror image: the second axis flipped
-                crop, lab = np.ascontiguousarray(crop[:, ::-1]), np.ascontiguousarray(lab[:, ::-1])
+            if rng.random() < mirror_prob:  # the view of the mirror image
+                crop, lab = mri.mirror_view(crop, q)[0], mri.mirror_view(lab, q)[0]
             crop = augment.intensity_jitter(crop, rng)
         crops.append(mri.box_downsample(crop, (downsample,) * 3))
         targets.append(soft_labels(lab, downsample))
