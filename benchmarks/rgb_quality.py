@@ -113,7 +113,7 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
     sampler = HandSampler(model, models.keypoint_map, NoiseModel())
     hands = sampler.sample(np.random.default_rng(seed), n, scene=True)
     camera = hands.camera
-    init = lift(hands.world_noisy, models.lift, ctx.fitter.frames)
+    init = lift(hands.world_noisy, hands.keypoints_px, camera, models.lift, ctx.fitter.frames)
     layer = ctx.fitter.layer
     sigma = ctx.fitter.priors.beta_sigma
     m: dict[str, list[float]] = {k: [] for k in ("root", "pa", "cam", "init_root", "px256", "beta", "beta1", "limit")}

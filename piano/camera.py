@@ -151,17 +151,20 @@ def solve_translation(
     """Translation ``t`` (mm) so that ``points + t`` project onto ``pixels`` in the least-squares sense.
 
     Linear in ``t`` (the projection equations multiplied by depth): ``fx (X + tx) = (u - cx)(Z + tz)`` and the
-    same for y. ``points [N, 3]`` (mm, camera axes), ``pixels [N, 2]``, optional ``weights [N]``.
+    same for y. ``points [..., N, 3]`` (mm, camera axes), ``pixels [..., N, 2]``, optional ``weights [..., N]``;
+    leading axes are independent problems, solved together (3x3 normal equations each). Returns ``[..., 3]``.
     """
     p = np.asarray(points, dtype=np.float64)
     uv = np.asarray(pixels, dtype=np.float64)
-    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
-    du, dv = uv[:, 0] - camera.cx, uv[:, 1] - camera.cy
-    zeros, ones = np.zeros(len(p)), np.ones(len(p))
-    a = np.concatenate([np.stack([camera.fx * ones, zeros, -du], 1), np.stack([zeros, camera.fy * ones, -dv], 1)])
-    b = np.concatenate([du * p[:, 2] - camera.fx * p[:, 0], dv * p[:, 2] - camera.fy * p[:, 1]])
-    sw = np.sqrt(np.concatenate([w, w]))
-    t, *_ = np.linalg.lstsq(a * sw[:, None], b * sw, rcond=None)
-    if t[2] + p[:, 2].min() <= 0:
+    w = np.broadcast_to(np.asarray(1.0 if weights is None else weights, dtype=np.float64), p.shape[:-1])
+    du, dv = uv[..., 0] - camera.cx, uv[..., 1] - camera.cy
+    zeros, ones = np.zeros_like(du), np.ones_like(du)
+    a = np.concatenate([np.stack([camera.fx * ones, zeros, -du], -1), np.stack([zeros, camera.fy * ones, -dv], -1)], -2)
+    b = np.concatenate([du * p[..., 2] - camera.fx * p[..., 0], dv * p[..., 2] - camera.fy * p[..., 1]], -1)
+    ww = np.concatenate([w, w], -1)
+    ata = np.einsum("...ki,...k,...kj->...ij", a, ww, a)
+    atb = np.einsum("...ki,...k,...k->...i", a, ww, b)
+    t = np.linalg.solve(ata, atb[..., None])[..., 0]
+    if np.any(t[..., 2] + p[..., 2].min(axis=-1) <= 0):
         raise InvalidInputError("the keypoints cannot be explained by a hand in front of the camera")
     return t

@@ -7,7 +7,8 @@ posed joints (and, when asked for, vertices); the priors are
 * ``beta / beta_sigma``: PIANO's file has no shape variances, so the spread is a setting (hundreds: one unit
   of beta moves a vertex by ~0.02 mm; see the model's SOURCE.md),
 * joint limits: a penalty on how far each anatomical angle leaves its range (per radian),
-* a weak pull of the anatomical angles toward the initial estimate (keeps poorly observed bones stable).
+* a weak pull of the anatomical angles toward the initial estimate (keeps poorly observed bones stable), and
+  optionally of beta toward the initial beta (when that comes from a learned estimate, as in the RGB path).
 
 The solver is a plain Levenberg-Marquardt loop. Its Jacobian is taken by forward differences in one
 batched forward pass of the layer per iteration (the joints-only forward makes this cheap): a hand takes
@@ -42,6 +43,7 @@ class Priors:
     beta_weight: float = 1.0
     limit_weight: float = 100.0  # per radian outside the range: 10 degrees out costs like ~17 mm
     init_weight: float = 2.0  # per radian away from the initial anatomical angles
+    init_beta_weight: float = 0.0  # per beta_sigma away from the initial beta
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,8 @@ class Fitter:
                 p.limit_weight * limit_excess(angles, self.limits).reshape(len(xs), -1),
                 p.init_weight * (angles - angles0).reshape(len(xs), -1),
             ]
+            if p.init_beta_weight and fit_shape:
+                prior.append(p.init_beta_weight * (xs[:, 60 : 60 + n_shape] - beta0 / sigma))
             return np.concatenate([data, *prior], axis=1)
 
         x, r, iterations = _levenberg_marquardt(residuals, x, free, max_iter)

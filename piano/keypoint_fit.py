@@ -30,7 +30,7 @@ from piano.keypoint_map import KeypointMap
 class KeypointFitWeights:
     """Data-term weights (per mm) and the fitter's iteration budget."""
 
-    w2d: float = 1.0
+    w2d: float = 0.7
     w3d: float = 0.2  # x and y (image-plane directions) of the metric keypoints
     w3d_depth: float = 0.3  # their depth component
     max_iter: int = 12

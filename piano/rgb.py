@@ -10,8 +10,9 @@ Steps per photo (models are called only through :class:`piano.runtime.Infer`, ba
    hand crops in one batch); none -> :class:`NoHandFoundError` (``no_hand_detected``);
 3. left hands are mirrored (x -> -x in the camera frame, ``u -> 2 cx - u`` in the image) and fitted as right
    hands, since PIANO is a right-hand model; results are mirrored back and carry ``mirror = diag(-1,1,1,1)``;
-4. the detector's metric keypoints, turned from the hand crop's viewing direction into camera axes, are lifted
-   to initial theta/beta by the learned regressor (:mod:`piano.keypoint_lift`, one batch for all hands);
+4. the detector's metric keypoints, turned from the hand crop's viewing direction into camera axes, and its 2D
+   keypoints are lifted to initial theta/beta by the learned regressor (:mod:`piano.keypoint_lift`: metric
+   keypoints plus their ray-fused version, one batch for all hands);
 5. least-squares refinement against the 2D and metric keypoints with joint-limit and beta priors
    (:mod:`piano.keypoint_fit`), which also places the hand in the camera;
 6. per hand: joints/vertices in ``camera_mm``, 2D keypoints, a z-buffered bone label image of the photo's
@@ -46,7 +47,11 @@ DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[1] / "models" / "rgb"
 PALM_FILE, LANDMARK_FILE = "palm_detection_full.onnx", "hand_landmark_full.onnx"
 LIFT_FILE, KEYPOINT_MAP_FILE = "keypoint_lift.onnx", "keypoint_map.json"
 REFERENCE_BOX_PX = 256.0  # reprojection errors are also reported scaled to a hand box of this size
-INIT_WEIGHT = 4.0  # per radian of anatomical angle away from the regressor's estimate
+# Pulls toward the regressor's estimate: per radian of anatomical angle, per prior sigma of beta. The regressor
+# has seen the 2D and the metric keypoints, so the fit mostly makes the hand project exactly onto the photo;
+# weights chosen on synthetic validation hands (seed 777, not the benchmark's), see rgb_quality.md.
+INIT_WEIGHT = 10.0
+INIT_BETA_WEIGHT = 4.0
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
 _FLIP = np.array([-1.0, 1.0, 1.0])
 
@@ -91,9 +96,9 @@ class RgbContext:
 
     def __init__(self, model: PianoModel, n_shape: int = 10, weights: KeypointFitWeights | None = None) -> None:
         self.model = model
-        # The regressor's angles are a good prior (about 7 degrees off on synthetic hands): pull towards them
-        # more firmly than the fitter's default, which is meant for well-observed 3D joints.
-        self.fitter = Fitter(model, n_shape, Priors(init_weight=INIT_WEIGHT))
+        # The regressor's estimate is a good prior (angles about 6 degrees off on synthetic hands): pull toward
+        # it more firmly than the fitter's default, which is meant for well-observed 3D joints.
+        self.fitter = Fitter(model, n_shape, Priors(init_weight=INIT_WEIGHT, init_beta_weight=INIT_BETA_WEIGHT))
         self.weights = weights or KeypointFitWeights()
         self.face_values = (model.vertex_bone[model.faces[:, 0]] + 1).astype(np.uint8)
         self.bone_edges = [(int(model.parents[j]), j) for j in range(1, len(model.parents))]
@@ -188,7 +193,9 @@ def predict(
 
     sides = [hand.side if side == "auto" else side for hand in hands]
     prepared = [_prepare(hand, camera, s) for hand, s in zip(hands, sides, strict=True)]
-    init = lift(np.stack([w for _, w in prepared]), models.lift, ctx.fitter.frames)
+    init = lift(
+        np.stack([w for _, w in prepared]), np.stack([kp for kp, _ in prepared]), camera, models.lift, ctx.fitter.frames
+    )
 
     results = []
     kmap = models.keypoint_map

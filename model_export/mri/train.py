@@ -303,8 +303,12 @@ def run_cli(
     args = make_parser().parse_args(argv)
     final = train_fn(args)
     if args.export:
-        command = f"python -m {module} " + " ".join(argv if argv is not None else sys.argv[1:])
-        export_fn(final, Path(args.export), command=command.strip())
+        command = (f"python -m {module} " + " ".join(argv if argv is not None else sys.argv[1:])).strip()
+        manifest = Path(args.export) / "manifest.json"
+        if args.resume and manifest.exists():  # a resumed run: record the whole chain of commands
+            before = json.loads(manifest.read_text()).get("training_command", "")
+            command = " && ".join(c for c in (before, command) if c)
+        export_fn(final, Path(args.export), command=command)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -78,19 +78,19 @@ def facing_rotations(rng: np.random.Generator, n: int, model: PianoModel, max_ti
     rest = model.joint_regressor @ model.template
     palm_normal = frames[5][:, 1]  # the index metacarpal's palmar axis = the palm normal of the rest pose
     along = rest[model.bone_joint[model.bone_names.index("pro3")]] - rest[0]
+    along = along - (along @ palm_normal) * palm_normal  # in the palm plane, so that base is a rotation
     along = along / np.linalg.norm(along)
     across = np.cross(along, palm_normal)
     base = np.stack([across, along, palm_normal], axis=0)  # maps model axes -> (x, y, z = palm normal)
-    out = np.empty((n, 3, 3))
-    for k in range(n):
-        flip = np.diag([1.0, -1.0, -1.0]) if rng.random() < 0.5 else np.eye(3)  # palm towards / away
-        spin = axis_angle_to_matrix(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]))
-        axis = rng.normal(size=3)
-        axis[2] = 0.0
-        axis /= np.linalg.norm(axis) + 1e-12
-        tilt = axis_angle_to_matrix(axis * np.radians(rng.uniform(0.0, max_tilt_deg)))
-        out[k] = tilt @ spin @ flip @ base
-    return out
+    flip = np.where(rng.random(n) < 0.5, -1.0, 1.0)  # palm towards / away: diag(1, flip, flip)
+    flips = np.zeros((n, 3, 3))
+    flips[:, 0, 0], flips[:, 1, 1], flips[:, 2, 2] = 1.0, flip, flip
+    spin = axis_angle_to_matrix(np.stack([np.zeros(n), np.zeros(n), rng.uniform(-np.pi, np.pi, n)], -1))
+    axis = rng.normal(size=(n, 3))
+    axis[:, 2] = 0.0
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True) + 1e-12
+    tilt = axis_angle_to_matrix(axis * np.radians(rng.uniform(0.0, max_tilt_deg, n))[:, None])
+    return tilt @ spin @ flips @ base
 
 
 class HandSampler:
@@ -104,15 +104,25 @@ class HandSampler:
         self.frames = bone_frames(model)
         self.limits = joint_limits_deg(model)
 
-    def sample(self, rng: np.random.Generator, n: int, *, scene: bool = False, spread: float = 1.0) -> SyntheticHands:
-        """``n`` hands; ``scene`` places them in front of a camera and adds noisy 2D keypoints."""
+    def sample(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        *,
+        scene: bool = False,
+        spread: float = 1.0,
+        max_tilt_deg: float = 60.0,
+        noise: NoiseModel | None = None,
+    ) -> SyntheticHands:
+        """``n`` hands; ``scene`` places them in front of a camera (palm or back towards it, tilted up to
+        ``max_tilt_deg``) and adds noisy 2D keypoints. ``noise`` overrides the sampler's noise model."""
         beta = rng.uniform(-1.0, 1.0, size=(n, 10)) * np.array(BETA_LIMIT)
         angles = sample_angles(rng, n, self.limits, spread=spread)
-        rot = facing_rotations(rng, n, self.model) if scene else random_rotations(rng, n)
+        rot = facing_rotations(rng, n, self.model, max_tilt_deg) if scene else random_rotations(rng, n)
         theta = angles_to_theta(self.frames, angles, matrix_to_axis_angle(rot))
         joints = self.layer(theta, beta, np.zeros((n, 3)), with_vertices=False).joints
         keypoints = self.kmap(joints)
-        nz = self.noise
+        nz = noise or self.noise
         scale = rng.normal(1.0, nz.sigma_scale, size=(n, 1, 1))
         centred = keypoints - keypoints.mean(axis=1, keepdims=True)
         jitter = rng.normal(size=keypoints.shape) * np.array([nz.sigma_xy, nz.sigma_xy, nz.sigma_z])
@@ -122,10 +132,10 @@ class HandSampler:
             beta=beta, angles=angles, theta=theta, joints=joints, keypoints=keypoints, world_noisy=world
         )
         if scene:
-            self._place(rng, hands)
+            self._place(rng, hands, nz)
         return hands
 
-    def _place(self, rng: np.random.Generator, hands: SyntheticHands) -> None:
+    def _place(self, rng: np.random.Generator, hands: SyntheticHands, noise: NoiseModel) -> None:
         camera = camera_for_image(1000, 750)
         n = len(hands.beta)
         depth = rng.uniform(250.0, 650.0, size=n)
@@ -138,5 +148,5 @@ class HandSampler:
         hands.trans = hands.joints[:, 0].copy()
         px = camera.project(hands.keypoints)
         box = (px.max(axis=1) - px.min(axis=1)).max(axis=1)
-        hands.keypoints_px = px + rng.normal(size=px.shape) * (self.noise.sigma_2d * box)[:, None, None]
+        hands.keypoints_px = px + rng.normal(size=px.shape) * (noise.sigma_2d * box)[:, None, None]
         hands.camera = camera

@@ -2,15 +2,18 @@
 
     python -m model_export.rgb.train_lift --out models/rgb/keypoint_lift.onnx
 
-Input: the detector's 21 metric keypoints of a right hand in the canonical palm frame
-(:func:`piano.keypoint_lift.canonicalize`), ``[N, 63]`` mm. Outputs: ``rot6d [N, 6]`` (global rotation in the
-palm frame), ``angles [N, 57]`` (anatomical angles of bones 1..19, radians), ``beta [N, 10]``.
+Input: the detector's 21 metric keypoints of a right hand and their ray-fused version, both in the canonical
+palm frame, plus the viewing direction (:func:`piano.keypoint_lift.lift_features`, ``[N, 129]``). Outputs:
+``rot6d [N, 6]`` (global rotation in the palm frame), ``angles [N, 57]`` (anatomical angles of bones 1..19,
+radians), ``beta [N, 10]``.
 
-A small MLP (63 -> 3 x 512 -> 73), trained in minutes on one CPU thread on freshly drawn synthetic hands
-(:mod:`model_export.rgb.synth_keypoints`, noise included) with losses on the angles, the 6D rotation,
-beta (in units of the prior's 300) and the root-relative joint positions through the PIANO layer. The
-manifest ``manifest.json`` next to it records the sha256, training command, date, settings and held-out
-metrics.
+A small MLP (129 -> 3 x 512 -> 73), trained on one CPU thread on freshly drawn synthetic hands in front of a
+camera (:mod:`model_export.rgb.synth_keypoints`) with losses on the angles, the 6D rotation, beta (in units of
+the prior's 300) and the root-relative joint positions through the PIANO layer. Each batch draws its own
+detector noise levels (:func:`train_noise`), around the benchmark's noise model on both sides, so the
+regressor is not tuned to one noise level and learns to weigh the metric and the 2D keypoints from how well
+they agree. The manifest ``manifest.json`` next to it records the sha256, training command, date, settings
+and held-out metrics.
 """
 
 from __future__ import annotations
@@ -29,28 +32,37 @@ import torch
 
 from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
 from piano.anatomy import bone_frames
-from piano.keypoint_lift import LIFT_ANGLES, LIFT_BETA, LIFT_INPUT, LIFT_ROT6D, canonicalize
+from piano.keypoint_lift import LIFT_ANGLES, LIFT_BETA, LIFT_INPUT, LIFT_ROT6D, N_FEATURES, lift_features
 from piano.keypoint_map import KeypointMap
 from piano.lbs import build_lbs_arrays, float_tables, piano_forward
 from piano.model import PianoModel
 from piano.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 
 MANIFEST_NAME = "manifest.json"
-VERSION = "1.0"
+VERSION = "2.0"
 BETA_SCALE = 300.0
-# Training noise: the committed regressor was trained with more depth noise (7 mm) than the benchmark's
-# default noise model assumes, for robustness.
-TRAIN_NOISE = NoiseModel(sigma_z=7.0)
 INPUT_SCALE = 100.0  # mm
+# Ranges of the per-batch detector noise (the benchmark's model, NoiseModel(), is 1.2% / 4 mm / 4 mm / 4%).
+NOISE_RANGES = {"sigma_2d": (0.006, 0.02), "sigma_xy": (2.5, 7.0), "sigma_z": (2.5, 8.0), "sigma_scale": (0.02, 0.06)}
+# Hands in photos are seen from any side; the benchmark's scenes tilt up to 60 degrees, training up to 80.
+TRAIN_TILT_DEG = 80.0
+
+
+def train_noise(rng: np.random.Generator) -> NoiseModel:
+    """A noise model drawn uniformly from :data:`NOISE_RANGES`."""
+    return NoiseModel(**{k: float(rng.uniform(lo, hi)) for k, (lo, hi) in NOISE_RANGES.items()})
 
 
 class LiftNet(torch.nn.Module):
-    """MLP from canonical keypoints (mm) to (rot6d, angles, beta)."""
+    """MLP from the lift features (:func:`piano.keypoint_lift.lift_features`) to (rot6d, angles, beta)."""
 
     def __init__(self, hidden: int = 512, depth: int = 3) -> None:
         super().__init__()
+        scale = torch.ones(N_FEATURES)
+        scale[:126] = 1.0 / INPUT_SCALE  # keypoints in mm; the view direction is a unit vector
+        self.register_buffer("scale", scale)
         layers: list[torch.nn.Module] = []
-        width = 63
+        width = N_FEATURES
         for _ in range(depth):
             layers += [torch.nn.Linear(width, hidden), torch.nn.SiLU()]
             width = hidden
@@ -62,24 +74,31 @@ class LiftNet(torch.nn.Module):
             self.head.bias[:6] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
 
     def forward(self, keypoints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        out = self.head(self.body(keypoints / INPUT_SCALE))
+        out = self.head(self.body(keypoints * self.scale))
         return out[:, :6], out[:, 6:63], out[:, 63:] * BETA_SCALE
 
 
 class Batches:
-    """Synthetic training batches: (input [B, 63], rot6d target, angles target, beta target) as tensors."""
+    """Synthetic training batches: (input [B, 129], rot6d target, angles target, beta target) as tensors.
 
-    def __init__(self, sampler: HandSampler, seed: int) -> None:
+    ``noise=None`` draws a noise model per batch (:func:`train_noise`); else every batch uses ``noise``.
+    """
+
+    def __init__(self, sampler: HandSampler, seed: int, noise: NoiseModel | None = None,
+                 max_tilt_deg: float = TRAIN_TILT_DEG) -> None:  # fmt: skip
         self.sampler = sampler
         self.rng = np.random.default_rng(seed)
+        self.noise = noise
+        self.max_tilt_deg = max_tilt_deg
 
     def draw(self, n: int) -> tuple[torch.Tensor, ...]:
-        hands = self.sampler.sample(self.rng, n)
-        local, frame = canonicalize(hands.world_noisy)
+        noise = self.noise or train_noise(self.rng)
+        hands = self.sampler.sample(self.rng, n, scene=True, max_tilt_deg=self.max_tilt_deg, noise=noise)
+        features, frame = lift_features(hands.world_noisy, hands.keypoints_px, hands.camera)
         r_global = axis_angle_to_matrix(hands.theta[:, 0])
         r_local = np.einsum("nji,njk->nik", frame, r_global)
         return (
-            torch.from_numpy(local.reshape(n, 63).astype(np.float32)),
+            torch.from_numpy(features),
             torch.from_numpy(matrix_to_rot6d(r_local).astype(np.float32)),
             torch.from_numpy(hands.angles.reshape(n, 57).astype(np.float32)),
             torch.from_numpy(hands.beta.astype(np.float32)),
@@ -124,14 +143,23 @@ def evaluate(net: LiftNet, batches: Batches, layer: JointsLayer, n: int = 4000) 
 
 
 def train(
-    model: PianoModel, kmap: KeypointMap, *, steps: int, batch: int, seed: int, log_every: int = 500, eval_n: int = 4000
+    model: PianoModel,
+    kmap: KeypointMap,
+    *,
+    steps: int,
+    batch: int,
+    seed: int,
+    hidden: int = 512,
+    depth: int = 3,
+    log_every: int = 500,
+    eval_n: int = 4000,
 ) -> tuple:
     torch.manual_seed(seed)
-    sampler = HandSampler(model, kmap, TRAIN_NOISE)
+    sampler = HandSampler(model, kmap)
     batches = Batches(sampler, seed)
-    held_out = Batches(sampler, seed + 1000)
+    held_out = Batches(sampler, seed + 1000, noise=NoiseModel(), max_tilt_deg=60.0)
     layer = JointsLayer(model)
-    net = LiftNet()
+    net = LiftNet(hidden, depth)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=steps, pct_start=max(0.05, 2.0 / steps))
     start = time.perf_counter()
@@ -164,7 +192,7 @@ def export(net: LiftNet, out: Path) -> None:
             return self.inner(keypoints)
 
     net.eval()
-    dummy = torch.zeros(2, 63)
+    dummy = torch.zeros(2, N_FEATURES)
     torch.onnx.export(
         Wrapped(net), (dummy,), str(out), input_names=[LIFT_INPUT], output_names=[LIFT_ROT6D, LIFT_ANGLES, LIFT_BETA],
         dynamic_axes={LIFT_INPUT: {0: "N"}, LIFT_ROT6D: {0: "N"}, LIFT_ANGLES: {0: "N"}, LIFT_BETA: {0: "N"}},
@@ -180,11 +208,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=6000)
     parser.add_argument("--batch", type=int, default=512)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hidden", type=int, default=512)
+    parser.add_argument("--depth", type=int, default=3)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     model = PianoModel.load(args.model)
     kmap = KeypointMap.load(args.keypoint_map)
-    net, metrics, seconds = train(model, kmap, steps=args.steps, batch=args.batch, seed=args.seed)
+    net, metrics, seconds = train(
+        model, kmap, steps=args.steps, batch=args.batch, seed=args.seed, hidden=args.hidden, depth=args.depth
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     export(net, args.out)
     data = args.out.read_bytes()
@@ -203,14 +235,20 @@ def main(argv: list[str] | None = None) -> None:
         "seed": args.seed,
         "keypoint_map": args.keypoint_map.name,
         "keypoint_map_sha256": hashlib.sha256(args.keypoint_map.read_bytes()).hexdigest(),
-        "noise": TRAIN_NOISE.__dict__,
-        "inputs": {LIFT_INPUT: "[N, 63] canonical palm-frame metric keypoints of a right hand, mm"},
+        "hidden": args.hidden,
+        "depth": args.depth,
+        "noise_ranges": NOISE_RANGES,
+        "max_tilt_deg": TRAIN_TILT_DEG,
+        "inputs": {
+            LIFT_INPUT: f"[N, {N_FEATURES}] piano.keypoint_lift.lift_features: palm-frame metric keypoints (63, mm), "
+            "ray-fused keypoints (63, mm), viewing direction (3)"
+        },
         "outputs": {
             LIFT_ROT6D: "[N, 6] global rotation in the palm frame (6D)",
             LIFT_ANGLES: "[N, 57] anatomical angles of bones 1..19, radians",
             LIFT_BETA: "[N, 10] PIANO shape",
         },
-        "metrics": {"heldout_synthetic_regressor_alone": {k: round(v, 4) for k, v in metrics.items()}},
+        "metrics": {"heldout_synthetic_regressor_alone_benchmark_noise": {k: round(v, 4) for k, v in metrics.items()}},
         "contains": "learned MLP weights only (no PIANO model data)",
     }
     args.out.with_name(MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")

@@ -8,8 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from model_export.rgb.synth_keypoints import HandSampler, NoiseModel, random_rotations
-from piano.keypoint_lift import lift
+from model_export.rgb.synth_keypoints import HandSampler, NoiseModel, facing_rotations, random_rotations
+from piano.anatomy import bone_frames
+from piano.keypoint_lift import N_FEATURES, lift
 from piano.keypoint_map import KeypointMap
 from piano.rgb import DEFAULT_MODELS_DIR
 from piano.runtime import OnnxModel
@@ -24,6 +25,16 @@ def test_random_rotations_are_rotations():
     r = random_rotations(np.random.default_rng(0), 50)
     assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-12)
     assert np.allclose(np.linalg.det(r), 1.0)
+
+
+def test_facing_rotations_show_palm_or_back_within_the_tilt(model):
+    normal = bone_frames(model)[5][:, 1]  # the rest palm normal (model axes)
+    for tilt in (0.0, 60.0):
+        r = facing_rotations(np.random.default_rng(3), 400, model, max_tilt_deg=tilt)
+        assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(r), 1.0)
+        angle = np.degrees(np.arccos(np.clip(np.abs(r @ normal)[:, 2], 0.0, 1.0)))  # palm normal vs optical axis
+        assert angle.max() <= tilt + 1e-6 and (tilt == 0.0 or angle.max() > 0.8 * tilt)
+        assert 0.35 < np.mean((r @ normal)[:, 2] > 0) < 0.65  # palm towards and away, about equally
 
 
 def test_sampler_scene_and_noise(model, kmap):
@@ -50,7 +61,7 @@ def test_tiny_training_exports_matching_onnx(model, kmap, tmp_path):
     assert all(np.isfinite(v) for v in metrics.values())
     path = tmp_path / "lift.onnx"
     train_lift.export(net, path)
-    x = torch.randn(5, 63) * 50
+    x = torch.randn(5, N_FEATURES) * 50
     with torch.no_grad():
         want = [t.numpy() for t in net(x)]
     got = OnnxModel(path, intra_threads=1)({"keypoints": x.numpy()})
@@ -63,14 +74,14 @@ def test_committed_regressor(model, kmap):
     manifest = json.loads(path.with_name("manifest.json").read_text())
     data = path.read_bytes()
     assert hashlib.sha256(data).hexdigest() == manifest["sha256"]
-    assert len(data) < 5_000_000
+    assert len(data) < 12_000_000
     assert (
         manifest["keypoint_map_sha256"]
         == hashlib.sha256((DEFAULT_MODELS_DIR / "keypoint_map.json").read_bytes()).hexdigest()
     )
     sampler = HandSampler(model, kmap)
-    hands = sampler.sample(np.random.default_rng(2024), 200)
-    init = lift(hands.world_noisy, OnnxModel(path, intra_threads=1), sampler.frames)
+    hands = sampler.sample(np.random.default_rng(2024), 200, scene=True)
+    init = lift(hands.world_noisy, hands.keypoints_px, hands.camera, OnnxModel(path, intra_threads=1), sampler.frames)
     joints = sampler.layer(init.theta, init.beta, np.zeros((200, 3)), with_vertices=False).joints
     err = np.linalg.norm((joints - joints[:, :1]) - (hands.joints - hands.joints[:, :1]), axis=-1).mean()
-    assert err < 12.0  # mm, the regressor alone on noisy metric keypoints (the fit refines it)
+    assert err < 8.0  # mm, the regressor alone on noisy keypoints (the fit refines it)

@@ -67,3 +67,17 @@ def test_solve_translation_exact():
     t = np.array([30.0, -15.0, 450.0])
     t_hat = solve_translation(pts, cam.project(pts + t), cam)
     assert np.allclose(t_hat, t, atol=1e-6)
+
+
+def test_solve_translation_batched_matches_single_and_refuses_behind_camera():
+    cam = camera_for_image(800, 600)
+    rng = np.random.default_rng(2)
+    pts = rng.normal(scale=40.0, size=(4, 21, 3))
+    t = np.stack([rng.uniform(-50, 50, 4), rng.uniform(-50, 50, 4), rng.uniform(300, 600, 4)], 1)
+    px = cam.project(pts + t[:, None]) + rng.normal(scale=2.0, size=(4, 21, 2))
+    batched = solve_translation(pts, px, cam)
+    assert batched.shape == (4, 3)
+    for k in range(4):
+        assert np.allclose(batched[k], solve_translation(pts[k], px[k], cam))
+    with pytest.raises(InvalidInputError):
+        solve_translation(pts[0] * [1, 1, 40], cam.project(pts[0] + t[0]), cam)

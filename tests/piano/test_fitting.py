@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from piano.errors import InvalidInputError
-from piano.fitting import Fitter
+from piano.fitting import Fitter, Priors
 from piano.lbs import NumpyPiano
 
 
@@ -69,3 +69,16 @@ def test_bad_targets(fitter):
         fitter.fit_joints(np.zeros((24, 3)))
     with pytest.raises(InvalidInputError):
         fitter.fit_joints(np.full((25, 3), np.nan))
+
+
+def test_beta_pulled_toward_its_initial_estimate_when_asked(model):
+    """With no data term, beta settles between the prior mean (0) and the initial beta, by the weights."""
+    beta0 = np.linspace(-300.0, 300.0, 10)
+
+    def no_data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.zeros((len(th), 1))
+
+    plain = Fitter(model).fit_parameters(no_data, beta=beta0)
+    pulled = Fitter(model, priors=Priors(init_beta_weight=2.0)).fit_parameters(no_data, beta=beta0)
+    assert np.allclose(plain.beta, 0.0, atol=1e-3)
+    assert np.allclose(pulled.beta, beta0 * 4.0 / 5.0, atol=1e-3)  # minimises (b/s)^2 + 2^2 (b/s - b0/s)^2

@@ -3,9 +3,10 @@ import pytest
 
 from piano.anatomy import angles_to_theta, sample_angles, theta_to_angles
 from piano.camera import camera_for_image
+from piano.errors import InvalidInputError
 from piano.fitting import Fitter
 from piano.keypoint_fit import fit_keypoints, reprojection_error_px
-from piano.keypoint_lift import canonicalize, palm_frame
+from piano.keypoint_lift import N_FEATURES, canonicalize, fuse_rays, lift_features, palm_frame
 from piano.keypoint_map import KeypointMap
 from piano.rgb import DEFAULT_MODELS_DIR, ray_rotation
 from piano.rotations import axis_angle_to_matrix
@@ -67,3 +68,25 @@ def test_ray_rotation():
         d = np.array(d) / np.linalg.norm(d)
         r = ray_rotation(d)
         assert np.allclose(r @ [0, 0, 1], d) and np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1)
+
+
+def test_ray_fusion_takes_image_position_from_pixels_and_depth_from_metric_keypoints(fitter, kmap):
+    cam = camera_for_image(1000, 750)
+    _, _, joints = _scene(fitter, kmap, 3)
+    kp3 = kmap(joints)
+    px = cam.project(kp3)
+    rng = np.random.default_rng(4)
+    noisy = kp3 - kp3.mean(0) + rng.normal(scale=[0.0, 0.0, 4.0], size=(21, 3))  # depth noise only
+    fused, view = fuse_rays(noisy[None], px[None], cam)
+    truth = kp3 - kp3.mean(0)
+    # exact pixels: each fused keypoint lies on its pixel's ray, so across the image it is right up to the
+    # depth error times the ray's slope (under 0.5 here), while the metric keypoints' depth error remains
+    assert np.allclose(cam.project(fused[0] + (kp3.mean(0) - truth.mean(0))), px, atol=2.0)
+    assert np.abs(fused[0, :, :2] - truth[:, :2]).max() < 0.5 * 4.0 * 4
+    assert np.allclose(view[0], kp3.mean(0) / np.linalg.norm(kp3.mean(0)), atol=0.01)
+    features, frame = lift_features(noisy[None], px[None], cam)
+    assert features.shape == (1, N_FEATURES) and features.dtype == np.float32
+    assert np.allclose(frame[0] @ frame[0].T, np.eye(3))
+    assert np.allclose(np.linalg.norm(features[0, 126:]), 1.0, atol=1e-5)
+    with pytest.raises(InvalidInputError):
+        fuse_rays(noisy[None], px[None, :20], cam)
