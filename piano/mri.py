@@ -58,9 +58,9 @@ _MIN_CONFIDENCE = 0.5
 # 1 up to the first value, falling linearly to 0 at the second. Calibrated on validation hands only by
 # `python -m model_export.mri.evaluate --calibrate` (95th and 99.5th percentile of their fit_rms; written to
 # models/mri/manifest.json "no_hand_calibration"). On its own this does not reject small brain images (the
-# encoder regresses skeletons for them that fit as well as a hard hand's, 6.8 to 8.6 mm): the encoder's "hand
+# encoder regresses skeletons for them that fit as well as a hard hand's, 6.2 to 7.9 mm): the encoder's "hand
 # present" logit does, refitted on head phantoms (model_export.mri.presence).
-FIT_RMS_PLAUSIBLE_MM = (6.05, 9.27)
+FIT_RMS_PLAUSIBLE_MM = (5.81, 10.0)
 
 
 @dataclass(frozen=True)
