@@ -7,13 +7,13 @@ palm frame, plus the viewing direction (:func:`piano.keypoint_lift.lift_features
 ``rot6d [N, 6]`` (global rotation in the palm frame), ``angles [N, 57]`` (anatomical angles of bones 1..19,
 radians), ``beta [N, 10]``.
 
-A small MLP (129 -> 3 x 512 -> 73), trained on one CPU thread on freshly drawn synthetic hands in front of a
-camera (:mod:`model_export.rgb.synth_keypoints`) with losses on the angles, the 6D rotation, beta (in units of
-the prior's 300) and the root-relative joint positions through the PIANO layer. Each batch draws its own
-detector noise levels (:func:`train_noise`), around the benchmark's noise model on both sides, so the
-regressor is not tuned to one noise level and learns to weigh the metric and the 2D keypoints from how well
-they agree. The manifest ``manifest.json`` next to it records the sha256, training command, date, settings
-and held-out metrics.
+An MLP (129 -> 3 x 1024 -> 73 by default), trained on one CPU thread (24000 steps: about 50 minutes) on
+freshly drawn synthetic hands in front of a camera (:mod:`model_export.rgb.synth_keypoints`) with losses on
+the angles, the 6D rotation, beta (in units of the prior's 300) and the root-relative joint positions through
+the PIANO layer. Each batch draws its own detector noise levels (:func:`train_noise`), around the benchmark's
+noise model on both sides, so the regressor is not tuned to one noise level and learns to weigh the metric and
+the 2D keypoints from how well they agree. The manifest ``manifest.json`` next to it records the sha256,
+training command, date, settings and held-out metrics.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class LiftNet(torch.nn.Module):
     def __init__(self, hidden: int = 512, depth: int = 3) -> None:
         super().__init__()
         scale = torch.ones(N_FEATURES)
-        scale[:126] = 1.0 / INPUT_SCALE  # keypoints in mm; the view direction is a unit vector
+        scale[:-3] = 1.0 / INPUT_SCALE  # keypoints in mm; the view direction (last 3) is a unit vector
         self.register_buffer("scale", scale)
         layers: list[torch.nn.Module] = []
         width = N_FEATURES
@@ -205,10 +205,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("models/rgb/keypoint_lift.onnx"))
     parser.add_argument("--keypoint-map", type=Path, default=Path("models/rgb/keypoint_map.json"))
     parser.add_argument("--model", type=Path, default=None, help="PIANO model file (default: $PIANO_MODEL)")
-    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--steps", type=int, default=24000)
     parser.add_argument("--batch", type=int, default=512)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--hidden", type=int, default=512)
+    parser.add_argument("--hidden", type=int, default=1024)
     parser.add_argument("--depth", type=int, default=3)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
