@@ -60,7 +60,7 @@ _MIN_CONFIDENCE = 0.5
 # models/mri/manifest.json "no_hand_calibration"). On its own this does not reject small brain images (the
 # encoder regresses skeletons for them that fit as well as a hard hand's, 6.2 to 7.9 mm): the encoder's "hand
 # present" logit does, refitted on head phantoms (model_export.mri.presence).
-FIT_RMS_PLAUSIBLE_MM = (5.81, 10.0)
+FIT_RMS_PLAUSIBLE_MM = (6.0, 9.93)
 
 
 @dataclass(frozen=True)
@@ -575,9 +575,10 @@ def encode(encoder: Infer, views: list[tuple[np.ndarray, np.ndarray]]) -> list[C
 
 # Side evidence: the difference of the "right hand" logits of the crop and its mirror image, plus this weight
 # times the difference of their skeleton fit residuals (mm): a left hand seen as it is gives joints no right
-# hand fits as well as its mirror image's. Chosen on the validation hands (116) for the committed encoder:
-# the logits alone pick the side for 77%, the residuals alone for 72%, both with weight 1 for 80%
-# (0.5: 78%, 2: 78%, 4: 75%).
+# hand fits as well as its mirror image's. The logit read-out is fitted to that difference
+# (model_export.mri.presence). Checked on 120 tuning scans (seeds 8000000-79, which only the "hand present"
+# refit also sees, and shifted 8500000-39; no evaluation scan) for the committed encoder: weight 0 picks
+# the side for 86% / 90% (normal / shifted), 0.5 for 88% / 90%, 1 for 89% / 90%, 2 for 89% / 85%.
 SIDE_RMS_WEIGHT = 1.0
 
 

@@ -34,7 +34,8 @@ _MIN_MASS_SHARE = 0.15
 # in voxels^2 (a box one voxel wide has 1/12), added to the solid's before comparing.
 BLUR_VAR_VOXELS = 1.0 / 12.0
 PROBABILITY_FLOOR = 0.05
-PALM_BONES = np.array([0, 1, 5, 9, 13, 17])  # carpal and the five metacarpals (official bone order)
+# The carpal bone and the five metacarpals, by official bone id (PianoModel.bone_names: 4 is met2, 5 pro2).
+PALM_BONES = np.array([0, 1, 4, 8, 12, 16])
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Refit the encoder's "hand present" logit on more kinds of scans without a hand, then export.
+"""Refit the encoder's "hand present" and "right hand" logits on frozen features, then export.
 
 ``python -m model_export.mri.presence --checkpoint artifacts/mri/run/final.pt`` (after
 :mod:`model_export.mri.train`).
@@ -12,6 +12,14 @@ and the crops the pipeline makes from whole synthetic scans (in their principal-
 against blobs and head phantoms
 (:func:`model_export.mri.data.head_crop`), the features computed once. Deterministic per seed.
 Validation: hands of the validation cache against negatives drawn with another seed.
+
+The side read-out is refitted for the decision the pipeline makes (:func:`piano.mri._run`): it compares a
+crop with its mirror image, so the evidence is the difference of the two views' logits, ``w . (f_mirror -
+f_plain)``. That difference is fitted directly, by logistic regression on the feature differences of cached
+hands and their mirror images (both orders), with no bias (it would cancel); the bias is set to 0. Why: the
+trainer sees one view at a time and only a fifth of them mirrored, and its read-out told a validation hand
+from its mirror image 84% of the time; fitted on the pairs, 89% (``--side-pairs 800``, frozen features of the
+committed encoder at 26000 steps).
 """
 
 from __future__ import annotations
@@ -101,6 +109,40 @@ def accuracy(x: np.ndarray, y: np.ndarray, w: np.ndarray, b: float) -> float:
     return float(np.mean(((x @ w + b) > 0) == (y > 0.5)))
 
 
+def view_pairs(net: MriEncoder, store: Store, idx: np.ndarray, chunk: int = 64) -> np.ndarray:
+    """``f(mirror image) - f(crop)`` ``[n, hidden]`` of cached hands (crops of right hands, as cached); in
+    chunks, so thousands of pairs do not hold thousands of float32 crops."""
+    out = []
+    for start in range(0, len(idx), chunk):
+        views = [store.principal(int(i)) for i in idx[start : start + chunk]]
+        mirrored = [mri.mirror_view(v, q)[0] for v, q in views]
+        out.append(features(net, mirrored) - features(net, [v for v, _ in views]))
+    return np.concatenate(out)
+
+
+def pair_accuracy(d: np.ndarray, w: np.ndarray) -> float:
+    """Share of pairs ``d = f(mirror) - f(right hand)`` the side evidence ``w . d`` gets right (negative)."""
+    return float(np.mean(d @ w < 0))
+
+
+def refit_side(
+    net: MriEncoder, store: Store, val_store: Store, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, dict]:
+    """Side read-out weights fitted on ``n`` cached hands' view pairs (see the module docstring) and a report."""
+    hands = np.flatnonzero(store.get("present") > 0)
+    d = view_pairs(net, store, rng.choice(hands, size=min(n, len(hands)), replace=False))
+    d_val = view_pairs(net, val_store, np.flatnonzero(val_store.get("present") > 0))
+    w0 = net.head_logits.weight[1].detach().double().numpy()
+    x = np.concatenate([d, -d])
+    y = np.r_[np.zeros(len(d)), np.ones(len(d))]
+    w, _ = fit_logistic(x, y, w0, 0.0, l2=1e-3)
+    report = {
+        "train_pairs": {"before": pair_accuracy(d, w0), "after": pair_accuracy(d, w), "n": len(d)},
+        "validation_pairs": {"before": pair_accuracy(d_val, w0), "after": pair_accuracy(d_val, w), "n": len(d_val)},
+    }
+    return w, report
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=Path("artifacts/mri/run/final.pt"))
@@ -112,6 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--negatives", type=int, default=1500)
     p.add_argument("--scans", type=int, default=120, help="whole synthetic scans through the pipeline's cropping")
     p.add_argument("--val-scans", type=int, default=30)
+    p.add_argument("--side-pairs", type=int, default=4000, help="cached hands for the side read-out (0: keep it)")
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--export", default="models/mri", help="where encoder.onnx + manifest go ('' to skip)")
     args = p.parse_args(argv)
@@ -146,10 +189,15 @@ def main(argv: list[str] | None = None) -> None:
             "n": len(x_val_scan),
         },
     }
-    print(json.dumps(report, indent=1))
     with torch.no_grad():
         head.weight[0] = torch.tensor(w, dtype=head.weight.dtype)
         head.bias[0] = b
+    if args.side_pairs > 0:
+        w_side, report["side"] = refit_side(net, store, val_store, args.side_pairs, rng)
+        with torch.no_grad():
+            head.weight[1] = torch.tensor(w_side, dtype=head.weight.dtype)
+            head.bias[1] = 0.0
+    print(json.dumps(report, indent=1))
     out = args.out or args.checkpoint.with_name(args.checkpoint.stem + "_presence.pt")
     torch.save(ckpt | {"net": net.state_dict(), "presence_refit": report | {"args": vars(args)}}, out)
     if args.export:

@@ -44,3 +44,36 @@ def test_features_are_the_last_hidden_layer() -> None:
         logits = net(torch.from_numpy(np.stack(views)[:, None]))[3].numpy()
     w, b = net.head_logits.weight.detach().numpy(), net.head_logits.bias.detach().numpy()
     np.testing.assert_allclose(f @ w.T + b, logits, atol=1e-5)
+
+
+class _Views:
+    """The two things refit_side asks of a Store: which items are hands, and their principal-axes views."""
+
+    def __init__(self, n: int) -> None:
+        self.views = []
+        for k in range(n):
+            view = np.random.default_rng(k).random((mri.GRID,) * 3, dtype=np.float32)
+            view[:, : 8 + 2 * k] += 2.0  # chirality: bright on one side along the axis a mirror image flips
+            self.views.append(view)
+
+    def get(self, key: str) -> np.ndarray:
+        assert key == "present"
+        return np.ones(len(self.views))
+
+    def principal(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.views[i], np.eye(3)
+
+
+def test_side_read_out_is_fitted_on_crop_and_mirror_image_pairs() -> None:
+    torch.manual_seed(0)
+    net = MriEncoder(mri.GRID, 4, 16, "fc").eval()
+    store = _Views(12)
+    d = presence.view_pairs(net, store, np.arange(12))
+    mirrored = [mri.mirror_view(v, np.eye(3))[0] for v in store.views]
+    np.testing.assert_allclose(d, presence.features(net, mirrored) - presence.features(net, store.views), atol=1e-5)
+    with torch.no_grad():
+        net.head_logits.weight[1] = torch.from_numpy(d.mean(axis=0).astype(np.float32))  # a start that gets it wrong
+    w, report = presence.refit_side(net, store, store, 12, np.random.default_rng(0))
+    # The pipeline calls the crop a right hand when the evidence w . (f_mirror - f_crop) is negative.
+    assert report["train_pairs"]["before"] < 0.5
+    assert report["train_pairs"]["after"] == presence.pair_accuracy(d, w) > 0.9

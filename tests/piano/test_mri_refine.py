@@ -8,10 +8,11 @@ import pytest
 from scipy import ndimage
 
 from piano import mri
+from piano.anatomy import angles_to_theta, bone_frames
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
 from piano.measurements import bone_volumes
-from piano.mri_refine import SegmentationFit, SolidMoments, segmentation_moments
+from piano.mri_refine import PALM_BONES, SegmentationFit, SolidMoments, segmentation_moments
 
 G, H = mri.GRID, mri.SPACING_MM
 
@@ -84,3 +85,23 @@ def test_fit_needs_a_palm(model) -> None:
     labels[30:34, 30:32, 30:32] = 4  # one distal phalanx only
     with pytest.raises(ValueError, match="palm"):
         SegmentationFit(model).fit(segmentation_moments(_probabilities(labels), H), np.zeros((20, 3)), np.zeros(10))
+
+
+def test_palm_bones_are_the_carpus_and_the_metacarpals(model) -> None:
+    assert [model.bone_names[b] for b in PALM_BONES] == ["carpal", "met1", "met2", "met3", "met4", "met5"]
+
+
+def test_rigid_start_places_the_palm_whatever_the_fingers_do(model) -> None:
+    # Fingers curled into a fist, palm turned far from the rest pose: the start must come from the palm alone.
+    angles = np.zeros((19, 3))
+    for b, name in enumerate(model.bone_names[1:], start=1):
+        if not name.startswith("met"):
+            angles[b - 1, 0] = np.radians(70.0)
+    theta = angles_to_theta(bone_frames(model), angles, np.array([0.3, 2.2, -0.6]))
+    trans = np.array([-15.0, 30.0, 5.0])
+    labels, joints = _crop_labels(model, theta, np.zeros(10), trans)
+    seg = segmentation_moments(_probabilities(labels), H)
+    start, root = SegmentationFit(model).rigid_start(seg, np.zeros((20, 3)), np.zeros(10))
+    placed = NumpyPiano(model, 10)(start[None], np.zeros((1, 10)), root[None]).joints[0]
+    palm_joints = [model.bone_joint[b] for b in PALM_BONES]
+    assert np.linalg.norm(placed[palm_joints] - joints[palm_joints], axis=1).max() < 2.0
