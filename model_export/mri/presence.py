@@ -115,14 +115,14 @@ def view_pairs(net: MriEncoder, store: Store, idx: np.ndarray, chunk: int = 64) 
     out = []
     for start in range(0, len(idx), chunk):
         views = [store.principal(int(i)) for i in idx[start : start + chunk]]
-        mirrored = [mri.mirror_view(v, q)[0] for v, q in views]
-        out.append(features(net, mirrored) - features(net, [v for v, _ in views]))
+        f = features(net, [mri.mirror_view(v, q)[0] for v, q in views] + [v for v, _ in views])
+        out.append(f[: len(views)] - f[len(views) :])
     return np.concatenate(out)
 
 
 def pair_accuracy(d: np.ndarray, w: np.ndarray) -> float:
     """Share of pairs ``d = f(mirror) - f(right hand)`` the side evidence ``w . d`` gets right (negative)."""
-    return float(np.mean(d @ w < 0))
+    return accuracy(d, np.zeros(len(d)), w, 0.0)
 
 
 def refit_side(
