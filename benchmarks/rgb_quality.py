@@ -27,6 +27,7 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
 from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles
 from piano.errors import NoHandFoundError
+from piano.fitting import Fitter
 from piano.keypoint_fit import fit_keypoints, reprojection_error_px
 from piano.keypoint_lift import lift
 from piano.lbs import NumpyPiano
@@ -116,14 +118,15 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
     init = lift(hands.world_noisy, hands.keypoints_px, camera, models.lift, ctx.fitter.frames)
     layer = ctx.fitter.layer
     sigma = ctx.fitter.priors.beta_sigma
-    m: dict[str, list[float]] = {k: [] for k in ("root", "pa", "cam", "init_root", "px256", "beta", "beta1", "limit")}
+    keys = ("root", "pa", "cam", "init_root", "px256", "limit", "data_only")
+    m: dict[str, list[float]] = {k: [] for k in keys}
+    rel = lambda j: j - j[0]  # noqa: E731
     beta_err = []
     t0 = time.perf_counter()
     for k in range(n):
         fit = fit_keypoints(ctx.fitter, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
                             init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
         true = hands.joints[k]
-        rel = lambda j: j - j[0]  # noqa: E731
         m["root"].append(float(np.linalg.norm(rel(fit.joints) - rel(true), axis=1).mean()))
         m["pa"].append(procrustes_error(fit.joints, true))
         m["cam"].append(float(np.linalg.norm(fit.joints - true, axis=1).mean()))
@@ -139,6 +142,14 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
         )
     seconds = time.perf_counter() - t0
     beta_err = np.array(beta_err)
+    # What the noisy keypoints alone pin down: the same fit started at the true hand, without the pull toward
+    # the start (so, near the truth, the maximum-likelihood hand under the fit's weights).
+    free = Fitter(model, priors=replace(ctx.fitter.priors, init_weight=0.0, init_beta_weight=0.0))
+    weights = replace(ctx.weights, max_iter=30)
+    for k in range(n):
+        fit = fit_keypoints(free, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
+                            hands.theta[k], hands.beta[k], weights)  # fmt: skip
+        m["data_only"].append(float(np.linalg.norm(rel(fit.joints) - rel(hands.joints[k]), axis=1).mean()))
     return {
         "n": n,
         "root_mm_mean": float(np.mean(m["root"])),
@@ -147,6 +158,7 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
         "cam_mm_mean": float(np.mean(m["cam"])),
         "cam_mm_median": float(np.median(m["cam"])),
         "init_root_mm_mean": float(np.mean(m["init_root"])),
+        "data_only_root_mm_mean": float(np.mean(m["data_only"])),
         "px256_mean": float(np.mean(m["px256"])),
         "beta_err_sigma_mean": beta_err.mean(axis=0),
         "beta_within_sigma": float((beta_err <= 1.0).mean()),
@@ -271,6 +283,8 @@ def main() -> None:
         f"| joints in the camera, mean (mm) | {syn['cam_mm_mean']:.2f} |",
         f"| joints in the camera, median (mm) | {syn['cam_mm_median']:.2f} |",
         f"| regressor alone (before refinement), root-aligned, mean (mm) | {syn['init_root_mm_mean']:.2f} |",
+        f"| keypoints alone: the fit started at the true hand without the regressor's prior, root-aligned, mean "
+        f"(mm) | {syn['data_only_root_mm_mean']:.2f} |",
         f"| reprojection at 256 px (px) | {syn['px256_mean']:.2f} |",
         f"| mean abs beta error / sigma, per component | {', '.join(f'{v:.2f}' for v in b)} |",
         f"| beta components within 1 sigma (all / beta0) | {syn['beta_within_sigma'] * 100:.0f}% / "
@@ -283,6 +297,11 @@ def main() -> None:
         f"rigidly aligned {syn['pa_mm_mean']:.2f} mm "
         f"({'met' if syn['pa_mm_mean'] <= TARGET_JOINT_MM else 'NOT met'}). Beta within the prior's spread (mean error "
         f"below one sigma in every component): {'met' if np.all(b < 1.0) else 'NOT met'}.",
+        "",
+        f"For scale: the same noisy keypoints, fitted from the true hand itself without the regressor's prior, give "
+        f"{syn['data_only_root_mm_mean']:.2f} mm root-aligned. Under this noise model the keypoints alone do not pin "
+        "a hand down to 3 mm; the pipeline's better result comes from the pose and shape prior the regressor "
+        "learned from the synthetic hands.",
         "",
         f"## Speed (target: p50 under {TARGET_SPEED_MS:g} ms for a 1-megapixel photo with one hand)",
         "",

@@ -7,7 +7,7 @@ palm frame, plus the viewing direction (:func:`piano.keypoint_lift.lift_features
 ``rot6d [N, 6]`` (global rotation in the palm frame), ``angles [N, 57]`` (anatomical angles of bones 1..19,
 radians), ``beta [N, 10]``.
 
-An MLP (129 -> 3 x 1024 -> 73 by default), trained on one CPU thread (24000 steps: about 50 minutes) on
+An MLP (129 -> 3 x 1024 -> 73 by default), trained on one CPU thread (48000 steps: about 100 minutes) on
 freshly drawn synthetic hands in front of a camera (:mod:`model_export.rgb.synth_keypoints`) with losses on
 the angles, the 6D rotation, beta (in units of the prior's 300) and the root-relative joint positions through
 the PIANO layer. Each batch draws its own detector noise levels (:func:`train_noise`), around the benchmark's
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("models/rgb/keypoint_lift.onnx"))
     parser.add_argument("--keypoint-map", type=Path, default=Path("models/rgb/keypoint_map.json"))
     parser.add_argument("--model", type=Path, default=None, help="PIANO model file (default: $PIANO_MODEL)")
-    parser.add_argument("--steps", type=int, default=24000)
+    parser.add_argument("--steps", type=int, default=48000)
     parser.add_argument("--batch", type=int, default=512)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--hidden", type=int, default=1024)
