@@ -179,6 +179,23 @@ def _timed(fn, repeats: int) -> tuple[list[float], list[float]]:
     return sorted(wall), sorted(cpu)
 
 
+def noise_sensitivity(models, model, ctx, n: int, seed: int, factors=(0.75, 0.5)) -> dict[float, float]:
+    """Root-aligned mean joint error (mm) of lift + fit with every term of the benchmark's noise scaled."""
+    base = NoiseModel()
+    errors = {}
+    for f in factors:
+        noise = NoiseModel(**{k: v * f for k, v in vars(base).items()})
+        hands = HandSampler(model, models.keypoint_map, noise).sample(np.random.default_rng(seed), n, scene=True)
+        init = lift(hands.world_noisy, hands.keypoints_px, hands.camera, models.lift, ctx.fitter.frames)
+        err = []
+        for k in range(n):
+            fit = fit_keypoints(ctx.fitter, models.keypoint_map, hands.camera, hands.keypoints_px[k],
+                                hands.world_noisy[k], init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
+            err.append(np.linalg.norm((fit.joints - fit.joints[0]) - (hands.joints[k] - hands.joints[k][0]), axis=1))
+        errors[f] = float(np.mean(err))
+    return errors
+
+
 def speed(models, model, ctx, photo: Path, repeats: int) -> dict:
     image = ImageOps.exif_transpose(Image.open(photo)).convert("RGB")
     w, h = image.size
@@ -224,6 +241,7 @@ def main() -> None:
     overlay_dir.mkdir(parents=True, exist_ok=True)
     rows = photo_rows(photos, models, model, ctx, ranges, overlay_dir)
     syn = synthetic(models, model, ctx, args.synthetic, args.seed)
+    sensitivity = noise_sensitivity(models, model, ctx, args.synthetic, args.seed)
     sp = speed(models, model, ctx, photos[-1], args.repeats)
 
     fitted = [r for r in rows if "px" in r]
@@ -302,6 +320,10 @@ def main() -> None:
         f"{syn['data_only_root_mm_mean']:.2f} mm root-aligned. Under this noise model the keypoints alone do not pin "
         "a hand down to 3 mm; the pipeline's better result comes from the pose and shape prior the regressor "
         "learned from the synthetic hands.",
+        "",
+        "With less detector noise (every noise term above scaled, same seed), root-aligned mean: "
+        + ", ".join([f"x1: {syn['root_mm_mean']:.2f} mm"] + [f"x{f:g}: {e:.2f} mm" for f, e in sensitivity.items()])
+        + ".",
         "",
         f"## Speed (target: p50 under {TARGET_SPEED_MS:g} ms for a 1-megapixel photo with one hand)",
         "",
