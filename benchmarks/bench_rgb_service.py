@@ -27,21 +27,20 @@ import datetime as dt
 import io
 import os
 import platform
-import re
 import sys
 import tempfile
 import time
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 import numpy as np
-from bench_service import ROOT, start_server
+from bench_service import ROOT, batch_stats, load_average, start_server
 from PIL import Image
 
 PHOTO = ROOT.parent / "shared" / "hand_photos" / "photo3.jpg"
 MODELS = ("rgb_palm", "rgb_landmarks", "rgb_lift")
+SERVER_KEYS = ("decode", "inference", "labels", "encode", "total")  # the server's timings_ms, in order
 TARGET_P50_MS = 100.0
 
 
@@ -55,18 +54,8 @@ def one_megapixel_jpeg(path: Path) -> tuple[bytes, tuple[int, int]]:
     return buffer.getvalue(), image.size
 
 
-def batch_stats(port: int) -> dict[str, tuple[float, float]]:
-    """(sum, count) of each RGB model's batch-size histogram from /metrics."""
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
-    stats = {}
-    for model in MODELS:
-        total = re.search(rf'piano_batch_size_sum\{{model="{model}"\}} ([0-9.e+]+)', text)
-        count = re.search(rf'piano_batch_size_count\{{model="{model}"\}} ([0-9.e+]+)', text)
-        stats[model] = (float(total.group(1)) if total else 0.0, float(count.group(1)) if count else 0.0)
-    return stats
-
-
-def mean_batches(before: dict, after: dict) -> dict[str, float]:
+def mean_batches(before: dict[str, tuple[float, float]], after: dict[str, tuple[float, float]]) -> dict[str, float]:
+    """Mean batch size of each model between two :func:`bench_service.batch_stats` readings."""
     out = {}
     for model in MODELS:
         n = after[model][1] - before[model][1]
@@ -112,9 +101,9 @@ async def post_photos(port: int, photo: bytes, clients: int, *, requests: int | 
 
 
 def measure(port: int, photo: bytes, clients: int, **kwargs) -> Round:
-    before = batch_stats(port)
+    before = {m: batch_stats(port, m) for m in MODELS}
     result = asyncio.run(post_photos(port, photo, clients, **kwargs))
-    result.batches = mean_batches(before, batch_stats(port))
+    result.batches = mean_batches(before, {m: batch_stats(port, m) for m in MODELS})
     return result
 
 
@@ -124,12 +113,7 @@ def pct(values: list[float], q: float) -> float:
 
 def server_medians(rounds: list[Round]) -> dict[str, float]:
     rows = [t for r in rounds for t in r.server_ms]
-    keys = ("decode", "inference", "labels", "encode", "total")
-    return {k: float(np.median([t[k] for t in rows if k in t])) for k in keys if any(k in t for t in rows)}
-
-
-def load_average() -> str:
-    return "/".join(f"{x:.1f}" for x in os.getloadavg())
+    return {k: float(np.median([t[k] for t in rows if k in t])) for k in SERVER_KEYS if any(k in t for t in rows)}
 
 
 def model_ms(path: Path, batch: int, repeats: int = 30) -> float:

@@ -166,13 +166,13 @@ async def load(
     return latencies, counts["ok"], counts["err"], health, server_ms
 
 
-def batch_stats(port: int) -> tuple[float, float]:
-    """(sum, count) of the layer's batch-size histogram from /metrics."""
+def batch_stats(port: int, model: str = "piano_layer") -> tuple[float, float]:
+    """(sum, count) of one model's batch-size histogram from /metrics (default: the PIANO layer's)."""
     import urllib.request
 
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
-    total = re.search(r'piano_batch_size_sum\{model="piano_layer"\} ([0-9.e+]+)', text)
-    count = re.search(r'piano_batch_size_count\{model="piano_layer"\} ([0-9.e+]+)', text)
+    total = re.search(rf'piano_batch_size_sum\{{model="{model}"\}} ([0-9.e+]+)', text)
+    count = re.search(rf'piano_batch_size_count\{{model="{model}"\}} ([0-9.e+]+)', text)
     return (float(total.group(1)) if total else 0.0), (float(count.group(1)) if count else 0.0)
 
 

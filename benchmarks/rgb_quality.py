@@ -111,6 +111,11 @@ def procrustes_error(pred: np.ndarray, true: np.ndarray) -> float:
     return float(np.linalg.norm(a @ r - b, axis=1).mean())
 
 
+def root_aligned_error(pred: np.ndarray, true: np.ndarray) -> float:
+    """Mean joint distance (mm) with both hands' root joints (carpal) put at the origin."""
+    return float(np.linalg.norm((pred - pred[0]) - (true - true[0]), axis=1).mean())
+
+
 def synthetic(models, model, ctx, n: int, seed: int) -> dict:
     sampler = HandSampler(model, models.keypoint_map, NoiseModel())
     hands = sampler.sample(np.random.default_rng(seed), n, scene=True)
@@ -120,18 +125,17 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
     sigma = ctx.fitter.priors.beta_sigma
     keys = ("root", "pa", "cam", "init_root", "px256", "limit", "data_only")
     m: dict[str, list[float]] = {k: [] for k in keys}
-    rel = lambda j: j - j[0]  # noqa: E731
     beta_err = []
     t0 = time.perf_counter()
     for k in range(n):
         fit = fit_keypoints(ctx.fitter, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
                             init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
         true = hands.joints[k]
-        m["root"].append(float(np.linalg.norm(rel(fit.joints) - rel(true), axis=1).mean()))
+        m["root"].append(root_aligned_error(fit.joints, true))
         m["pa"].append(procrustes_error(fit.joints, true))
         m["cam"].append(float(np.linalg.norm(fit.joints - true, axis=1).mean()))
         j0 = layer(init.theta[k][None], init.beta[k][None], with_vertices=False).joints[0]
-        m["init_root"].append(float(np.linalg.norm(rel(j0) - rel(true), axis=1).mean()))
+        m["init_root"].append(root_aligned_error(j0, true))
         px = hands.keypoints_px[k]
         box = float((px.max(0) - px.min(0)).max())
         m["px256"].append(float(reprojection_error_px(models.keypoint_map, camera, fit.joints, px).mean() * 256 / box))
@@ -149,7 +153,7 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
     for k in range(n):
         fit = fit_keypoints(free, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
                             hands.theta[k], hands.beta[k], weights)  # fmt: skip
-        m["data_only"].append(float(np.linalg.norm(rel(fit.joints) - rel(hands.joints[k]), axis=1).mean()))
+        m["data_only"].append(root_aligned_error(fit.joints, hands.joints[k]))
     return {
         "n": n,
         "root_mm_mean": float(np.mean(m["root"])),
@@ -191,7 +195,7 @@ def noise_sensitivity(models, model, ctx, n: int, seed: int, factors=(0.75, 0.5)
         for k in range(n):
             fit = fit_keypoints(ctx.fitter, models.keypoint_map, hands.camera, hands.keypoints_px[k],
                                 hands.world_noisy[k], init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
-            err.append(np.linalg.norm((fit.joints - fit.joints[0]) - (hands.joints[k] - hands.joints[k][0]), axis=1))
+            err.append(root_aligned_error(fit.joints, hands.joints[k]))
         errors[f] = float(np.mean(err))
     return errors
 
