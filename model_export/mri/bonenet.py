@@ -1,0 +1,234 @@
+"""The bone net: which voxels of a hand MRI are bone, on a fine (2 mm) grid around the encoder's estimate.
+
+The encoder places the hand to about a centimetre; the bones are narrower than that. This small fully
+convolutional network answers a local question the image can answer well (is this voxel inside a bone:
+dark cortex around marrow, within muscle and fat), on a grid fine enough for finger bones, and
+:mod:`piano.mri_bones` then fits PIANO to the answer. Which bone a voxel belongs to is left to that fit: it
+needs the whole hand's context, which the encoder and the skeleton already carry.
+
+Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.normalise`-d, any size divisible by 4); output
+``logits [B, 1, X, Y, Z]`` (bone where > 0).
+
+Train (``python -m model_export.mri.bonenet --export models/mri``; ``--out DIR``, ``--steps S``): samples are
+generated on the fly (:mod:`model_export.synth`, training ranges, 2 mm world-aligned grids, seeds from
+:data:`SEED_BASE`, never used by the encoder, its validation or the evaluation), in a worker process while
+the main process trains on one thread. Logs ``DIR/log.jsonl`` (loss) and ``DIR/val.jsonl`` (Dice at 0.5 on
+:data:`N_VAL` fixed validation samples, seeds from :data:`VAL_SEED`); checkpoints ``DIR/last.pt`` (``--resume``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from piano import mri
+
+SPACING_MM = 2.0
+PATCH = 64
+SEED_BASE = 20_000_000
+VAL_SEED = 21_000_000
+N_VAL = 24
+ONNX_NAME = "bonenet.onnx"
+MANIFEST_NAME = "bonenet.json"
+
+
+def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm3d(c_out), nn.ReLU(inplace=True))
+
+
+class BoneNet(nn.Module):
+    """A three-level 3D U-Net (widths ``w, 2w, 4w``), one output channel."""
+
+    def __init__(self, width: int = 8) -> None:
+        super().__init__()
+        w = width
+        self.enc0 = nn.Sequential(_conv(1, w), _conv(w, w))
+        self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))
+        self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w), _conv(4 * w, 4 * w))
+        self.up2 = nn.ConvTranspose3d(4 * w, 2 * w, 2, 2)
+        self.dec1 = _conv(4 * w, 2 * w)
+        self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
+        self.dec0 = _conv(2 * w, w)
+        self.head = nn.Conv3d(w, 1, 1)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        x0 = self.enc0(volume)
+        x1 = self.enc1(x0)
+        x2 = self.enc2(x1)
+        y1 = self.dec1(torch.cat([torch.relu(self.up2(x2)), x1], dim=1))
+        y0 = self.dec0(torch.cat([torch.relu(self.up1(y1)), x0], dim=1))
+        return self.head(y0)
+
+
+def make_sample(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(normalised image, bone mask) ``[PATCH]^3`` of synthetic scan ``seed``: a 2 mm grid whose centre lies
+    up to ~3 cm from the hand's (so patches show every part of the hand, and its edges).
+
+    The mask holds the distal radius and ulna too: they look like bone, and telling them from the carpus is
+    the fit's job (it only looks near the estimated hand), not a voxel classifier's."""
+    from model_export.synth import SynthConfig, generate_sample
+    from model_export.synth.forearm import rasterize_capsules
+    from model_export.synth.scanner import Grid
+
+    cfg = SynthConfig(
+        grid="training", train_spacing_mm=SPACING_MM, train_shape=(PATCH,) * 3, train_center_jitter_mm=20.0
+    )
+    s = generate_sample(seed, cfg)
+    labels = s.labels.copy()
+    rasterize_capsules(labels, Grid(labels.shape, s.volume.affine), list(s.forearm_bones))
+    if s.fov_mask is not None:
+        labels[~s.fov_mask] = 0
+    return mri.normalise(np.asarray(s.volume.data, dtype=np.float32)), (labels > 0).astype(np.float32)
+
+
+class _Stream(torch.utils.data.IterableDataset):
+    def __init__(self, start: int) -> None:
+        self.start = start
+
+    def __iter__(self):
+        seed = self.start
+        while True:
+            image, mask = make_sample(seed)
+            yield torch.from_numpy(image[None]), torch.from_numpy(mask[None])
+            seed += 1
+
+
+def loss_fn(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy (bone weighted x3: it is a few % of a patch) plus soft Dice."""
+    bce = F.binary_cross_entropy_with_logits(logits, mask, pos_weight=torch.tensor(3.0))
+    p = torch.sigmoid(logits)
+    dice = (2 * (p * mask).sum() + 1.0) / (p.sum() + mask.sum() + 1.0)
+    return bce + (1.0 - dice)
+
+
+def dice(logits: torch.Tensor, mask: torch.Tensor) -> float:
+    pred = (logits > 0).float()
+    return float((2 * (pred * mask).sum() + 1e-6) / (pred.sum() + mask.sum() + 1e-6))
+
+
+def validate(net: BoneNet, val: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    net.eval()
+    with torch.no_grad():
+        scores = [dice(net(torch.from_numpy(x[None, None])), torch.from_numpy(m[None, None])) for x, m in val]
+    net.train()
+    return float(np.mean(scores))
+
+
+def train(args: argparse.Namespace) -> Path:
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    net = BoneNet(args.width)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    step = 0
+    if args.resume and (out / "last.pt").exists():
+        state = torch.load(out / "last.pt", weights_only=False)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        step = state["step"]
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s / args.steps, 1.0))))
+    for _ in range(step):
+        sched.step()
+    val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
+    seeds = SEED_BASE + step * args.batch  # a resumed run goes on with new samples
+    loader = torch.utils.data.DataLoader(_Stream(seeds), batch_size=args.batch, num_workers=args.workers)
+    batches = iter(loader)
+    with open(out / "log.jsonl", "a") as log, open(out / "val.jsonl", "a") as vlog:
+        bar = tqdm(range(step, args.steps), desc="bonenet", mininterval=10, initial=step, total=args.steps)
+        running = []
+        for step in bar:
+            x, m = next(batches)
+            loss = loss_fn(net(x), m)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            running.append(loss.item())
+            if (step + 1) % args.log_every == 0:
+                log.write(json.dumps({"step": step + 1, "loss": float(np.mean(running)), "time": time.time()}) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{np.mean(running):.3f}")
+                running = []
+            if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
+                vlog.write(json.dumps({"step": step + 1, "dice": validate(net, val)}) + "\n")
+                vlog.flush()
+                torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "step": step + 1, "width": args.width},
+                           out / "last.pt")  # fmt: skip
+    return out / "last.pt"
+
+
+def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
+    """Write ``bonenet.onnx`` (dynamic batch and spatial axes) and ``bonenet.json`` (sha256, command, Dice)."""
+    state = torch.load(checkpoint, weights_only=False)
+    net = BoneNet(state["width"])
+    net.load_state_dict(state["net"])
+    net.eval()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / ONNX_NAME
+    dummy = torch.zeros(1, 1, 32, 32, 32)
+    axes = {0: "batch", 2: "x", 3: "y", 4: "z"}
+    torch.onnx.export(
+        net, (dummy,), str(path), input_names=["volume"], output_names=["logits"],
+        dynamic_axes={"volume": axes, "logits": axes}, opset_version=17, dynamo=False,
+    )  # fmt: skip
+    val_log = checkpoint.parent / "val.jsonl"
+    vals = [json.loads(line) for line in val_log.read_text().splitlines()] if val_log.exists() else []
+    from model_export.synth import GENERATOR_VERSION
+
+    manifest = {
+        "file": ONNX_NAME,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "spacing_mm": SPACING_MM,
+        "inputs": {"volume": ["batch", 1, "x", "y", "z"]},
+        "outputs": {"logits": ["batch", 1, "x", "y", "z"]},
+        "steps": state["step"],
+        "width": state["width"],
+        "generator_version": GENERATOR_VERSION,
+        "training_command": command,
+        "validation_dice": vals[-1]["dice"] if vals else None,
+        "date": dt.date.today().isoformat(),
+    }
+    (out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m model_export.mri.bonenet", description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="artifacts/mri/bonenet")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--width", type=int, default=8)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--log-every", type=int, default=25)
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--val-samples", type=int, default=N_VAL)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--export", default=None, help="folder to write bonenet.onnx and bonenet.json into")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    checkpoint = train(args)
+    if args.export:
+        command = "python -m model_export.mri.bonenet " + " ".join(sys.argv[1:] if argv is None else argv)
+        print(export(checkpoint, Path(args.export), command))
+
+
+if __name__ == "__main__":
+    main()

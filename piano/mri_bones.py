@@ -1,0 +1,318 @@
+"""Refinement of an MRI estimate on the image: PIANO fitted to the bone net's bone mask on a 2 mm grid.
+
+The encoder (:mod:`piano.mri`) places the hand to about a centimetre, a finger to a few; bones are narrower
+than that. The bone net (``models/mri/bonenet.onnx``, :mod:`model_export.mri.bonenet`) answers a local
+question on a grid fine enough for finger bones: which voxels are bone. This module then moves PIANO so its
+bone surfaces lie on that mask:
+
+* **surface term**: every (sampled) PIANO vertex should sit on the mask's boundary, i.e. at signed distance 0
+  (a distance field, so no correspondences and a smooth objective; clipped at :data:`SDF_CLIP_MM` so a
+  finger the mask does not show pulls no harder than a little);
+* **coverage term**: every mask boundary voxel near the hand should have a PIANO vertex on it (nearest-vertex
+  correspondences, refreshed each round); without it the surface term is content with two fingers on one;
+* **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so after the
+  first round each finger's bones are searched on a grid of flexion/abduction angles, proximal bone first
+  (a beam of :data:`BEAM`), against the mask minus what the other bones already explain.
+
+The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
+the start). Voxels outside the scan's field of view carry no evidence: there the distance field holds a
+constant, so cut-off bones keep the encoder's estimate.
+
+Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
+result (the world, or the world with x negated for a left hand, as in :mod:`piano.mri`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from piano.anatomy import angles_to_theta, theta_to_angles
+from piano.fitting import FitResult, Fitter, ParamResidual
+from piano.labels import rasterize_bones
+from piano.model import N_BONES, PianoModel
+from piano.rotations import axis_angle_to_matrix
+from piano.volume import Volume
+
+SPACING_MM = 2.0
+MARGIN_MM = 20.0
+SDF_CLIP_MM = 10.0
+# What a vertex outside the scan costs in the finger search (mm, as a distance): less than a miss inside the
+# scan, but not nothing, or fingers would escape the evidence by leaving the field of view. The fit's own
+# distance field is 0 there (no pull at the FOV's edge either way).
+OUTSIDE_FOV_MM = 4.0
+# Coverage correspondences farther than this (mm) from the current bones are left out, round by round:
+# the distal forearm is bone too, and it is not the hand's.
+COVERAGE_RADIUS_MM = (15.0, 10.0, 8.0, 6.0)
+LM_ITERATIONS = 8
+SURFACE_POINTS_EVERY = 2  # every 2nd PIANO vertex (1673 of 3345) in both terms
+MAX_COVERAGE_POINTS = 1200
+# Both terms weigh like this many millimetre residuals (the joint fit's 25 x 3), whatever their point counts.
+DATA_WEIGHT = 50.0
+BEAM = 3
+# The rounds (after the first, which settles the palm) that start with a finger search.
+SEARCH_ROUNDS = (1, 2)
+# A finger found by the search replaces the fitted one only when its cost is this much lower.
+SEARCH_GAIN = 0.8
+# Fingers by bone id (thumb: met1, pro1, dis1; fingers: pro, int, dis; the metacarpals move with the palm).
+FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
+
+
+def _deg_range(lo: float, hi: float, step: float) -> np.ndarray:
+    return np.radians(np.arange(lo, hi + 1e-6, step))
+
+
+# Per bone of a finger, proximal first: the (flexion, abduction) values searched (degrees, inside the joint
+# limits; the synthetic hands use all of them). Steps of 10-15 degrees put a fingertip within ~5 mm of any pose.
+_THUMB_SEARCH = (
+    (_deg_range(-20, 40, 10), _deg_range(-35, 35, 10)),
+    (_deg_range(-60, 60, 15), _deg_range(-45, 65, 15)),
+    (_deg_range(-45, 95, 15), _deg_range(-45, 25, 15)),
+)
+_FINGER_SEARCH = (
+    (_deg_range(-30, 100, 10), _deg_range(-25, 25, 10)),
+    (_deg_range(-20, 115, 10), _deg_range(-45, 45, 15)),
+    (_deg_range(-30, 80, 10), _deg_range(-30, 30, 15)),
+)
+
+
+def _search_grid(finger: tuple[int, ...]) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    grid = _THUMB_SEARCH if finger[0] == 1 else _FINGER_SEARCH
+    return [(bone, *values) for bone, values in zip(finger, grid, strict=True)]
+
+
+@dataclass(frozen=True)
+class BoneMap:
+    """The bone net's answer on a world-aligned grid: ``prob`` (bone probability), ``affine`` (voxel -> world
+    mm, axes world-aligned, spacing :data:`SPACING_MM`) and ``fov`` (voxel inside the scan)."""
+
+    prob: np.ndarray
+    affine: np.ndarray
+    fov: np.ndarray
+
+    @classmethod
+    def fov_of(cls, volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
+        """Which voxels of the grid ``(shape, affine)`` lie inside ``volume``'s field of view."""
+        ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1).reshape(-1, 3)
+        src = volume.world_to_voxel(ijk @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3])
+        return np.all((src >= -0.5) & (src <= np.array(volume.shape) - 0.5), axis=1).reshape(shape)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return (self.prob > 0.5) & self.fov
+
+    @property
+    def origin(self) -> np.ndarray:
+        return self.affine[:3, 3]
+
+    def edge(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """The boundary voxels of ``mask`` (default :attr:`mask`): bone voxels next to non-bone inside the scan
+        (where the field of view cuts a bone is no bone surface)."""
+        m = self.mask if mask is None else mask
+        return m & ~ndimage.binary_erosion(m | ~self.fov, border_value=1)
+
+    def signed_distance(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Signed distance (mm, > 0 outside bone) to the boundary of ``mask`` (default :attr:`mask`), clipped
+        to :data:`SDF_CLIP_MM`; 0 outside the scan."""
+        m = self.mask if mask is None else mask
+        outside = ndimage.distance_transform_edt(~m)
+        inside = ndimage.distance_transform_edt(m | ~self.fov)  # the FOV's edge is no boundary
+        sdf = np.clip((outside - inside) * SPACING_MM, -SDF_CLIP_MM, SDF_CLIP_MM).astype(np.float32)
+        sdf[~self.fov] = 0.0
+        return sdf
+
+    def boundary_distance(self, mask: np.ndarray) -> np.ndarray:
+        """Distance (mm) to :meth:`edge` of ``mask`` on either side, clipped as :meth:`signed_distance` (one
+        distance transform instead of two: enough where only its square counts), :data:`OUTSIDE_FOV_MM`
+        outside the scan."""
+        dist = ndimage.distance_transform_edt(~self.edge(mask)) * SPACING_MM
+        dist = np.minimum(dist, SDF_CLIP_MM).astype(np.float32)
+        dist[~self.fov] = OUTSIDE_FOV_MM
+        return dist
+
+    def sample(self, field: np.ndarray, world: np.ndarray) -> np.ndarray:
+        """``field`` trilinearly at world points ``[..., 3]`` (nearest edge value beyond the grid)."""
+        idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
+        return ndimage.map_coordinates(field, idx, order=1, mode="nearest").reshape(world.shape[:-1])
+
+
+def map_grid(vertices: np.ndarray, margin_mm: float = MARGIN_MM) -> tuple[tuple[int, int, int], np.ndarray]:
+    """The world-aligned :data:`SPACING_MM` grid (shape divisible by 4, as the bone net needs) around
+    ``vertices [V, 3]`` (world mm) plus a margin: ``(shape, affine)``."""
+    lo = vertices.min(axis=0) - margin_mm
+    size = np.ceil(((vertices.max(axis=0) + margin_mm - lo) / SPACING_MM + 1.0) / 4.0).astype(int) * 4
+    affine = np.diag([SPACING_MM, SPACING_MM, SPACING_MM, 1.0])
+    affine[:3, 3] = lo
+    return tuple(int(s) for s in size), affine
+
+
+class PosedPoints:
+    """Posed positions of a subset of PIANO vertices, several times cheaper than the whole layer.
+
+    Skinning is one bone per vertex, so a vertex is its rest position (template + shape) about its bone's
+    joint, turned by the bone's world rotation and carried to the bone's posed joint (from a joints-only
+    pass of the layer, which also applies ``trans``)."""
+
+    def __init__(self, model: PianoModel, fitter: Fitter, index: np.ndarray) -> None:
+        n = fitter.n_shape
+        self.layer = fitter.layer
+        bone_of = np.asarray(model.vertex_bone)
+        index = np.asarray(index)
+        self.index = index[np.argsort(bone_of[index], kind="stable")]  # grouped by bone: a product per bone
+        bones = bone_of[self.index]
+        self.runs = [(b, np.flatnonzero(bones == b)) for b in range(N_BONES)]
+        self.runs = [(b, slice(int(i[0]), int(i[-1]) + 1)) for b, i in self.runs if len(i)]
+        self.bone_joint = np.asarray(model.bone_joint)
+        self.rest = model.template[self.index].ravel()  # [S * 3]
+        self.rest_shape = model.shape_basis[:n, self.index].reshape(n, -1)  # [n, S * 3]
+        regressor = model.joint_regressor
+        self.joint_rest = (regressor @ model.template).ravel()  # [25 * 3]
+        self.joint_shape = np.einsum("jv,kvc->kjc", regressor, model.shape_basis[:n]).reshape(n, -1)
+        parent_joint = np.asarray(model.parents)[self.bone_joint]
+        joint_bone = np.asarray(model.joint_bone)
+        self.parent_bone = np.where(parent_joint >= 0, joint_bone[np.maximum(parent_joint, 0)], -1)
+
+    def __call__(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """``[B, S, 3]`` (vertices :attr:`index`, sorted by bone) for ``theta [B, 20, 3]``, ``beta [B, n]``,
+        ``trans [B, 3]``."""
+        k = len(theta)
+        local = axis_angle_to_matrix(np.asarray(theta, dtype=np.float64))
+        world = np.empty_like(local)
+        for b, p in enumerate(self.parent_bone):  # bones are in tree order
+            world[:, b] = local[:, b] if p < 0 else world[:, p] @ local[:, b]
+        posed_joints = self.layer(theta, beta, trans, with_vertices=False).joints  # [B, 25, 3]
+        rest = (self.rest + beta @ self.rest_shape).reshape(k, -1, 3)
+        joint_rest = (self.joint_rest + beta @ self.joint_shape).reshape(k, -1, 3)
+        out = np.empty_like(rest)
+        for b, run in self.runs:
+            j = self.bone_joint[b]
+            out[:, run] = (rest[:, run] - joint_rest[:, j, None]) @ np.swapaxes(world[:, b], 1, 2)
+            out[:, run] += posed_joints[:, j, None]
+        return out
+
+
+@dataclass(frozen=True)
+class BoneFitResult:
+    """A :class:`FitResult` in the layer frame plus how well the bones sit on the mask: ``surface_mm`` (mean
+    absolute signed distance of the visible vertices) and ``coverage`` (share of the mask's boundary voxels
+    near the hand within 2 voxels of a vertex)."""
+
+    fit: FitResult
+    surface_mm: float
+    coverage: float
+
+
+class BoneFit:
+    """Fits PIANO to a :class:`BoneMap` from an estimate; reusable per model."""
+
+    def __init__(self, model: PianoModel, fitter: Fitter | None = None) -> None:
+        self.model = model
+        self.fitter = fitter or Fitter(model, 10)
+        self.layer = self.fitter.layer
+        vertex_bone = np.asarray(model.vertex_bone)
+        self.points = PosedPoints(model, self.fitter, np.arange(0, len(vertex_bone), SURFACE_POINTS_EVERY))
+        self.bone_points = [
+            PosedPoints(model, self.fitter, np.flatnonzero(vertex_bone == b)[::SURFACE_POINTS_EVERY])
+            for b in range(N_BONES)
+        ]
+
+    def fit(
+        self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool
+    ) -> BoneFitResult:
+        """Fit from ``theta, beta, trans`` (layer frame; ``mirrored``: the layer frame is the world with x
+        negated)."""
+        sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+        mask = bones.mask
+        sdf = bones.signed_distance(mask)
+        edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin  # world
+        theta, beta, trans = (np.asarray(a, dtype=np.float64) for a in (theta, beta, trans))
+        rng = np.random.default_rng(0)
+        fit = None
+        for round_, radius in enumerate(COVERAGE_RADIUS_MM):
+            if round_ in SEARCH_ROUNDS:
+                theta = self.search_fingers(bones, mask, theta, beta, trans, sign)
+            world = self.points(theta[None], beta[None], trans[None])[0] * sign
+            dist, nearest = cKDTree(world).query(edge) if len(edge) else (np.zeros(0), np.zeros(0, int))
+            keep = np.flatnonzero(dist <= radius)
+            if len(keep) > MAX_COVERAGE_POINTS:
+                keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
+            residual = self._residual(bones, sdf, edge[keep], nearest[keep], sign)
+            fit = self.fitter.fit_parameters(residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS)
+            theta, beta, trans = fit.theta, fit.beta, fit.trans
+        assert fit is not None
+        return self.quality(bones, sdf, edge, fit, sign)
+
+    def _residual(
+        self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray
+    ) -> ParamResidual:
+        """The data term for :meth:`Fitter.fit_parameters`: signed distances of the sampled vertices
+        (:attr:`points`) and offsets of the mask boundary ``points`` (world) from their vertices ``corr``."""
+        w_surface = np.sqrt(DATA_WEIGHT / len(self.points.index))
+        w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
+
+        def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+            v = self.points(theta, beta, trans) * sign
+            surface = bones.sample(sdf, v)
+            cover = (v[:, corr] - points).reshape(len(v), -1)
+            return np.concatenate([w_surface * surface, w_cover * cover], axis=1)
+
+        return residual
+
+    def quality(
+        self, bones: BoneMap, sdf: np.ndarray, edge: np.ndarray, fit: FitResult, sign: np.ndarray
+    ) -> BoneFitResult:
+        world = fit.vertices * sign
+        visible = bones.sample(bones.fov.astype(np.float32), world) > 0.5
+        surface = float(np.abs(bones.sample(sdf, world[visible])).mean()) if visible.any() else float("inf")
+        coverage = 0.0
+        if len(edge):
+            dist, _ = cKDTree(world).query(edge)
+            near = dist <= COVERAGE_RADIUS_MM[0]
+            coverage = float(np.mean(dist[near] <= 2 * SPACING_MM)) if near.any() else 0.0
+        return BoneFitResult(fit, surface, coverage)
+
+    def search_fingers(
+        self, bones: BoneMap, mask: np.ndarray, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray,
+        sign: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept)."""
+        frames = self.fitter.frames
+        angles = theta_to_angles(frames, theta)
+        for finger in FINGERS:
+            world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
+            labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
+            others = ndimage.binary_dilation((labels > 0) & ~np.isin(labels - 1, finger))
+            field = bones.boundary_distance(mask & ~others)
+            beam = [(0.0, angles)]
+            for bone, flexion, abduction in _search_grid(finger):
+                candidates = []
+                for cost, a0 in beam:
+                    for f, b in [(a0[bone - 1, 0], a0[bone - 1, 1]), *itertools.product(flexion, abduction)]:
+                        a = a0.copy()
+                        a[bone - 1, :2] = f, b
+                        candidates.append((cost, a))
+                costs = np.array([c for c, _ in candidates]) + self._bone_cost(
+                    bones, field, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
+                )
+                beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
+            current = sum(
+                float(self._bone_cost(bones, field, angles[None], theta[0], beta, trans, sign, b)[0]) for b in finger
+            )
+            if beam[0][0] < SEARCH_GAIN * current:
+                angles = beam[0][1]
+        return angles_to_theta(frames, angles, theta[0])
+
+    def _bone_cost(
+        self, bones: BoneMap, field: np.ndarray, angles: np.ndarray, glob: np.ndarray, beta: np.ndarray,
+        trans: np.ndarray, sign: np.ndarray, bone: int,
+    ) -> np.ndarray:  # fmt: skip
+        """Mean squared distance ``field`` at ``bone``'s vertices, per candidate ``angles [K, 19, 3]``."""
+        k = len(angles)
+        theta = angles_to_theta(self.fitter.frames, angles, np.broadcast_to(glob, (k, 3)))
+        points = self.bone_points[bone]
+        world = points(theta, np.broadcast_to(beta, (k, len(beta))), np.broadcast_to(trans, (k, 3))) * sign
+        return np.mean(bones.sample(field, world) ** 2, axis=1)

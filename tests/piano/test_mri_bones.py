@@ -1,0 +1,118 @@
+"""The fit of PIANO onto a bone mask (piano.mri_bones): posed vertex subsets, the grid, distance fields, the
+field of view, and the fit itself on exact masks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piano.anatomy import angles_to_theta, theta_to_angles
+from piano.fitting import Fitter
+from piano.labels import rasterize_bones
+from piano.mri_bones import SPACING_MM, BoneFit, BoneMap, PosedPoints, map_grid
+from piano.volume import Volume
+
+
+@pytest.fixture(scope="module")
+def bone_fit(model) -> BoneFit:
+    return BoneFit(model, Fitter(model, 10))
+
+
+def test_posed_points_are_the_layer_vertices(model, bone_fit) -> None:
+    rng = np.random.default_rng(0)
+    theta = rng.normal(0, 0.4, (5, 20, 3))
+    beta = rng.normal(0, 300, (5, 10))
+    trans = rng.normal(0, 50, (5, 3))
+    index = rng.choice(3345, 400, replace=False)
+    points = PosedPoints(model, bone_fit.fitter, index)
+    assert sorted(points.index) == sorted(index)
+    want = bone_fit.fitter.layer(theta, beta, trans).vertices[:, points.index]
+    np.testing.assert_allclose(points(theta, beta, trans), want, atol=1e-9)
+
+
+def test_map_grid_covers_the_bones_with_a_margin() -> None:
+    verts = np.random.default_rng(1).uniform([-60, -30, 5], [70, 41, 33], (500, 3))
+    shape, affine = map_grid(verts, margin_mm=10.0)
+    assert all(n % 4 == 0 for n in shape)
+    np.testing.assert_allclose(affine[:3, :3], np.eye(3) * SPACING_MM)
+    ijk = (verts - affine[:3, 3]) / SPACING_MM
+    assert ijk.min() >= 10.0 / SPACING_MM - 1e-9
+    assert np.all(ijk.max(axis=0) <= np.array(shape) - 1 - 10.0 / SPACING_MM + 1e-9)
+
+
+def test_signed_distance_and_field_of_view() -> None:
+    shape = (40, 40, 40)
+    affine = np.diag([SPACING_MM] * 3 + [1.0])
+    mask = np.zeros(shape, bool)
+    mask[10:20, 10:20, 10:20] = True
+    fov = np.ones(shape, bool)
+    fov[:, :, 30:] = False
+    bones = BoneMap(mask.astype(np.float32), affine, fov)
+    sdf = bones.signed_distance()
+    assert sdf[15, 15, 15] < 0 < sdf[22, 15, 15]
+    assert sdf[22, 15, 15] == pytest.approx(3 * SPACING_MM)
+    assert np.all(sdf[:, :, 30:] == 0.0)  # no evidence outside the scan
+    assert np.all(bones.boundary_distance(mask)[:, :, 30:] == pytest.approx(4.0))
+    assert sdf.max() <= 10.0 and sdf.min() >= -10.0
+    world = np.array([[22.0, 15.0, 15.0]]) * SPACING_MM
+    assert bones.sample(sdf, world)[0] == pytest.approx(sdf[22, 15, 15])
+    # A bone cut by the field of view has no surface at the cut.
+    cut_mask = np.zeros(shape, bool)
+    cut_mask[10:20, 10:20, 24:30] = True
+    cut = BoneMap(cut_mask.astype(np.float32), affine, fov)
+    edge = cut.edge()
+    assert edge[15, 15, 24] and not edge[15, 15, 29] and edge[10, 15, 29]
+    assert cut.signed_distance()[15, 15, 29] <= -4 * SPACING_MM
+
+    # The field of view of a scan: voxels of the map grid inside the scan's own grid.
+    scan = Volume(np.zeros((20, 20, 20), np.int16), np.diag([2.0, 2.0, 3.0, 1.0]))
+    inside = BoneMap.fov_of(scan, shape, affine)
+    assert inside[0, 0, 0] and inside[19, 19, 29] and not inside[20, 0, 0] and not inside[0, 0, 30]
+
+
+def _true_map(model, verts: np.ndarray, fov_cut_z: float | None = None) -> BoneMap:
+    shape, affine = map_grid(verts)
+    mask = rasterize_bones(model, verts, shape, affine) > 0
+    fov = np.ones(shape, bool)
+    if fov_cut_z is not None:
+        z = affine[2, 3] + SPACING_MM * np.arange(shape[2])
+        fov[:, :, z > fov_cut_z] = False
+        mask &= fov
+    return BoneMap(mask.astype(np.float32), affine, fov)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_fit_finds_a_finger_bent_the_wrong_way(model, demo_poses, bone_fit, mirrored: bool) -> None:
+    theta = demo_poses[2].copy()
+    theta[0] = [0.3, 2.0, -0.5]
+    beta = np.linspace(-100, 200, 10)
+    trans = np.array([5.0, -20.0, 30.0])
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+    bones = _true_map(model, out.vertices[0] * sign)
+    frames = bone_fit.fitter.frames
+    angles = theta_to_angles(frames, theta)
+    angles[13 - 1, 0] += np.radians(60.0)  # pro4: the ring finger curled in
+    start = angles_to_theta(frames, angles, theta[0])
+    result = bone_fit.fit(bones, start, np.zeros(10), trans + np.array([2.0, 3.0, -2.0]), mirrored)
+    err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
+    assert err.mean() < 1.0 and err.max() < 3.0
+    assert result.surface_mm < 1.2 and result.coverage > 0.95
+
+
+def test_bones_outside_the_field_of_view_keep_the_start(model, demo_poses, bone_fit) -> None:
+    """A scan cut across the fingers says nothing about the fingertips: the fit must not drag them into the
+    bones it does see."""
+    theta = demo_poses[6].copy()
+    beta = np.zeros(10)
+    trans = np.zeros(3)
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    joints = out.joints[0]
+    cut = float(np.percentile(out.vertices[0][:, 2], 75))  # a quarter of the bones beyond the FOV (z)
+    bones = _true_map(model, out.vertices[0], fov_cut_z=cut)
+    result = bone_fit.fit(bones, theta, beta, trans + np.array([1.5, -1.5, 1.0]), False)
+    err = np.linalg.norm(result.fit.joints - joints, axis=1)
+    hidden = joints[:, 2] > cut + 10.0
+    assert hidden.any()
+    assert err[~hidden].mean() < 1.5
+    assert err[hidden].max() < 6.0
