@@ -4,9 +4,10 @@ Run: ``PIANO_MODEL=../shared/piano_model/PIANO_RIGHT_dict.pkl .venv/bin/python b
 (``--repeats N``, ``--threads T`` for onnxruntime). The scan is a synthetic T1 hand from
 ``model_export.synth`` with a fixed 384x384x128 matrix (generated once, cached under artifacts/), stored as a
 gzipped NIfTI, so every repeat does what a request does: decode the NIfTI bytes, find the hand, crop and
-resample, run the encoder (onnxruntime, both mirror images), the layer, the second centred pass, the label
-volume in the input grid and the GLB. Wall-clock p50/p90 over repeats after one warm-up; peak memory is the
-process's maximum resident set size (``ru_maxrss``: python, onnxruntime, the model and all buffers).
+resample, run the encoder (onnxruntime, both mirror images), the layer, the second centred pass, the
+refinement on the bone net's mask (when one is committed), the label volume in the input grid and the GLB.
+Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's maximum resident set size
+(``ru_maxrss``: python, onnxruntime, the model and all buffers).
 """
 
 from __future__ import annotations
@@ -47,12 +48,12 @@ def scan_bytes(cache: Path) -> bytes:
     return path.read_bytes()
 
 
-def run_once(raw: bytes, encoder, segnet, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
+def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
     times = {}
     t0 = time.perf_counter()
     volume = Volume.from_nifti(gzip.decompress(raw))
     t1 = time.perf_counter()
-    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet)
+    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet)
     t2 = time.perf_counter()
     labels = mri.label_volume(model, hand, volume.shape, volume.affine)
     t3 = time.perf_counter()
@@ -74,14 +75,20 @@ def main() -> None:
     model = PianoModel.load()
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
-    segnet = mri.load_segnet(intra_threads=args.threads) if mri.default_segnet_path().is_file() else None
+    bonenet = mri.load_bonenet(intra_threads=args.threads) if mri.default_bonenet_path().is_file() else None
     fitter = Fitter(model, 10)
-    run_once(raw, encoder, segnet, model, layer, fitter)  # warm-up
-    runs = [run_once(raw, encoder, segnet, model, layer, fitter) for _ in range(args.repeats)]
+    run_once(raw, encoder, bonenet, model, layer, fitter)  # warm-up
+    # Interleaved with and without the bone refinement, so both see the same machine load.
+    pairs = [
+        (run_once(raw, encoder, bonenet, model, layer, fitter), run_once(raw, encoder, None, model, layer, fitter))
+        for _ in range(args.repeats)
+    ]
+    runs, plain = [a for a, _ in pairs], [b for _, b in pairs]
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     keys = ["decode", "predict", "labels", "glb", "total"]
     p50 = {k: statistics.median(r[k] for r in runs) for k in keys}
     p90 = {k: float(np.percentile([r[k] for r in runs], 90)) for k in keys}
+    plain_p50 = statistics.median(r["total"] for r in plain)
     load = os.getloadavg()
     lines = [
         "# MRI inference benchmark",
@@ -96,16 +103,21 @@ def main() -> None:
         *[f"| {k} | {p50[k]:.3f} | {p90[k]:.3f} |" for k in keys],
         "",
         f"Peak resident memory of the whole process: {peak_mib:.0f} MiB (target < 2048). "
-        f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}.",
+        f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}."
+        + (
+            f" Without the bone refinement (same run, interleaved): total p50 {plain_p50:.3f} s."
+            if bonenet is not None
+            else ""
+        ),
         "",
         "`predict` = find the hand, crop/resample, the principal-axes views of the crop and its mirror image, "
         "the encoder on both, PIANO fitted to "
-        "both regressed skeletons (side), re-crop around the estimate, "
+        "both regressed skeletons (side), re-crop around the estimate, encoder on its principal-axes view, fit, "
         + (
-            "SegNet on the crop and its mirror image, PIANO fitted to each segmentation's bone moments (side), "
-            "a second SegNet pass on a re-centred crop when the bones sit off-centre, layer."
-            if segnet is not None
-            else "encoder on its principal-axes view, fit, layer (no SegNet committed)."
+            "the bone net on the scan resampled to 2 mm around the estimate, PIANO fitted onto the bone mask "
+            "(finger search, 4 rounds of Levenberg-Marquardt), layer."
+            if bonenet is not None
+            else "layer (no bone net committed)."
         )
         + " `labels` = the 20 bones rasterised in the "
         "384x384x128 input grid. `decode` = gunzip + NIfTI parse.",

@@ -17,7 +17,9 @@ Steps (each a public function so the service, the CLI, training and evaluation s
 4. :func:`decode` — 6D rotations to axis-angle, de-normalised beta and translation, mapped from the crop frame
    back to the input's world (for left hands the layer frame is the world with x negated:
    ``HandResult.mirror = diag(-1, 1, 1, 1)``).
-5. :func:`label_volume` — the posed bones rasterised in the input's own grid (:func:`piano.labels.rasterize_bones`).
+5. With a bone net, :func:`bone_map` and :class:`piano.mri_bones.BoneFit` — the image resampled to a 2 mm grid
+   around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched).
+6. :func:`label_volume` — the posed bones rasterised in the input's own grid (:func:`piano.labels.rasterize_bones`).
 
 Crop frame: origin at the grid centre, world axes (mirrored in x for mirrored crops), millimetres. The encoder
 predicts the root position divided by :data:`TRANS_SCALE_MM` and beta divided by :data:`BETA_SCALE`.
@@ -35,10 +37,11 @@ import numpy as np
 from scipy import ndimage
 
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
-from piano.fitting import FitResult, Fitter
+from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel
-from piano.mri_refine import SegmentationFit, segmentation_moments
+from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
+from piano.mri_bones import BoneFit, BoneMap, map_grid
 from piano.result import HandResult
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
@@ -93,6 +96,12 @@ def _downsampled(volume: Volume, target_mm: float) -> tuple[np.ndarray, np.ndarr
     shift = np.eye(4)
     shift[:3, 3] = [(f - 1) / 2.0 for f in factors]  # block centre in fine voxel indices
     return data, volume.affine @ shift @ scale
+
+
+def encoder_resolution(volume: Volume) -> Volume:
+    """``volume`` box-filtered to voxels of at most :data:`SPACING_MM`: what :func:`find_hand` and
+    :func:`encoder_input` would compute from it themselves (they leave such a volume as it is)."""
+    return Volume(*_downsampled(volume, SPACING_MM))
 
 
 def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
@@ -156,10 +165,12 @@ def crop_affine(center: np.ndarray, grid: int = GRID, spacing: float = SPACING_M
     return affine
 
 
-def resample(volume: Volume, affine: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+def resample(
+    volume: Volume, affine: np.ndarray, shape: tuple[int, int, int], background: float | None = None
+) -> np.ndarray:
     """Sample ``volume`` on the grid ``(shape, affine)``: box pre-filter to the target spacing, then trilinear.
 
-    Outside the input the value is the input's 1st percentile (its background), not zero, so that
+    Outside the input the value is ``background``, by default the input's 1st percentile, not zero, so that
     cropping at the FOV edge does not paint an artificial dark frame for int16 data with an offset.
     """
     target = float(np.min(np.linalg.norm(np.asarray(affine)[:3, :3], axis=0)))
@@ -168,7 +179,8 @@ def resample(volume: Volume, affine: np.ndarray, shape: tuple[int, int, int]) ->
         data = np.nan_to_num(data, nan=0.0, posinf=0.0, neginf=0.0)
     # Output voxel -> source (downsampled) voxel.
     m = np.linalg.inv(src_affine) @ np.asarray(affine, dtype=np.float64)
-    background = float(np.percentile(data[:: max(1, data.shape[0] // 32)], 1))
+    if background is None:
+        background = float(np.percentile(data[:: max(1, data.shape[0] // 32)], 1))
     return ndimage.affine_transform(
         data,
         m[:3, :3],
@@ -198,7 +210,7 @@ def encoder_input(volume: Volume, center: np.ndarray | None = None) -> tuple[np.
 
 
 VIEW = "principal_axes"
-"""How the encoder and the SegNet see a crop (:func:`canonical_crop`); their manifests must say the same."""
+"""How the encoder sees a crop (:func:`canonical_crop`); its manifest must say the same."""
 
 
 def principal_axes(crop: np.ndarray) -> np.ndarray:
@@ -368,8 +380,8 @@ def predict(
     recenter: bool = True,
     fitter: Fitter | None = None,
     refine: bool = True,
-    segnet: Infer | None = None,
-    seg_fit: SegmentationFit | None = None,
+    bonenet: Infer | None = None,
+    bone_fit: BoneFit | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -385,12 +397,9 @@ def predict(
         fitter: a prebuilt :class:`piano.fitting.Fitter` for ``refine``.
         refine: fit PIANO to the encoder's directly regressed joints (:func:`fit_to_joints`), for encoders
             that have them.
-        segnet: the SegNet (``{"volume": [n,1,g,g,g]} -> logits [n,21,g,g,g]``, see :func:`segment`). With
-            it, the final estimate is PIANO fitted to its bone segmentation (:func:`refine_with_segmentation`),
-            which also decides the side for ``side="auto"``; the encoder then only finds the hand, rejects
-            non-hands and centres the crop (and is the fallback if the segmentation cannot be fitted).
-        seg_fit: a prebuilt :class:`piano.mri_refine.SegmentationFit` for ``segnet`` (built from ``fitter``
-            when not given).
+        bonenet: the bone net (``{"volume": [1,1,X,Y,Z]} -> logits``, see :func:`bone_map`). With it, the
+            estimate is finally fitted to the image's bones on a 2 mm grid (:mod:`piano.mri_bones`).
+        bone_fit: a prebuilt :class:`piano.mri_bones.BoneFit` for ``bonenet``.
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``.
@@ -404,8 +413,9 @@ def predict(
     layer = layer or NumpyPiano(model, 10)
     if refine and fitter is None:
         fitter = Fitter(model, 10)
-    location = find_hand(volume)
-    crop, affine = encoder_input(volume, location.center)
+    coarse = encoder_resolution(volume)  # box-filtered once for hand finding and both encoder crops
+    location = find_hand(coarse)
+    crop, affine = encoder_input(coarse, location.center)
     mirrored, pred = _run(encoder, crop, side, fitter if refine else None)
     confidence = hand_confidence(pred)
     if confidence < _MIN_CONFIDENCE:
@@ -419,28 +429,32 @@ def predict(
         out = layer(theta[None], pred.beta[None], trans[None])
         verts = out.vertices[0] * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
         # The bounding box centre of the estimated bones: how the training crops were centred.
-        crop, affine = encoder_input(volume, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
-    refined = None
-    if segnet is not None:
-        seg_fit = seg_fit or SegmentationFit(model, fitter)
-        refined = refine_with_segmentation(segnet, volume, crop, affine, pred, side, seg_fit)
-    if refined is not None:
-        mirrored, pred, affine = refined
-    else:
-        p_hand = pred.p_hand  # the first pass saw both views (see _run)
-        (pred,) = encode(encoder, side_views(crop, (mirrored,)))
-        pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
-        if refine and pred.joints is not None:
-            pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
+        crop, affine = encoder_input(coarse, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
+    p_hand = pred.p_hand  # the first pass saw both views (see _run)
+    (pred,) = encode(encoder, side_views(crop, (mirrored,)))
+    pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
+    if refine and pred.joints is not None:
+        pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
     theta, trans = crop_to_layer_frame(pred, affine, mirrored)
-    out = layer(theta[None], pred.beta[None], trans[None])
+    beta = pred.beta
+    out = layer(theta[None], beta[None], trans[None])
     mirror = MIRROR.copy() if mirrored else np.eye(4)
     sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+    refinement = "joints"
+    bone_quality = {}
+    if bonenet is not None:
+        bone_fit = bone_fit or BoneFit(model, fitter)
+        fitted = bone_fit.fit(bone_map(bonenet, volume, out.vertices[0] * sign), theta, beta, trans, mirrored)
+        bone_quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
+        if fitted.surface_mm <= BONE_SURFACE_MAX_MM:
+            theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
+            out = layer(theta[None], beta[None], trans[None])
+            refinement = "bones"
     return [
         HandResult(
             side="left" if mirrored else "right",
             confidence=hand_confidence(pred),
-            beta=pred.beta,
+            beta=beta,
             theta=theta,
             translation_mm=trans,
             joints=out.joints[0] * sign,
@@ -451,110 +465,20 @@ def predict(
                 "p_right": pred.p_right,
                 "crop_affine": affine,
                 "foreground_ml": location.volume_ml,
-                "refinement": "segmentation" if refined is not None else "joints",
+                "refinement": refinement,
+                **bone_quality,
             },
         )
     ]
 
 
-def segment(segnet: Infer, crops: np.ndarray) -> np.ndarray:
-    """SegNet class probabilities ``[n, 21, g, g, g]`` (float32) of crops ``[n, G, G, G]`` (one model call),
-    on the crop grid box-downsampled by :data:`SEG_DOWNSAMPLE` (``g = G / SEG_DOWNSAMPLE``, same centre);
-    class 0 background, ``k`` bone ``k-1``."""
-    f = (SEG_DOWNSAMPLE,) * 3
-    x = np.stack([box_downsample(c, f) for c in crops])[:, None]
-    logits = np.asarray(segnet({"volume": np.ascontiguousarray(x, dtype=np.float32)})["logits"])
-    logits = logits - logits.max(axis=1, keepdims=True)
-    prob = np.exp(logits, dtype=np.float32)
-    prob /= prob.sum(axis=1, keepdims=True)
-    return prob
-
-
-# The SegNet segments the encoder crop box-downsampled by this factor (GRID / 2 = 32^3 voxels of 6 mm): on a
-# 2-core CPU the whole training budget buys 8x as many crops at half the resolution, and telling the fingers
-# apart is what needs them; the moments still place each bone to a fraction of a voxel.
-SEG_DOWNSAMPLE = 2
-# A segmentation PIANO cannot fit better than this (moment residual rms, mm) is not trusted: the encoder's
-# estimate is kept. Fits to the true bones of validation hands stay under 0.8 mm; for a given SegNet,
-# `python -m model_export.mri.evaluate --calibrate-segnet` prints the limit that minimises the validation
-# joint error (and writes it to its segnet.json).
-SEGMENTATION_RMS_MAX_MM = 1.0
-# Re-crop and segment again when the fitted bones' box centre is this far (mm) from the crop centre: the
-# SegNet was trained on crops centred on the bones' box (jitter 6 mm), and an encoder-centred crop can cut
-# fingertips off.
-RECROP_MM = 9.0
-
-
-def fit_segmentations(
-    segnet: Infer,
-    crop: np.ndarray,
-    sides: tuple[bool, ...],
-    seg_fit: SegmentationFit,
-    theta: np.ndarray | None = None,
-) -> list[tuple[float, bool, FitResult]]:
-    """``(residual rms mm, mirrored, fit)`` of a right PIANO hand fitted to the SegNet's segmentation of the
-    crop (``mirrored=False``) and/or of its mirror image (``True``), in the crop frame of each; crops whose
-    segmentation holds fewer than three palm bones are left out. Bones the segmentation misses keep their
-    rotations from ``theta`` (the encoder's estimate; default the rest pose).
-
-    Like the encoder, the SegNet sees each crop in its principal-axes frame (:func:`canonical_crop`); the fit
-    runs there and is turned back."""
-    views = side_views(crop, sides)
-    probs = segment(segnet, np.stack([v for v, _ in views]))
-    start = np.zeros((N_BONES, 3)) if theta is None else theta
-    fits = []
-    for mirrored, (_, q), prob in zip(sides, views, probs, strict=True):
-        try:
-            moments = segmentation_moments(prob, SPACING_MM * SEG_DOWNSAMPLE)
-            fit = seg_fit.fit(moments, _turn_global(start, q), np.zeros(10))
-        except ValueError:
-            continue
-        back = dataclasses.replace(
-            fit, theta=_turn_global(fit.theta, q.T), trans=q.T @ fit.trans, joints=fit.joints @ q,
-            vertices=fit.vertices @ q,
-        )  # fmt: skip
-        fits.append((fit.data_rms, mirrored, back))
-    return fits
-
-
-def refine_with_segmentation(
-    segnet: Infer,
-    volume: Volume,
-    crop: np.ndarray,
-    affine: np.ndarray,
-    pred: CropPrediction,
-    side: str,
-    seg_fit: SegmentationFit,
-) -> tuple[bool, CropPrediction, np.ndarray] | None:
-    """PIANO fitted to the SegNet's bones on ``crop``: ``(mirrored, prediction, crop affine)``, or ``None``.
-
-    The SegNet, like the encoder, segments right hands: for ``side="auto"`` it runs on the crop and on its
-    mirror image (one batch), a right PIANO hand is fitted to each segmentation, and the better fit (lower
-    residual, mm) decides the side. ``None`` when no segmentation holds three palm bones (the caller falls
-    back to the encoder's estimate), or when the best fit's residual exceeds :data:`SEGMENTATION_RMS_MAX_MM`.
-    """
-    sides = {"auto": (False, True), "right": (False,), "left": (True,)}[side]
-    best = None
-    for attempt in range(2):
-        fits = fit_segmentations(segnet, crop, sides, seg_fit, pred.theta)
-        if not fits:
-            return best
-        rms, mirrored, fit = min(fits, key=lambda f: f[0])
-        if rms > SEGMENTATION_RMS_MAX_MM:
-            return best
-        best = (
-            mirrored,
-            CropPrediction(fit.theta, fit.beta, fit.trans, pred.p_hand, pred.p_right, None, pred.fit_rms),
-            affine,
-        )
-        centre = (fit.vertices.min(axis=0) + fit.vertices.max(axis=0)) / 2.0
-        if attempt == 1 or np.linalg.norm(centre) <= RECROP_MM:
-            break
-        sides = (mirrored,)
-        crop, affine = encoder_input(
-            volume, crop_centre(affine) + centre * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
-        )
-    return best
+# A bone fit whose visible vertices lie farther than this (mean mm) from the bone net's boundaries is not
+# trusted: the estimate before it is kept (a bone net that misreads a contrast marks soft tissue as bone, and
+# no hand fits that). `python -m model_export.mri.evaluate --calibrate-bones 32` prints the limit with the
+# lowest mean joint error on tuning scans (seeds 8000000-31 and shifted 8500000-15, never evaluated) and
+# stores it in bonenet.json: for the committed bone net 2.3 mm (36 of 48 fits trusted; mean joint error
+# 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.6 mm at the limit).
+BONE_SURFACE_MAX_MM = 2.3
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:
@@ -620,9 +544,37 @@ def default_encoder_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "mri" / "encoder.onnx"
 
 
-def default_segnet_path() -> Path:
-    """The committed SegNet: ``models/mri/segnet.onnx`` (next to its ``segnet.json``)."""
-    return default_encoder_path().with_name("segnet.onnx")
+def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray) -> BoneMap:
+    """The bone net on ``volume`` resampled (:func:`resample`, :func:`normalise`) to the 2 mm grid around the
+    estimated bones ``vertices [V, 3]`` (world mm; :func:`piano.mri_bones.map_grid`)."""
+    shape, affine = map_grid(vertices)
+    lo = affine[:3, 3]
+    # Only the map's region is box-filtered (not the whole scan), padded with the whole scan's background.
+    try:
+        region = volume.crop_world(lo, lo + BONE_SPACING_MM * (np.array(shape) - 1), margin_mm=2 * BONE_SPACING_MM)
+    except InvalidInputError:  # the map lies outside the scan: nothing to see, and nothing to crop
+        region = volume
+    step = tuple(max(1, n // 48) for n in volume.shape)
+    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
+    image = normalise(resample(region, affine, shape, background=background))
+    logits = np.asarray(bonenet({"volume": np.ascontiguousarray(image[None, None], dtype=np.float32)})["logits"])
+    prob = _sigmoid(logits[0, 0].astype(np.float64)).astype(np.float32)
+    return BoneMap(prob, affine, BoneMap.fov_of(volume, shape, affine))
+
+
+def default_bonenet_path() -> Path:
+    """The committed bone net: ``models/mri/bonenet.onnx`` (next to its ``bonenet.json``)."""
+    return default_encoder_path().with_name("bonenet.onnx")
+
+
+def load_bonenet(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
+    """Open the MRI bone net; with ``verify``, check its sha256 against ``bonenet.json`` beside it.
+
+    Raises:
+        ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
+    """
+    path = Path(path) if path is not None else default_bonenet_path()
+    return _load_checked(path, path.with_name("bonenet.json"), intra_threads, verify, view=None)
 
 
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
@@ -635,23 +587,9 @@ def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, veri
     return _load_checked(path, path.with_name("manifest.json"), intra_threads, verify)
 
 
-def load_segnet(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
-    """Open the MRI SegNet; with ``verify``, check its sha256 against ``segnet.json`` beside it.
-
-    Raises:
-        ModelRuntimeError: missing file, checksum mismatch, a file onnxruntime cannot load, or a SegNet
-            for another grid than ``GRID / SEG_DOWNSAMPLE``.
-    """
-    path = Path(path) if path is not None else default_segnet_path()
-    session = _load_checked(path, path.with_name("segnet.json"), intra_threads, verify)
-    g = GRID // SEG_DOWNSAMPLE
-    shape = session.session.get_inputs()[0].shape
-    if list(shape[1:]) != [1, g, g, g]:
-        raise ModelRuntimeError(f"{path} takes volumes of {shape[1:]}, not the [1, {g}, {g}, {g}] this pipeline makes")
-    return session
-
-
-def _load_checked(path: Path, manifest_path: Path, intra_threads: int, verify: bool) -> OnnxModel:
+def _load_checked(
+    path: Path, manifest_path: Path, intra_threads: int, verify: bool, view: str | None = VIEW
+) -> OnnxModel:
     if not path.is_file():
         raise ModelRuntimeError(f"MRI model not found: {path}")
     if verify and manifest_path.is_file():
@@ -659,7 +597,7 @@ def _load_checked(path: Path, manifest_path: Path, intra_threads: int, verify: b
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         if manifest.get("file") == path.name and manifest.get("sha256") != digest:
             raise ModelRuntimeError(f"{path} does not match the sha256 in {manifest_path}")
-        if manifest.get("view", "world_axes") != VIEW:
+        if view is not None and manifest.get("view", "world_axes") != view:
             raise ModelRuntimeError(
                 f"{path} was trained on {manifest.get('view', 'world_axes')} crops, this pipeline shows it {VIEW} "
                 "views (see piano.mri.canonical_crop): train it again with model_export.mri"
@@ -690,7 +628,7 @@ def process_file(
     side: str = "auto",
     layer: NumpyPiano | None = None,
     fitter: Fitter | None = None,
-    segnet: Infer | None = None,
+    bonenet: Infer | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``.
 
@@ -710,7 +648,7 @@ def process_file(
     t0 = time.perf_counter()
     volume = Volume.from_nifti(path)
     try:
-        (hand,) = predict(volume, encoder, model, side=side, layer=layer, fitter=fitter, segnet=segnet)
+        (hand,) = predict(volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet)
     except NoHandFoundError as exc:
         record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))

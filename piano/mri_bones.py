@@ -12,7 +12,7 @@ bone surfaces lie on that mask:
   correspondences, refreshed each round); without it the surface term is content with two fingers on one;
 * **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so after the
   first round each finger's bones are searched on a grid of flexion/abduction angles, proximal bone first
-  (a beam of :data:`BEAM`), against the mask minus what the other bones already explain.
+  (a beam of :data:`BEAM`); bone that the other bones already explain counts as a miss.
 
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
 the start). Voxels outside the scan's field of view carry no evidence: there the distance field holds a
@@ -58,6 +58,11 @@ BEAM = 3
 SEARCH_ROUNDS = (1, 2)
 # A finger found by the search replaces the fitted one only when its cost is this much lower.
 SEARCH_GAIN = 0.8
+# How far (voxels) around the other bones the search treats bone as theirs. A finger should not lie along a
+# neighbour's surface either. On 48 tuning scans 2, 3 and 5 voxels fit alike (12.6-12.7 mm), as well as taking
+# the other bones' voxels out of the mask and recomputing the distance field for each finger (12.6 mm), which
+# costs five distance transforms more per search.
+PENALTY_DILATION = 3
 # Fingers by bone id (thumb: met1, pro1, dis1; fingers: pro, int, dis; the metacarpals move with the palm).
 FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
 
@@ -97,9 +102,14 @@ class BoneMap:
     @classmethod
     def fov_of(cls, volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
         """Which voxels of the grid ``(shape, affine)`` lie inside ``volume``'s field of view."""
-        ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1).reshape(-1, 3)
-        src = volume.world_to_voxel(ijk @ np.asarray(affine)[:3, :3].T + np.asarray(affine)[:3, 3])
-        return np.all((src >= -0.5) & (src <= np.array(volume.shape) - 0.5), axis=1).reshape(shape)
+        m = np.linalg.inv(volume.affine) @ np.asarray(affine, dtype=np.float64)  # grid voxel -> scan voxel
+        ramps = [np.arange(n, dtype=np.float32) for n in shape]
+        inside = np.ones(shape, bool)
+        for axis, size in enumerate(volume.shape):  # one scan axis at a time, as separable ramps
+            src = (m[axis, 3] + m[axis, 0] * ramps[0][:, None, None] + m[axis, 1] * ramps[1][None, :, None]
+                   + m[axis, 2] * ramps[2][None, None, :])  # fmt: skip
+            inside &= (src >= -0.5) & (src <= size - 0.5)
+        return inside
 
     @property
     def mask(self) -> np.ndarray:
@@ -282,11 +292,16 @@ class BoneFit:
         """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept)."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
+        field = bones.boundary_distance(mask)
+        labels = None
         for finger in FINGERS:
-            world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
-            labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
-            others = ndimage.binary_dilation((labels > 0) & ~np.isin(labels - 1, finger))
-            field = bones.boundary_distance(mask & ~others)
+            if labels is None:  # the current bones, to leave what they explain out (again after a change)
+                world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
+                labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
+            # Bone that the other bones already explain costs this finger as much as a miss.
+            others = (labels > 0) & ~np.isin(labels - 1, finger)
+            others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
+            free = np.where(others & mask, np.float32(SDF_CLIP_MM), field)
             beam = [(0.0, angles)]
             for bone, flexion, abduction in _search_grid(finger):
                 candidates = []
@@ -296,14 +311,14 @@ class BoneFit:
                         a[bone - 1, :2] = f, b
                         candidates.append((cost, a))
                 costs = np.array([c for c, _ in candidates]) + self._bone_cost(
-                    bones, field, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
+                    bones, free, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
                 )
                 beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
             current = sum(
-                float(self._bone_cost(bones, field, angles[None], theta[0], beta, trans, sign, b)[0]) for b in finger
+                float(self._bone_cost(bones, free, angles[None], theta[0], beta, trans, sign, b)[0]) for b in finger
             )
             if beam[0][0] < SEARCH_GAIN * current:
-                angles = beam[0][1]
+                angles, labels = beam[0][1], None
         return angles_to_theta(frames, angles, theta[0])
 
     def _bone_cost(

@@ -26,8 +26,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--side", choices=["auto", "left", "right"], default="auto")
     p.add_argument("--encoder", type=Path, default=None, help="ONNX encoder (default: the committed one)")
-    p.add_argument("--segnet", type=Path, default=None, help="ONNX SegNet (default: the committed one, if any)")
-    p.add_argument("--no-segnet", action="store_true", help="skip the segmentation refinement")
+    p.add_argument("--bonenet", type=Path, default=None, help="ONNX bone net (default: the committed one, if any)")
+    p.add_argument("--no-bonenet", action="store_true", help="skip the refinement on the image's bones")
     p.add_argument("--model", type=Path, default=None, help="PIANO model file (default: $PIANO_MODEL / cache)")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.set_defaults(func=run)
@@ -58,16 +58,16 @@ def run(args: argparse.Namespace) -> int:
     layer = NumpyPiano(model, 10)
     fitter = Fitter(model, 10)
     encoder = mri.load_encoder(args.encoder, intra_threads=args.threads)
-    segnet = None
-    if not args.no_segnet and (args.segnet is not None or mri.default_segnet_path().is_file()):
-        segnet = mri.load_segnet(args.segnet, intra_threads=args.threads)
+    bonenet = None
+    if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
+        bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
     files = _expand(args.inputs)
     failures = 0
     summary = []
     for path in tqdm(files, desc="piano mri", unit="file"):
         try:
             record = mri.process_file(
-                path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, segnet=segnet
+                path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet
             )
         except PianoError as exc:
             failures += 1

@@ -26,7 +26,7 @@ from service.errors import model_unavailable
 log = logging.getLogger("piano_serve")
 
 MRI_ENCODER = "encoder.onnx"
-MRI_SEGNET = "segnet.onnx"
+MRI_BONENET = "bonenet.onnx"
 Progress = Callable[[str, float], None]
 
 
@@ -61,7 +61,7 @@ class Pipelines:
         self.errors: dict[str, str] = {}
         self.info: dict[str, Any] = {}
         self._mri_encoder = None
-        self._mri_segnet = None
+        self._mri_bonenet = None
         self._mri_layer = None
         self._rgb_models = None
         self._local = threading.local()
@@ -98,22 +98,22 @@ class Pipelines:
             "sha256": _sha256(path),
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
-        self._load_segnet(directory / MRI_SEGNET)
+        self._load_bonenet(directory / MRI_BONENET)
 
-    def _load_segnet(self, path: Path) -> None:
+    def _load_bonenet(self, path: Path) -> None:
         # Optional: without it the MRI route still answers, with the encoder's own (coarser) estimate.
-        from piano.mri import load_segnet
+        from piano.mri import load_bonenet
 
         if not path.is_file():
-            self.info["mri_segnet"] = {"file": path.name, "status": "missing: encoder-only estimates"}
+            self.info["mri_bonenet"] = {"file": path.name, "status": "missing: encoder-only estimates"}
             return
         try:
-            session = load_segnet(path, intra_threads=self.settings.onnx_threads)
+            session = load_bonenet(path, intra_threads=self.settings.onnx_threads)
         except PianoError as exc:
-            self.errors["mri_segnet"] = exc.message
+            self.errors["mri_bonenet"] = exc.message
             return
-        self._mri_segnet = self.make_batcher(session, "mri_segnet")
-        self.info["mri_segnet"] = {"file": path.name, "sha256": _sha256(path)}
+        self._mri_bonenet = self.make_batcher(session, "mri_bonenet")
+        self.info["mri_bonenet"] = {"file": path.name, "sha256": _sha256(path)}
 
     @property
     def mri_available(self) -> bool:
@@ -126,20 +126,20 @@ class Pipelines:
         from piano import mri
 
         progress("inference", 0.3)
-        seg_fit = getattr(self._local, "mri_seg_fit", None)
-        if seg_fit is None:  # one per job thread, built once (layer tables, anatomical frames, face tables)
-            from piano.mri_refine import SegmentationFit
+        bone_fit = getattr(self._local, "mri_bone_fit", None)
+        if bone_fit is None:  # one per job thread, built once (layer tables, anatomical frames, vertex subsets)
+            from piano.mri_bones import BoneFit
 
-            seg_fit = self._local.mri_seg_fit = SegmentationFit(self.model)
+            bone_fit = self._local.mri_bone_fit = BoneFit(self.model)
         return mri.predict(
             volume,
             self._mri_encoder,
             self.model,
             side=side,
             layer=self._mri_layer,
-            fitter=seg_fit.fitter,
-            segnet=self._mri_segnet,
-            seg_fit=seg_fit,
+            fitter=bone_fit.fitter,
+            bonenet=self._mri_bonenet,
+            bone_fit=bone_fit,
         )
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:

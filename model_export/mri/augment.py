@@ -1,6 +1,6 @@
 """Cheap, exact augmentations of cached training items (numpy).
 
-The crops are not rotated: the encoder and the SegNet see every crop in its principal-axes frame
+The crops are not rotated: the encoder sees every crop in its principal-axes frame
 (:func:`piano.mri.canonical_crop`), where hands lie alike, and the scanner orientations of the generator
 (:mod:`model_export.synth`) already vary what that frame has to absorb.
 

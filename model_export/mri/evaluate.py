@@ -16,7 +16,6 @@ mean, symmetric Hausdorff max and HD95 per bone (mm, averaged over bones). Write
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
-from piano.mri_refine import SegmentationFit
+from piano.mri_bones import BoneFit
 
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True)}
 PAPER = {"joint_mm": 4.607, "pck_auc": 0.907, "dice": 0.717, "hausdorff_mm": 4.02}
@@ -65,7 +64,7 @@ def _sample(seed: int, shifted: bool, cache: Path | None) -> dict:
 
 
 def evaluate_set(
-    name: str, n: int, encoder_path: Path, cache: Path | None, examples: int = 0, segnet_path: Path | None = None
+    name: str, n: int, encoder_path: Path, cache: Path | None, examples: int = 0, bonenet_path: Path | None = None
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on ``n`` scans of set ``name``; returns (summary, per-case rows, example slices)."""
     from piano.volume import Volume
@@ -75,15 +74,17 @@ def evaluate_set(
     layer = NumpyPiano(model, 10)
     fitter = Fitter(model, 10)
     encoder = mri.load_encoder(encoder_path)
-    segnet = mri.load_segnet(segnet_path) if segnet_path else None
-    seg_fit = SegmentationFit(model, fitter)
+    bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
+    bone_fit = BoneFit(model, fitter)
     rows, shown = [], []
     for seed in tqdm(range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
         volume = Volume(s["data"], s["affine"])
         t0 = time.perf_counter()
         try:
-            (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, segnet=segnet, seg_fit=seg_fit)
+            (hand,) = mri.predict(
+                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
+            )
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
             continue
@@ -147,70 +148,55 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
     }
 
 
-def calibrate_segmentation(
-    encoder_path: Path, segnet_path: Path, val_cache: Path, max_hands: int | None = None
-) -> dict:
-    """:data:`piano.mri.SEGMENTATION_RMS_MAX_MM` from validation hands: per hand the SegNet fit's residual
-    and joint error against the encoder's (both sides tried, as the pipeline does); the threshold is the
-    residual below which trusting the segmentation gives the lowest mean joint error."""
-    from model_export.mri import data
-    from model_export.mri.train import Store
-    from model_export.mri.train_seg import item_labels, soft_labels
-    from piano.mri_refine import segmentation_moments
-    from piano.rotations import matrix_to_axis_angle
+TUNING_SEEDS = {False: 8_000_000, True: 8_500_000}  # scans the presence refit also uses; never evaluated
+
+
+def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None) -> dict:
+    """:data:`piano.mri.BONE_SURFACE_MAX_MM` from tuning scans (``n`` normal, ``n // 2`` shifted): per scan the
+    bone fit's surface distance and the joint error with and without the refinement; the limit is the
+    surface distance up to which trusting the fit gives the lowest mean joint error."""
+    from piano.volume import Volume
 
     model = PianoModel.load()
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
-    seg_fit = SegmentationFit(model, fitter)
-    encoder, segnet = mri.load_encoder(encoder_path), mri.load_segnet(segnet_path)
-    store = Store(val_cache, 128)
-    store.ensure(128, None)
-    labels = item_labels(layer, model, store, "world")  # the ceiling does not depend on the frame
-    mirror = np.array([-1.0, 1.0, 1.0])
+    encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
+    bone_fit = BoneFit(model, fitter)
+    saved, mri.BONE_SURFACE_MAX_MM = mri.BONE_SURFACE_MAX_MM, float("inf")
     rows = []
-    hands = np.flatnonzero(store.get("present") > 0)[:max_hands]
-    for i in tqdm(hands, desc="calibrate segmentation", mininterval=5):
-        crop = data.dequantise(store.get("crop")[i])
-        theta = matrix_to_axis_angle(store.get("rot")[i].astype(np.float64))
-        beta, trans = store.get("beta")[i] * mri.BETA_SCALE, store.get("trans")[i] * mri.TRANS_SCALE_MM
-        truth = layer(theta[None], beta[None], trans[None]).joints[0]
-        mirrored, pred = mri._run(encoder, crop, "auto", fitter)
-        fitted = mri.fit_segmentations(segnet, crop, (False, True), seg_fit, pred.theta)
-        fits = [(rms, m, fit.joints) for rms, m, fit in fitted]
-        enc = layer(pred.theta[None], pred.beta[None], pred.trans[None]).joints[0] * (mirror if mirrored else 1.0)
-        row = {"encoder_mm": float(np.linalg.norm(enc - truth, axis=1).mean()), "rms": float("inf")}
-        # The ceiling: the same fit to the true bones, averaged into the SegNet's voxels, both sides tried.
-        oracle = []
-        for mirrored in (False, True):
-            shares = soft_labels(mri.mirror_crop(labels[i]) if mirrored else labels[i], mri.SEG_DOWNSAMPLE)
-            moments = segmentation_moments(shares, mri.SPACING_MM * mri.SEG_DOWNSAMPLE)
-            fit = seg_fit.fit(moments, np.zeros((20, 3)), np.zeros(10))
-            oracle.append((fit.data_rms, mirrored, fit.joints))
-        rms, mirrored, joints = min(oracle, key=lambda f: f[0])
-        row["oracle_mm"] = float(np.linalg.norm(joints * (mirror if mirrored else 1.0) - truth, axis=1).mean())
-        row["oracle_side_ok"] = not mirrored
-        if fits:
-            rms, mirrored, joints = min(fits, key=lambda f: f[0])
-            row.update(
-                rms=rms, seg_mm=float(np.linalg.norm(joints * (mirror if mirrored else 1.0) - truth, axis=1).mean())
+    try:
+        seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
+        seeds += [(TUNING_SEEDS[True] + i, True) for i in range(n // 2)]
+        for seed, shifted in tqdm(seeds, desc="calibrate bones", mininterval=5):
+            s = _sample(seed, shifted, cache)
+            volume = Volume(s["data"], s["affine"])
+            try:
+                (plain,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter)
+            except NoHandFoundError:
+                continue
+            (fitted,) = mri.predict(
+                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
             )
-        rows.append(row)
+            rows.append(
+                {"seed": seed, "surface_mm": fitted.extras["bone_surface_mm"],
+                 "encoder_mm": float(metrics.per_joint_error(plain.joints, s["joints"]).mean()),
+                 "bones_mm": float(metrics.per_joint_error(fitted.joints, s["joints"]).mean())}
+            )  # fmt: skip
+    finally:
+        mri.BONE_SURFACE_MAX_MM = saved
 
-    def hybrid(limit: float) -> float:
-        return float(np.mean([r["seg_mm"] if r["rms"] <= limit else r["encoder_mm"] for r in rows]))
+    def mean_error(limit: float) -> float:
+        return float(np.mean([r["bones_mm"] if r["surface_mm"] <= limit else r["encoder_mm"] for r in rows]))
 
-    candidates = [0.0, *sorted({r["rms"] for r in rows if np.isfinite(r["rms"])})]  # 0: trust no segmentation
-    best = min(candidates, key=hybrid)
+    candidates = [0.0, *sorted(r["surface_mm"] for r in rows)]
+    best = min(candidates, key=mean_error)
     return {
-        "val_hands": len(rows),
-        "encoder_only_joint_mm": float(np.mean([r["encoder_mm"] for r in rows])),
-        "segmentation_where_fitted_joint_mm": float(np.mean([r["seg_mm"] for r in rows if "seg_mm" in r] or [np.nan])),
-        "fitted": sum("seg_mm" in r for r in rows),
-        "oracle_segmentation_joint_mm": float(np.mean([r["oracle_mm"] for r in rows])),
-        "oracle_side_accuracy": float(np.mean([r["oracle_side_ok"] for r in rows])),
-        "segmentation_rms_max_mm": round(best, 2),
-        "hybrid_joint_mm": hybrid(best),
-        "trusted_at_that_limit": sum(r["rms"] <= best for r in rows),
+        "scans": len(rows),
+        "encoder_joint_mm": mean_error(0.0),
+        "bones_everywhere_joint_mm": mean_error(float("inf")),
+        "bone_surface_max_mm": round(best, 2),
+        "joint_mm_at_that_limit": mean_error(best),
+        "trusted_at_that_limit": sum(r["surface_mm"] <= best for r in rows),
+        "cases": rows,
     }
 
 
@@ -218,7 +204,7 @@ NO_HAND_FILES = ("example4d.nii.gz", "anatomical.nii", "functional.nii", "reorie
                  "resampled_anat_moved.nii", "standard.nii.gz", "example_nifti2.nii.gz")  # fmt: skip
 
 
-def no_hand_check(encoder_path: Path, segnet_path: Path | None = None) -> dict[str, float | None]:
+def no_hand_check(encoder_path: Path, bonenet_path: Path | None = None) -> dict[str, float | None]:
     """Run the whole pipeline on nibabel's own test images (brains, toy volumes): the confidence each got
     (``None``: a hand was reported, which would be a failure)."""
     from nibabel.testing import data_path
@@ -227,13 +213,13 @@ def no_hand_check(encoder_path: Path, segnet_path: Path | None = None) -> dict[s
 
     model = PianoModel.load()
     encoder = mri.load_encoder(encoder_path)
-    segnet = mri.load_segnet(segnet_path) if segnet_path else None
+    bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
     out: dict[str, float | None] = {}
     for name in NO_HAND_FILES:
         img = __import__("nibabel").load(Path(data_path) / name)
         arr = np.asarray(img.dataobj)
         try:
-            mri.predict(Volume(arr[..., 0] if arr.ndim == 4 else arr, img.affine), encoder, model, segnet=segnet)
+            mri.predict(Volume(arr[..., 0] if arr.ndim == 4 else arr, img.affine), encoder, model, bonenet=bonenet)
             out[name] = None
         except NoHandFoundError as exc:
             out[name] = exc.confidence
@@ -257,7 +243,7 @@ def summarise(rows: list[dict]) -> dict:
         "hd95_mm": float(np.nanmean([r["hd95_mm"] for r in found])) if found else float("nan"),
         "seconds_p50": float(np.median([r["seconds"] for r in found])) if found else float("nan"),
         "generator_versions": sorted({r.get("generator_version", "?") for r in found}),
-        "refined_by_segmentation": sum(r.get("refinement") == "segmentation" for r in found),
+        "refined_by_bones": sum(r.get("refinement") == "bones" for r in found),
     }
 
 
@@ -359,7 +345,7 @@ def write_report(
     manifest: dict,
     command: str,
     no_hand: dict | None = None,
-    segnet_manifest: dict | None = None,
+    bonenet_manifest: dict | None = None,
 ) -> Path:
     ho, sh = results["held-out"][0], results["shifted"][0]
     lines = [
@@ -373,12 +359,12 @@ def write_report(
         f"Command: `{command}`. Encoder `models/mri/encoder.onnx` (sha256 `{manifest.get('sha256', '?')[:16]}...`),"
         f" trained with `{manifest.get('training_command', '?')}`."
         + (
-            f" SegNet `models/mri/segnet.onnx` (sha256 `{segnet_manifest.get('sha256', '?')[:16]}...`), trained with"
-            f" `{segnet_manifest.get('training_command', '?')}`; the segmentation refined "
-            f"{ho['refined_by_segmentation']} of {ho['found']} held-out and {sh['refined_by_segmentation']} of "
+            f" Bone net `models/mri/bonenet.onnx` (sha256 `{bonenet_manifest.get('sha256', '?')[:16]}...`), trained"
+            f" with `{bonenet_manifest.get('training_command', '?')}`; the fit to its bone mask refined "
+            f"{ho['refined_by_bones']} of {ho['found']} held-out and {sh['refined_by_bones']} of "
             f"{sh['found']} shifted results (the others kept the encoder's estimate)."
-            if segnet_manifest
-            else " No SegNet: the encoder's estimate, fitted to its regressed joints."
+            if bonenet_manifest
+            else " No bone net: the encoder's estimate, fitted to its regressed joints."
         ),
         "",
         "| metric | held-out (ours) | shifted (ours) | paper (real MRI) | target held-out / shifted |",
@@ -429,45 +415,6 @@ def write_report(
     return path
 
 
-def write_segnet_report(out: Path, result: dict, segnet_path: Path) -> Path:
-    """``mri_segnet.md``: what the segmentation refinement gives on validation hands (``--calibrate-segnet``)."""
-    manifest_path = segnet_path.with_name("segnet.json")
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-    limit = result["segmentation_rms_max_mm"]
-    lines = [
-        "# MRI refinement by segmentation: validation hands (synthetic)",
-        "",
-        f"Command: `python -m model_export.mri.evaluate --calibrate-segnet --segnet {segnet_path}`, "
-        f"{dt.date.today().isoformat()}. {result['val_hands']} validation hands (`artifacts/mri/cache_val`, data "
-        "seed 1, never trained on), crops as the encoder sees them; joints in mm, mean over the 25 joints and "
-        "the hands. SegNet: "
-        + (
-            f"sha256 `{manifest.get('sha256', '?')[:16]}...`, `{manifest.get('training_command', '?')}`, "
-            f"{manifest.get('training_steps', '?')} steps, validation Dice on its 6 mm grid "
-            f"{manifest.get('validation_dice_crop_grid', float('nan')):.3f}."
-            if manifest
-            else "no manifest."
-        ),
-        "",
-        "| estimate | mean joint error (mm) |",
-        "|---|---:|",
-        f"| encoder, fitted to its regressed joints (first pass) | {result['encoder_only_joint_mm']:.2f} |",
-        f"| PIANO fitted to the SegNet's segmentation ({result['fitted']} hands with a palm) |"
-        f" {result['segmentation_where_fitted_joint_mm']:.2f} |",
-        f"| segmentation where its residual is at most {limit:.2f} mm ({result['trusted_at_that_limit']} hands),"
-        f" else the encoder | {result['hybrid_joint_mm']:.2f} |",
-        f"| PIANO fitted to the *true* bones on the same 6 mm grid (the ceiling of this refinement) |"
-        f" {result['oracle_segmentation_joint_mm']:.2f} (side right: {result['oracle_side_accuracy']:.0%}) |",
-        "",
-        f"Best residual limit: {limit:.2f} mm"
-        + (" (0: the segmentation should not be trusted at all)." if limit == 0 else "."),
-        "",
-    ]
-    path = out / "mri_segnet.md"
-    path.write_text("\n".join(lines))
-    return path
-
-
 def _add_to_manifest(path: Path, key: str, value: object) -> None:
     """Set ``key`` in the model manifest at ``path`` (if there is one)."""
     if path.exists():
@@ -485,11 +432,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--n", type=int, default=32, help="scans per set")
     parser.add_argument("--encoder", type=Path, default=mri.default_encoder_path())
-    segnet_default = mri.default_segnet_path()
+    bonenet_default = mri.default_bonenet_path()
     parser.add_argument(
-        "--segnet",
-        default=str(segnet_default) if segnet_default.is_file() else "",
-        help="the SegNet (default: the committed one if there is one; '' to evaluate without it)",
+        "--bonenet",
+        default=str(bonenet_default) if bonenet_default.is_file() else "",
+        help="the bone net (default: the committed one if there is one; '' to evaluate without it)",
     )
     parser.add_argument("--cache", type=Path, default=Path("artifacts/mri/eval_cache"), help="'' for none")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
@@ -502,12 +449,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--val-cache", type=Path, default=Path("artifacts/mri/cache_val"))
     parser.add_argument(
-        "--calibrate-segnet", action="store_true", help="residual limit for piano.mri.SEGMENTATION_RMS_MAX_MM"
-    )
+        "--calibrate-bones", type=int, default=0, metavar="N",
+        help="surface limit for piano.mri.BONE_SURFACE_MAX_MM from N normal + N/2 shifted tuning scans",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     cache = args.cache if str(args.cache) else None
-    segnet_path = Path(args.segnet) if args.segnet else None
+    bonenet_path = Path(args.bonenet) if args.bonenet else None
     if args.calibrate:
         result = calibrate(args.encoder, args.val_cache)
         hands = result["val_hands_fit_rms_mm"]
@@ -516,12 +464,12 @@ def main(argv: list[str] | None = None) -> None:
         if not args.no_manifest:
             _add_to_manifest(args.encoder.with_name("manifest.json"), "no_hand_calibration", result)
         return
-    if args.calibrate_segnet:
-        result = calibrate_segmentation(args.encoder, segnet_path, args.val_cache)
-        print(json.dumps(result, indent=1))
-        print(write_segnet_report(args.out, result, segnet_path))
+    if args.calibrate_bones:
+        tune_cache = cache.with_name("tune_cache") if cache else None
+        result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache)
+        print(json.dumps({k: v for k, v in result.items() if k != "cases"}, indent=1))
         if not args.no_manifest:
-            _add_to_manifest(segnet_path.with_name("segnet.json"), "rms_calibration", result)
+            _add_to_manifest(bonenet_path.with_name("bonenet.json"), "surface_calibration", result)
         return
     if args.prepare:
         for name, (first, shifted) in SETS.items():
@@ -531,7 +479,7 @@ def main(argv: list[str] | None = None) -> None:
     results, examples = {}, []
     for name in SETS:
         summary, rows, shown = evaluate_set(
-            name, args.n, args.encoder, cache, args.examples if not examples else 0, segnet_path
+            name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path
         )
         results[name] = (summary, rows)
         examples += shown
@@ -543,13 +491,15 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "mri_eval.json").write_text(
         json.dumps({name: {"summary": s, "cases": r} for name, (s, r) in results.items()}, indent=1)
     )
-    no_hand = no_hand_check(args.encoder, segnet_path)
+    no_hand = no_hand_check(args.encoder, bonenet_path)
     print("no hand:", no_hand)
-    segnet_manifest_path = segnet_path.with_name("segnet.json") if segnet_path else None
-    segnet_manifest = (
-        json.loads(segnet_manifest_path.read_text()) if segnet_manifest_path and segnet_manifest_path.exists() else None
+    bonenet_manifest_path = bonenet_path.with_name("bonenet.json") if bonenet_path else None
+    bonenet_manifest = (
+        json.loads(bonenet_manifest_path.read_text())
+        if bonenet_manifest_path and bonenet_manifest_path.exists()
+        else None
     )
-    print(write_report(args.out, results, figures, manifest, command, no_hand, segnet_manifest))
+    print(write_report(args.out, results, figures, manifest, command, no_hand, bonenet_manifest))
     if manifest and not args.no_manifest:
         manifest["metrics"] = {
             name: {k: round(v, 4) for k, v in s.items() if isinstance(v, float)} | {"n": s["n"], "found": s["found"]}

@@ -60,6 +60,7 @@ class Sample:
         fov_cut: some bone vertices lie outside the acquired FOV.
         fov_mask: training grids only, bool ``[I, J, K]``: inside the simulated acquisition FOV.
         acquisition_shape, acquisition_affine, psf_fwhm_mm: the simulated scanner acquisition.
+        forearm_bones: the distal radius and ulna drawn into the image (world mm), which ``labels`` leaves out.
         meta: JSON-friendly record of every drawn imaging parameter.
     """
 
@@ -80,6 +81,7 @@ class Sample:
     acquisition_affine: np.ndarray
     psf_fwhm_mm: np.ndarray
     meta: dict = field(default_factory=dict)
+    forearm_bones: tuple[forearm.Capsule, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,4 +359,5 @@ def generate_sample(seed: int, cfg: SynthConfig | None = None, model_path: str |
         acquisition_affine=acq.grid.affine,
         psf_fwhm_mm=acq.psf_fwhm_mm,
         meta=meta,
+        forearm_bones=tuple(capsules),
     )

@@ -273,56 +273,65 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     assert np.mean(labels.data[truth > 0] == truth[truth > 0]) > 0.99
 
 
-class OracleSegNet:
-    """Answers the true bones on whatever crop the pipeline made (crop and affine recorded by a spy), as the
-    SegNet sees it: in the principal-axes frame of the crop or of its mirror image; each class's share of
-    every coarse voxel, as the SegNet is trained to (``model_export.mri.train_seg.soft_labels``)."""
+class OracleBoneNet:
+    """Answers the true bone mask on whatever grid the pipeline resampled the scan to (recorded by a spy on
+    :func:`piano.mri_bones.map_grid`), as logits."""
 
-    def __init__(self, model, verts: np.ndarray, crops: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        self.model, self.verts, self.crops = model, verts, crops
+    def __init__(self, model, verts: np.ndarray, grids: list[tuple[tuple[int, int, int], np.ndarray]]) -> None:
+        self.model, self.verts, self.grids = model, verts, grids
 
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         x = inputs["volume"]
-        f, g = mri.SEG_DOWNSAMPLE, mri.GRID // mri.SEG_DOWNSAMPLE
-        assert x.shape[1:] == (1, g, g, g) and len(x) in (1, 2)
-        crop, affine = self.crops[-1]
-        out = []
-        for item in x[:, 0]:
-            for mirrored in (False, True):
-                view, q = mri.canonical_crop(mri.mirror_crop(crop) if mirrored else crop)
-                if np.allclose(item, mri.box_downsample(view, (f,) * 3), atol=1e-6):
-                    break
-            else:
-                raise AssertionError("the SegNet got a view of neither the crop nor its mirror image")
-            local = (self.verts - mri.crop_centre(affine)) * (MX if mirrored else 1.0)
-            labels = rasterize_bones(self.model, local @ q.T, (mri.GRID,) * 3, mri.crop_affine(np.zeros(3)))
-            onehot = np.eye(21, dtype=np.float32)[labels]
-            share = onehot.reshape(g, f, g, f, g, f, 21).mean(axis=(1, 3, 5)).transpose(3, 0, 1, 2)
-            out.append(np.log(share + 1e-4))  # a softmax gives back the shares
-        return {"logits": np.stack(out)}
+        shape, affine = self.grids[-1]
+        assert x.shape == (1, 1, *shape) and x.dtype == np.float32 and all(n % 4 == 0 for n in shape)
+        bone = rasterize_bones(self.model, self.verts, shape, affine) > 0
+        return {"logits": np.where(bone, 8.0, -8.0).astype(np.float32)[None, None]}
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
-def test_segmentation_refinement_recovers_hand_and_side(model, demo_poses, side: str, monkeypatch) -> None:
-    """The encoder knows only where the hand is (rest pose, wrong side logits); the segmentation fixes the rest."""
+def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses, side: str, monkeypatch) -> None:
+    """The encoder is 4 mm off and bends the index finger the wrong way; the fit onto the bone mask finds both."""
     theta = demo_poses[4].copy()
     theta[0] = [1.2, -0.4, 0.9]
     beta = np.linspace(-150, 150, 10)
     volume, joints, verts, trans = _phantom(model, theta, beta, side)
-    crops: list[tuple[np.ndarray, np.ndarray]] = []
-    original = mri.encoder_input
+    from piano.anatomy import angles_to_theta, bone_frames, theta_to_angles
 
-    def spy(vol: Volume, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        crop, affine = original(vol, center)
-        crops.append((crop, affine))
+    frames = bone_frames(model)
+    angles = theta_to_angles(frames, theta)
+    angles[5 - 1, 0] += np.radians(50.0)  # pro2 (index proximal phalanx) flexed 50 degrees more
+    angles[6 - 1, 0] -= np.radians(40.0)
+    wrong = angles_to_theta(frames, angles, theta[0])
+    shift = np.array([3.0, -2.0, 2.0])
+    encoder = OracleEncoder(volume, wrong, beta, trans + shift, verts, side)
+    grids: list[tuple[tuple[int, int, int], np.ndarray]] = []
+    original = mri.map_grid
+
+    def spy(vertices: np.ndarray, *args: object) -> tuple[tuple[int, int, int], np.ndarray]:
+        grids.append(original(vertices, *args))
+        return grids[-1]
+
+    centres: list[np.ndarray] = []  # the crop centres the pipeline chose, for the oracle encoder
+    original_input = mri.encoder_input
+
+    def input_spy(vol: Volume, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        crop, affine = original_input(vol, center)
+        centres.append(mri.crop_centre(affine))
         return crop, affine
 
-    monkeypatch.setattr(mri, "encoder_input", spy)
-    wrong_side = "left" if side == "right" else "right"
-    encoder = OracleEncoder(volume, np.zeros((20, 3)), np.zeros(10), trans, verts, wrong_side)
-    (result,) = mri.predict(volume, encoder, model, segnet=OracleSegNet(model, verts, crops))
+    monkeypatch.setattr(mri, "map_grid", spy)
+    monkeypatch.setattr(mri, "encoder_input", input_spy)
+    encoder.centres = centres
+    (before,) = mri.predict(volume, encoder, model)
+    centres.clear()
+    encoder.calls = 0
+    (result,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids))
     assert result.side == side
-    assert result.extras["refinement"] == "segmentation"
-    assert np.linalg.norm(result.joints - joints, axis=1).mean() < 2.5
+    assert result.extras["refinement"] == "bones"
+    err_before = np.linalg.norm(before.joints - joints, axis=1)
+    err = np.linalg.norm(result.joints - joints, axis=1)
+    assert err_before.max() > 20.0  # the index fingertip
+    assert err.mean() < 1.5 and err.max() < 4.0
+    assert result.extras["bone_surface_mm"] < 1.5
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)

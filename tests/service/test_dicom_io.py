@@ -443,7 +443,9 @@ def test_service_answers_dicom_like_its_nifti_twin(server, readiness, tmp_path):
     for a, b in zip(from_dicom["hands"], from_nifti["hands"], strict=True):
         joints_a = np.array([j["position_mm"] for j in a["joints"]])
         joints_b = np.array([j["position_mm"] for j in b["joints"]])
-        np.testing.assert_allclose(joints_a, joints_b, atol=1e-3)
+        # Sub-millimetre, not bitwise: the affines agree to 1e-4 mm, but the bone refinement thresholds the bone
+        # net's mask on a 2 mm grid, and a voxel that crosses 0.5 moves the fit by a fraction of a millimetre.
+        np.testing.assert_allclose(joints_a, joints_b, atol=0.5)
         assert a.get("seg_url") and not b.get("seg_url")
 
 
