@@ -10,13 +10,13 @@ bone surfaces lie on that mask:
   finger the mask does not show pulls no harder than a little);
 * **coverage term**: every mask boundary voxel near the hand should have a PIANO vertex on it (nearest-vertex
   correspondences, refreshed each round); without it the surface term is content with two fingers on one;
-* **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so after the
-  first round each finger's bones are searched on a grid of flexion/abduction angles, proximal bone first
-  (a beam of :data:`BEAM`); bone that the other bones already explain counts as a miss.
+* **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so before the
+  rounds in :data:`SEARCH_ROUNDS` each finger's bones are searched on a grid of flexion/abduction angles,
+  proximal bone first (a beam of :data:`BEAM`); bone that the other bones already explain counts as a miss.
 
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
-the start). Voxels outside the scan's field of view carry no evidence: there the distance field holds a
-constant, so cut-off bones keep the encoder's estimate.
+the start). Voxels outside the scan's field of view carry no evidence: there the fit's distance field is 0
+and the FOV's edge is no bone surface, so cut-off bones keep the encoder's estimate.
 
 Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
 result (the world, or the world with x negated for a left hand, as in :mod:`piano.mri`).
@@ -254,7 +254,7 @@ class BoneFit:
             fit = self.fitter.fit_parameters(residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS)
             theta, beta, trans = fit.theta, fit.beta, fit.trans
         assert fit is not None
-        return self.quality(bones, sdf, edge, fit, sign)
+        return self._quality(bones, sdf, edge, fit, sign)
 
     def _residual(
         self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray
@@ -272,7 +272,7 @@ class BoneFit:
 
         return residual
 
-    def quality(
+    def _quality(
         self, bones: BoneMap, sdf: np.ndarray, edge: np.ndarray, fit: FitResult, sign: np.ndarray
     ) -> BoneFitResult:
         world = fit.vertices * sign
@@ -295,7 +295,7 @@ class BoneFit:
         field = bones.boundary_distance(mask)
         labels = None
         for finger in FINGERS:
-            if labels is None:  # the current bones, to leave what they explain out (again after a change)
+            if labels is None:  # the current bones (again after a finger changed)
                 world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
                 labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
             # Bone that the other bones already explain costs this finger as much as a miss.
