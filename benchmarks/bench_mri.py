@@ -22,6 +22,9 @@ import statistics
 import time
 from pathlib import Path
 
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # as scripts/serve.sh and the Docker image run the service
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import numpy as np
 
 from piano import mri

@@ -42,7 +42,9 @@ ENV PIANO_MODEL=/app/piano_model/PIANO_RIGHT_dict.pkl \
     PIANO_SERVE_RGB_MODEL_DIR=/app/models/rgb \
     PIANO_SERVE_RGB_DETECTOR_DIR=/app/artifacts/rgb \
     PIANO_SERVE_STORE_DIR=/var/lib/piano/results \
-    PIANO_SERVE_TMP_DIR=/var/lib/piano/tmp
+    PIANO_SERVE_TMP_DIR=/var/lib/piano/tmp \
+    OMP_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1
 USER piano
 EXPOSE 8000
 VOLUME ["/var/lib/piano"]

@@ -185,10 +185,31 @@ class PosedPoints:
         parent_joint = np.asarray(model.parents)[self.bone_joint]
         joint_bone = np.asarray(model.joint_bone)
         self.parent_bone = np.where(parent_joint >= 0, joint_bone[np.maximum(parent_joint, 0)], -1)
+        self.bone = bones  # [S] bone of each point
+        # subtree[b, c]: bone c moves with bone b (c is b or below it).
+        self.subtree = np.eye(N_BONES, dtype=bool)
+        for c in range(N_BONES):
+            p = self.parent_bone[c]
+            while p >= 0:
+                self.subtree[p, c] = True
+                p = self.parent_bone[p]
 
-    def __call__(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    def moved(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """``[B, 20]``: which bones' points of each row can differ from row 0's. A row that changes only some
+        bones' local rotations (as a finite-difference Jacobian's rows do) moves their subtrees alone."""
+        rotated = np.any(theta != theta[:1], axis=2)  # [B, 20]
+        everything = rotated[:, 0] | np.any(beta != beta[:1], axis=1) | np.any(trans != trans[:1], axis=1)
+        moved = (rotated.astype(np.int32) @ self.subtree.astype(np.int32)) > 0
+        moved[everything] = True
+        moved[0] = True
+        return moved
+
+    def __call__(
+        self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, moved: np.ndarray | None = None
+    ) -> np.ndarray:
         """``[B, S, 3]`` (vertices :attr:`index`, sorted by bone) for ``theta [B, 20, 3]``, ``beta [B, n]``,
-        ``trans [B, 3]``."""
+        ``trans [B, 3]``. With ``moved`` (:meth:`moved`), the points of bones a row does not move are row 0's
+        (the same numbers, not computed again)."""
         k = len(theta)
         local = axis_angle_to_matrix(np.asarray(theta, dtype=np.float64))
         world = np.empty_like(local)
@@ -200,8 +221,11 @@ class PosedPoints:
         out = np.empty_like(rest)
         for b, run in self.runs:
             j = self.bone_joint[b]
-            out[:, run] = (rest[:, run] - joint_rest[:, j, None]) @ np.swapaxes(world[:, b], 1, 2)
-            out[:, run] += posed_joints[:, j, None]
+            rows = slice(None) if moved is None else np.flatnonzero(moved[:, b])
+            out[rows, run] = (rest[rows, run] - joint_rest[rows, j, None]) @ np.swapaxes(world[rows, b], 1, 2)
+            out[rows, run] += posed_joints[rows, j, None]
+            if moved is not None:
+                out[~moved[:, b], run] = out[0, run]
         return out
 
 
@@ -265,8 +289,13 @@ class BoneFit:
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
 
         def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(theta, beta, trans) * sign
-            surface = bones.sample(sdf, v)
+            # The Jacobian's rows each move one parameter: most move one finger's points, the rest are row 0's.
+            moved = self.points.moved(theta, beta, trans)
+            v = self.points(theta, beta, trans, moved) * sign
+            changed = moved[:, self.points.bone]  # [B, S]
+            surface = np.empty(changed.shape)
+            surface[changed] = bones.sample(sdf, v[changed])
+            surface = np.where(changed, surface, surface[0])
             cover = (v[:, corr] - points).reshape(len(v), -1)
             return np.concatenate([w_surface * surface, w_cover * cover], axis=1)
 

@@ -4,4 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
+# numpy's BLAS threads buy nothing on the fits' small matrices and thrash against onnxruntime's and each other's
+# under load (a bone fit took 5.7 s instead of 1.1 s on a busy 2-core machine); onnxruntime keeps its own pool.
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 exec .venv/bin/piano-serve "$@"

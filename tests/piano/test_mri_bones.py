@@ -30,6 +30,24 @@ def test_posed_points_are_the_layer_vertices(model, bone_fit) -> None:
     np.testing.assert_allclose(points(theta, beta, trans), want, atol=1e-9)
 
 
+def test_posed_points_of_jacobian_rows_reuse_row_zero(model, bone_fit) -> None:
+    """Rows that move one finger angle recompute that finger's points only, and give the same numbers."""
+    rng = np.random.default_rng(2)
+    theta = np.repeat(rng.normal(0, 0.4, (1, 20, 3)), 5, axis=0)
+    beta = np.repeat(rng.normal(0, 300, (1, 10)), 5, axis=0)
+    trans = np.repeat(rng.normal(0, 50, (1, 3)), 5, axis=0)
+    theta[1, 7, 0] += 1e-6  # dis2: itself only
+    theta[2, 4, 2] += 1e-6  # met2: the index finger
+    beta[3, 2] += 1e-3  # shape: everything
+    trans[4, 1] += 1e-6
+    points = bone_fit.points
+    moved = points.moved(theta, beta, trans)
+    assert moved[0].all() and moved[3].all() and moved[4].all()
+    assert np.flatnonzero(moved[1]).tolist() == [7]
+    assert np.flatnonzero(moved[2]).tolist() == [4, 5, 6, 7]
+    np.testing.assert_array_equal(points(theta, beta, trans, moved), points(theta, beta, trans))
+
+
 def test_map_grid_covers_the_bones_with_a_margin() -> None:
     verts = np.random.default_rng(1).uniform([-60, -30, 5], [70, 41, 33], (500, 3))
     shape, affine = map_grid(verts, margin_mm=10.0)
