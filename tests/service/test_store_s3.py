@@ -95,13 +95,14 @@ def test_result_written_by_one_store_is_read_by_another(s3_endpoint):
 
 
 def test_lazy_expiry_on_read(s3_endpoint):
-    store = make_store(s3_endpoint, ttl_s=0.6)
-    other = make_store(s3_endpoint, bucket=store.bucket, create_bucket=False, ttl_s=0.6)
+    # A TTL long enough that a busy machine still reads the result before it expires (0.6 s was not, once).
+    store = make_store(s3_endpoint, ttl_s=2.5)
+    other = make_store(s3_endpoint, bucket=store.bucket, create_bucket=False, ttl_s=2.5)
     rid = new_result_id()
     store.create(rid)
     store.put(rid, "result.json", b"{}")
     assert other.get(rid, "result.json") == b"{}"
-    time.sleep(0.8)
+    time.sleep(2.7)
     # The expiry travels with the object (x-amz-meta-expires): any reader sees it and deletes the result.
     assert other.get(rid, "result.json") is None
     assert keys(store) == []
