@@ -629,6 +629,7 @@ def process_file(
     layer: NumpyPiano | None = None,
     fitter: Fitter | None = None,
     bonenet: Infer | None = None,
+    bone_fit: BoneFit | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``.
 
@@ -648,7 +649,9 @@ def process_file(
     t0 = time.perf_counter()
     volume = Volume.from_nifti(path)
     try:
-        (hand,) = predict(volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet)
+        (hand,) = predict(
+            volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
+        )
     except NoHandFoundError as exc:
         record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))

@@ -167,7 +167,9 @@ class PosedPoints:
     joint, turned by the bone's world rotation and carried to the bone's posed joint (from a joints-only
     pass of the layer, which also applies ``trans``)."""
 
-    def __init__(self, model: PianoModel, fitter: Fitter, index: np.ndarray) -> None:
+    def __init__(self, model: PianoModel, fitter: Fitter, index: np.ndarray, like: PosedPoints | None = None) -> None:
+        """``like``: another instance for the same model to take the joint tables from (they do not depend on
+        ``index``)."""
         n = fitter.n_shape
         self.layer = fitter.layer
         bone_of = np.asarray(model.vertex_bone)
@@ -179,13 +181,17 @@ class PosedPoints:
         self.bone_joint = np.asarray(model.bone_joint)
         self.rest = model.template[self.index].ravel()  # [S * 3]
         self.rest_shape = model.shape_basis[:n, self.index].reshape(n, -1)  # [n, S * 3]
+        self.bone = bones  # [S] bone of each point
+        if like is not None:
+            self.joint_rest, self.joint_shape = like.joint_rest, like.joint_shape
+            self.parent_bone, self.subtree = like.parent_bone, like.subtree
+            return
         regressor = model.joint_regressor
         self.joint_rest = (regressor @ model.template).ravel()  # [25 * 3]
         self.joint_shape = np.einsum("jv,kvc->kjc", regressor, model.shape_basis[:n]).reshape(n, -1)
         parent_joint = np.asarray(model.parents)[self.bone_joint]
         joint_bone = np.asarray(model.joint_bone)
         self.parent_bone = np.where(parent_joint >= 0, joint_bone[np.maximum(parent_joint, 0)], -1)
-        self.bone = bones  # [S] bone of each point
         # subtree[b, c]: bone c moves with bone b (c is b or below it).
         self.subtree = np.eye(N_BONES, dtype=bool)
         for c in range(N_BONES):
@@ -250,7 +256,7 @@ class BoneFit:
         vertex_bone = np.asarray(model.vertex_bone)
         self.points = PosedPoints(model, self.fitter, np.arange(0, len(vertex_bone), SURFACE_POINTS_EVERY))
         self.bone_points = [
-            PosedPoints(model, self.fitter, np.flatnonzero(vertex_bone == b)[::SURFACE_POINTS_EVERY])
+            PosedPoints(model, self.fitter, np.flatnonzero(vertex_bone == b)[::SURFACE_POINTS_EVERY], self.points)
             for b in range(N_BONES)
         ]
 

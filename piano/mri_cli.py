@@ -61,14 +61,18 @@ def run(args: argparse.Namespace) -> int:
     bonenet = None
     if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
         bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
+    from piano.mri_bones import BoneFit
+
+    bone_fit = BoneFit(model, fitter)  # built once for all files
     files = _expand(args.inputs)
     failures = 0
     summary = []
     for path in tqdm(files, desc="piano mri", unit="file"):
         try:
             record = mri.process_file(
-                path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet
-            )
+                path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
+                bone_fit=bone_fit,
+            )  # fmt: skip
         except PianoError as exc:
             failures += 1
             tqdm.write(f"{path}: {exc.code}: {exc.message}", file=sys.stderr)
