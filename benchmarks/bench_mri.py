@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import gzip
 import os
 import platform
 import resource
@@ -54,7 +53,7 @@ def scan_bytes(cache: Path) -> bytes:
 def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
     times = {}
     t0 = time.perf_counter()
-    volume = Volume.from_nifti(gzip.decompress(raw))
+    volume = Volume.from_nifti(raw)
     t1 = time.perf_counter()
     (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet)
     t2 = time.perf_counter()
@@ -123,7 +122,7 @@ def main() -> None:
             else "layer (no bone net committed)."
         )
         + " `labels` = the 20 bones rasterised in the "
-        "384x384x128 input grid. `decode` = gunzip + NIfTI parse.",
+        "384x384x128 input grid. `decode` = gunzip (ISA-L, as the service) + NIfTI parse.",
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)

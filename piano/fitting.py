@@ -12,7 +12,9 @@ posed joints (and, when asked for, vertices); the priors are
 
 The solver is a plain Levenberg-Marquardt loop. Its Jacobian is taken by forward differences in one
 batched forward pass of the layer per iteration (the joints-only forward makes this cheap): a hand takes
-about ten iterations of one batched pass plus a 73x73 solve. (SciPy's TRF with Jacobian scaling was ~10x
+about ten iterations of one batched pass plus a 73x73 solve. A data term that can say how it changes along
+each parameter more cheaply than by evaluating itself there (see :data:`ParamDerivative`) replaces its part
+of that pass. (SciPy's TRF with Jacobian scaling was ~10x
 slower here and sometimes stopped far from the minimum.)
 """
 
@@ -33,6 +35,11 @@ Residual = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 
 ParamResidual = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``residual(theta [B,20,3], beta [B,n], trans [B,3]) -> [B, R]``: for data terms that pose the hand their own way."""
+
+ParamDerivative = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``derivative(theta [1+P,20,3], beta [1+P,n], trans [1+P,3]) -> [P, R]``: the change of a
+:data:`ParamResidual` from row 0 to each other row, to first order (rows 1.. are row 0 moved by a tiny step
+along one parameter each). For data terms whose linearisation is cheaper than evaluating them at every row."""
 
 
 @dataclass(frozen=True)
@@ -98,8 +105,11 @@ class Fitter:
         trans: np.ndarray | None = None,
         fit_shape: bool = True,
         max_iter: int = 30,
+        derivative: ParamDerivative | None = None,
     ) -> FitResult:
-        """As :meth:`fit`, for a data term computed from the parameters themselves (see :data:`ParamResidual`)."""
+        """As :meth:`fit`, for a data term computed from the parameters themselves (see :data:`ParamResidual`);
+        ``derivative``: its linearisation (:data:`ParamDerivative`) for the Jacobian, instead of evaluating
+        ``residual`` at every parameter step."""
         theta0 = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64).reshape(N_BONES, 3)
         beta0 = np.zeros(self.n_shape) if beta is None else np.asarray(beta, dtype=np.float64).reshape(self.n_shape)
         trans0 = np.zeros(3) if trans is None else np.asarray(trans, dtype=np.float64).reshape(3)
@@ -122,11 +132,7 @@ class Fitter:
                 angles,
             )
 
-        def residuals(xs: np.ndarray) -> np.ndarray:
-            nonlocal n_data
-            th, b, t, angles = unpack(xs)
-            data = np.asarray(residual(th, b, t), dtype=np.float64).reshape(len(xs), -1)
-            n_data = data.shape[1]
+        def priors(xs: np.ndarray, angles: np.ndarray) -> np.ndarray:
             p = self.priors
             prior = [
                 p.beta_weight * xs[:, 60 : 60 + n_shape] * (1.0 if fit_shape else 0.0),
@@ -135,9 +141,22 @@ class Fitter:
             ]
             if p.init_beta_weight and fit_shape:
                 prior.append(p.init_beta_weight * (xs[:, 60 : 60 + n_shape] - beta0 / sigma))
-            return np.concatenate([data, *prior], axis=1)
+            return np.concatenate(prior, axis=1)
 
-        x, r, iterations = _levenberg_marquardt(residuals, x, free, max_iter)
+        def residuals(xs: np.ndarray) -> np.ndarray:
+            nonlocal n_data
+            th, b, t, angles = unpack(xs)
+            data = np.asarray(residual(th, b, t), dtype=np.float64).reshape(len(xs), -1)
+            n_data = data.shape[1]
+            return np.concatenate([data, priors(xs, angles)], axis=1)
+
+        def differences(xs: np.ndarray) -> np.ndarray:
+            th, b, t, angles = unpack(xs)
+            data = np.asarray(derivative(th, b, t), dtype=np.float64).reshape(len(xs) - 1, -1)  # type: ignore[misc]
+            prior = priors(xs, angles)
+            return np.concatenate([data, prior[1:] - prior[0]], axis=1)
+
+        x, r, iterations = _levenberg_marquardt(residuals, x, free, max_iter, differences if derivative else None)
         th, b, t, _ = unpack(x[None])
         out = self.layer(th, b, t)
         data = r[:n_data]
@@ -170,10 +189,12 @@ def _levenberg_marquardt(
     x: np.ndarray,
     free: np.ndarray,
     max_iter: int,
+    differences: Callable[[np.ndarray], np.ndarray] | None = None,
     rel_tol: float = 1e-5,
     step: float = 1e-6,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Minimise ``|residuals(x[None])[0]|^2`` over the ``free`` entries of ``x``; batched forward differences."""
+    """Minimise ``|residuals(x[None])[0]|^2`` over the ``free`` entries of ``x``; batched forward differences
+    (``differences(batch) -> [P, R]``, if given, yields them instead of ``residuals(batch)``)."""
     idx = np.flatnonzero(free)
     r = residuals(x[None])[0]
     cost = float(r @ r)
@@ -183,10 +204,9 @@ def _levenberg_marquardt(
         iterations += 1
         batch = np.repeat(x[None], 1 + idx.size, axis=0)
         batch[1 + np.arange(idx.size), idx] += step
-        rs = residuals(batch)
-        jac = (rs[1:] - rs[0]).T / step  # [R, P]
+        jac = (differences(batch) if differences else residuals(batch)[1:] - r).T / step  # [R, P]
         h = jac.T @ jac
-        g = jac.T @ rs[0]
+        g = jac.T @ r
         damping = np.diag(np.diag(h)) + 1e-9 * np.eye(idx.size)
         for _ in range(10):
             trial = x.copy()

@@ -78,14 +78,18 @@ class HandLocation:
 def box_downsample(data: np.ndarray, factors: tuple[int, int, int]) -> np.ndarray:
     """Average non-overlapping ``factors`` blocks (float32); trailing voxels that do not fill a block are dropped."""
     f = tuple(max(1, int(x)) for x in factors)
-    arr = np.asarray(data, dtype=np.float32)
+    data = np.asarray(data)
     if f == (1, 1, 1):
-        return arr
-    shape = [s // k for s, k in zip(arr.shape, f, strict=True)]
+        return data.astype(np.float32, copy=False)
+    shape = [s // k for s, k in zip(data.shape, f, strict=True)]
     if min(shape) < 1:
-        raise InvalidInputError(f"volume {list(arr.shape)} too small to downsample by {list(f)}", code="too_small")
-    arr = arr[: shape[0] * f[0], : shape[1] * f[1], : shape[2] * f[2]]
-    return arr.reshape(shape[0], f[0], shape[1], f[1], shape[2], f[2]).mean(axis=(1, 3, 5), dtype=np.float32)
+        raise InvalidInputError(f"volume {list(data.shape)} too small to downsample by {list(f)}", code="too_small")
+    blocks = data[: shape[0] * f[0], : shape[1] * f[1], : shape[2] * f[2]]
+    blocks = blocks.reshape(shape[0], f[0], shape[1], f[1], shape[2], f[2])
+    # One axis at a time, innermost first (each sum shrinks what the next reads): half the time of one
+    # mean over three strided axes, and no float32 copy of the whole scan.
+    total = blocks.sum(axis=5, dtype=np.float32).sum(axis=3).sum(axis=1)
+    return total / np.float32(f[0] * f[1] * f[2])
 
 
 def _downsampled(volume: Volume, target_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -476,9 +480,9 @@ def predict(
 # trusted: the estimate before it is kept (a bone net that misreads a contrast marks soft tissue as bone, and
 # no hand fits that). `python -m model_export.mri.evaluate --calibrate-bones 32` prints the limit with the
 # lowest mean joint error on tuning scans (seeds 8000000-31 and shifted 8500000-15, never evaluated) and
-# stores it in bonenet.json: for the committed bone net 2.3 mm (36 of 48 fits trusted; mean joint error
-# 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.6 mm at the limit).
-BONE_SURFACE_MAX_MM = 2.3
+# stores it in bonenet.json: for the committed bone net 2.27 mm (35 of 48 fits trusted; mean joint error
+# 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.7 mm at the limit).
+BONE_SURFACE_MAX_MM = 2.27
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:

@@ -15,7 +15,9 @@ bone surfaces lie on that mask:
   proximal bone first (a beam of :data:`BEAM`); bone that the other bones already explain counts as a miss.
 
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
-the start). Voxels outside the scan's field of view carry no evidence: there the fit's distance field is 0
+the start). The solver's Jacobian of the data term is its linearisation (exact differences of the posed
+points, times the trilinear distance field's own gradient), not differences of distance samples: that
+skips 70-odd resamplings of the field per iteration. Voxels outside the scan's field of view carry no evidence: there the fit's distance field is 0
 and the FOV's edge is no bone surface, so cut-off bones keep the encoder's estimate.
 
 Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
@@ -32,7 +34,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from piano.anatomy import angles_to_theta, theta_to_angles
-from piano.fitting import FitResult, Fitter, ParamResidual
+from piano.fitting import FitResult, Fitter, ParamDerivative, ParamResidual
 from piano.labels import rasterize_bones
 from piano.model import N_BONES, PianoModel
 from piano.rotations import axis_angle_to_matrix
@@ -148,6 +150,28 @@ class BoneMap:
         """``field`` trilinearly at world points ``[..., 3]`` (nearest edge value beyond the grid)."""
         idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
         return ndimage.map_coordinates(field, idx, order=1, mode="nearest").reshape(world.shape[:-1])
+
+    def sample_gradient(self, steps: tuple[np.ndarray, ...], world: np.ndarray) -> np.ndarray:
+        """The gradient (per mm) of :meth:`sample` of a field at world points ``[..., 3]``: ``[..., 3]``, 0 beyond
+        the grid. ``steps``: the field's differences along each axis (:func:`cell_steps`).
+
+        Along an axis the trilinear field is linear within a cell, so its derivative there is the cell's
+        difference along that axis, interpolated bilinearly across the other two.
+        """
+        idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
+        out = np.zeros(idx.shape[::-1])
+        for axis in range(3):
+            n = steps[axis].shape[axis] + 1
+            inside = (idx[axis] >= 0) & (idx[axis] <= n - 1)
+            at = idx[:, inside].copy()
+            at[axis] = np.clip(np.floor(at[axis]), 0, n - 2)  # the cell, on the differences' own grid
+            out[inside, axis] = ndimage.map_coordinates(steps[axis], at, order=1, mode="nearest") / SPACING_MM
+        return out.reshape(world.shape)
+
+
+def cell_steps(field: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``field``'s differences between neighbouring voxels along each axis (for :meth:`BoneMap.sample_gradient`)."""
+    return tuple(np.diff(field, axis=axis) for axis in range(3))
 
 
 def map_grid(vertices: np.ndarray, margin_mm: float = MARGIN_MM) -> tuple[tuple[int, int, int], np.ndarray]:
@@ -280,32 +304,38 @@ class BoneFit:
             keep = np.flatnonzero(dist <= radius)
             if len(keep) > MAX_COVERAGE_POINTS:
                 keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
-            residual = self._residual(bones, sdf, edge[keep], nearest[keep], sign)
-            fit = self.fitter.fit_parameters(residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS)
+            residual, derivative = self._data_term(bones, sdf, edge[keep], nearest[keep], sign)
+            fit = self.fitter.fit_parameters(
+                residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS, derivative=derivative
+            )
             theta, beta, trans = fit.theta, fit.beta, fit.trans
         assert fit is not None
         return self._quality(bones, sdf, edge, fit, sign)
 
-    def _residual(
+    def _data_term(
         self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray
-    ) -> ParamResidual:
-        """The data term for :meth:`Fitter.fit_parameters`: signed distances of the sampled vertices
-        (:attr:`points`) and offsets of the mask boundary ``points`` (world) from their vertices ``corr``."""
+    ) -> tuple[ParamResidual, ParamDerivative]:
+        """The data term for :meth:`Fitter.fit_parameters` and its linearisation: signed distances of the
+        sampled vertices (:attr:`points`) and offsets of the mask boundary ``points`` (world) from their
+        vertices ``corr``."""
         w_surface = np.sqrt(DATA_WEIGHT / len(self.points.index))
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
+        steps = cell_steps(sdf)
 
         def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            # The Jacobian's rows each move one parameter: most move one finger's points, the rest are row 0's.
-            moved = self.points.moved(theta, beta, trans)
-            v = self.points(theta, beta, trans, moved) * sign
-            changed = moved[:, self.points.bone]  # [B, S]
-            surface = np.empty(changed.shape)
-            surface[changed] = bones.sample(sdf, v[changed])
-            surface = np.where(changed, surface, surface[0])
+            v = self.points(theta, beta, trans) * sign
             cover = (v[:, corr] - points).reshape(len(v), -1)
-            return np.concatenate([w_surface * surface, w_cover * cover], axis=1)
+            return np.concatenate([w_surface * bones.sample(sdf, v), w_cover * cover], axis=1)
 
-        return residual
+        def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+            # The rows each move one parameter: most move one finger's points, the rest are row 0's.
+            v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans)) * sign
+            dv = v[1:] - v[0]  # exact point differences, 0 for points a row does not move
+            g = bones.sample_gradient(steps, v[0])  # [S, 3]
+            surface = np.einsum("psc,sc->ps", dv, g)
+            return np.concatenate([w_surface * surface, w_cover * dv[:, corr].reshape(len(dv), -1)], axis=1)
+
+        return residual, derivative
 
     def _quality(
         self, bones: BoneMap, sdf: np.ndarray, edge: np.ndarray, fit: FitResult, sign: np.ndarray

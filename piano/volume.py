@@ -19,7 +19,6 @@ the sform first, so the qform (rotation + zooms only) matters only to readers th
 
 from __future__ import annotations
 
-import gzip
 import io
 import os
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+from isal import igzip, isal_zlib  # gzip, 2-50x faster (Intel ISA-L); same format and API
 
 from piano.errors import InvalidInputError
 
@@ -222,16 +222,17 @@ class Volume:
         return img
 
     def to_nifti_bytes(
-        self, *, compress: bool = True, compresslevel: int = 6, dtype: np.dtype | type | None = None
+        self, *, compress: bool = True, compresslevel: int = 2, dtype: np.dtype | type | None = None
     ) -> bytes:
         """This volume as the bytes of a single-file NIfTI-1 (``.nii.gz`` when ``compress``, else ``.nii``).
 
         NIfTI stores voxels in Fortran order: a Fortran-ordered ``data`` (as :func:`piano.labels.rasterize_bones`
-        and :meth:`from_nifti` return) is written without a transposed copy.
+        and :meth:`from_nifti` return) is written without a transposed copy. ``compresslevel``: ISA-L's 0-3
+        (2: a label volume in 2 ms, about as small as zlib's level 6 makes it in 70).
         """
         raw = self.to_nifti(dtype=dtype).to_bytes()
         # mtime=0: the same volume gives the same bytes (cacheable, testable).
-        return gzip.compress(raw, compresslevel=compresslevel, mtime=0) if compress else raw
+        return igzip.compress(raw, compresslevel=compresslevel, mtime=0) if compress else raw
 
 
 def _load_nifti(source: str | os.PathLike[str] | bytes) -> nib.Nifti1Image | nib.Nifti2Image:
@@ -241,8 +242,8 @@ def _load_nifti(source: str | os.PathLike[str] | bytes) -> nib.Nifti1Image | nib
         raw = bytes(source)
         if raw[:2] == b"\x1f\x8b":
             try:
-                raw = gzip.decompress(raw)
-            except (OSError, EOFError) as exc:
+                raw = igzip.decompress(raw)
+            except (OSError, EOFError, isal_zlib.error) as exc:
                 raise InvalidInputError(f"corrupt gzip data: {exc}", code="bad_nifti") from exc
         for klass in (nib.Nifti1Image, nib.Nifti2Image):
             try:

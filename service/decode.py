@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
 import numpy as np
+from isal import isal_zlib  # zlib's API, twice as fast at inflating
 
 from piano.errors import PianoError
 from piano.volume import Volume
@@ -150,7 +151,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings) -> bytes:
 
     The header is checked as soon as its bytes are out, so a bomb stops after a few KiB of output.
     """
-    decomp = zlib.decompressobj(wbits=31)
+    decomp = isal_zlib.decompressobj(wbits=31)
     out = bytearray()
     expected: int | None = None
     pending = b""
@@ -163,7 +164,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings) -> bytes:
             want = (expected if expected is not None else _NIFTI2_HEADER) - len(out)
             try:
                 out += decomp.decompress(pending, max(want, 1))
-            except zlib.error as exc:
+            except isal_zlib.error as exc:
                 raise bad_request("truncated_input", f"corrupt gzip data: {exc}") from None
             pending = decomp.unconsumed_tail
             if expected is None and len(out) >= _NIFTI2_HEADER:

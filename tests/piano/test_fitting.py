@@ -82,3 +82,25 @@ def test_beta_pulled_toward_its_initial_estimate_when_asked(model):
     pulled = Fitter(model, priors=Priors(init_beta_weight=2.0)).fit_parameters(no_data, beta=beta0)
     assert np.allclose(plain.beta, 0.0, atol=1e-3)
     assert np.allclose(pulled.beta, beta0 * 4.0 / 5.0, atol=1e-3)  # minimises (b/s)^2 + 2^2 (b/s - b0/s)^2
+
+
+def test_a_data_term_with_its_own_linearisation_fits_as_by_differences(model, demo_poses, fitter):
+    """``derivative`` replaces the data term's share of the finite-difference pass and nothing else: a
+    linearisation that equals the differences gives the same fit (priors included)."""
+    _, _, _, joints, _ = _hand(model, demo_poses, 1, seed=7)
+    target = joints + np.random.default_rng(8).normal(scale=1.0, size=joints.shape)
+    calls = []
+
+    def data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return (fitter.layer(th, b, t, with_vertices=False).joints - target).reshape(len(th), -1)
+
+    def derivative(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+        calls.append(len(th))
+        return data(th[1:], b[1:], t[1:]) - data(th[:1], b[:1], t[:1])
+
+    kwargs = {"trans": target[0], "max_iter": 20}
+    by_differences = fitter.fit_parameters(data, **kwargs)
+    linearised = fitter.fit_parameters(data, derivative=derivative, **kwargs)
+    assert calls and all(n == 1 + 73 for n in calls)  # 3 + 57 angles + 10 beta + 3 translation
+    np.testing.assert_allclose(linearised.joints, by_differences.joints, atol=1e-6)
+    assert np.linalg.norm(linearised.joints - joints, axis=1).mean() < 2.0  # 1 mm noise per coordinate

@@ -88,6 +88,34 @@ def test_signed_distance_and_field_of_view() -> None:
     assert inside[0, 0, 0] and inside[19, 19, 29] and not inside[20, 0, 0] and not inside[0, 0, 30]
 
 
+def test_data_term_linearisation_matches_finite_differences(model, demo_poses, bone_fit) -> None:
+    """The fit's Jacobian (exact point differences times the distance field's gradient) is the data term's
+    own, wherever the field is smooth: here a linear one, whose central-difference gradient is exact."""
+    theta, beta, trans = demo_poses[3].copy(), np.linspace(-200, 100, 10), np.array([3.0, -4.0, 10.0])
+    verts = bone_fit.fitter.layer(theta[None], beta[None], trans[None]).vertices[0]
+    shape, affine = map_grid(verts)
+    bones = BoneMap(np.zeros(shape, np.float32), affine, np.ones(shape, bool))
+    ijk = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float32) for n in shape], indexing="ij"), axis=-1)
+    # float64: differences of float32 samples over a 1e-6 step would be mostly rounding at these values.
+    sdf = ijk.astype(np.float64) @ np.array([0.4, -0.3, 0.2]) - 5.0
+    rng = np.random.default_rng(3)
+    edge = verts[rng.choice(len(verts), 50, replace=False)] + rng.normal(0, 1.0, (50, 3))
+    corr = rng.choice(len(bone_fit.points.index), 50, replace=False)
+    residual, derivative = bone_fit._data_term(bones, sdf, edge, corr, np.ones(3))
+
+    frames = bone_fit.fitter.frames
+    x = np.concatenate([theta[0], theta_to_angles(frames, theta).ravel(), beta / 300.0, trans])
+    step = 1e-6
+    batch = np.repeat(x[None], 1 + x.size, axis=0)
+    batch[1 + np.arange(x.size), np.arange(x.size)] += step
+    rows = (angles_to_theta(frames, batch[:, 3:60].reshape(-1, 19, 3), batch[:, :3]), batch[:, 60:70] * 300.0,
+            batch[:, 70:])  # fmt: skip
+    by_differences = (residual(*rows)[1:] - residual(*(r[:1] for r in rows))) / step
+    linearised = derivative(*rows) / step
+    assert np.abs(by_differences).max() > 1e-3
+    np.testing.assert_allclose(linearised, by_differences, atol=1e-4 * np.abs(by_differences).max())
+
+
 def _true_map(model, verts: np.ndarray, fov_cut_z: float | None = None) -> BoneMap:
     shape, affine = map_grid(verts)
     mask = rasterize_bones(model, verts, shape, affine) > 0
