@@ -169,6 +169,10 @@ def test_bad_nifti_input_is_refused(tmp_path) -> None:
     nib.save(nib.Nifti1Image(np.zeros((3, 3, 3, 2), np.int16), np.eye(4)), four_d)
     with pytest.raises(InvalidInputError):
         Volume.from_nifti(four_d)
+    packed = Volume(np.arange(8000, dtype=np.int16).reshape(20, 20, 20), np.eye(4)).to_nifti_bytes()
+    for broken in (packed[:-30], packed[:40] + bytes(len(packed) - 80) + packed[-40:]):  # cut, corrupt deflate
+        with pytest.raises(InvalidInputError, match="gzip"):
+            Volume.from_nifti(broken)
     truncated = tmp_path / "truncated.nii"
     Volume(np.zeros((20, 20, 20), np.int16), np.eye(4)).to_nifti(truncated)
     truncated.write_bytes(truncated.read_bytes()[:2000])

@@ -61,12 +61,18 @@ def test_sniff_by_magic_bytes():
     assert sniff(b"hello world" * 50) == "unknown"
 
 
+def _zero_middle(raw: bytes) -> bytes:
+    """A .nii.gz whose deflate stream is zeroed between its first and last 40 bytes (invalid blocks)."""
+    return raw[:40] + bytes(len(raw) - 80) + raw[-40:]
+
+
 @pytest.mark.parametrize(
     ("make", "expected"),
     [
         (lambda: b"", (400, "empty_file")),
         (lambda: inputs.nifti_bytes(inputs.small_volume())[:300], (400, "truncated_input")),
         (lambda: inputs.nifti_bytes(inputs.small_volume())[:-40], (400, "truncated_input")),
+        (lambda: _zero_middle(inputs.nifti_bytes(inputs.small_volume())), (400, "truncated_input")),
         (lambda: inputs.nifti_bytes(inputs.small_volume(), compress=False)[:-100], (400, "truncated_input")),
         (lambda: b"GIF89a" + bytes(600), (415, "unsupported_format")),
         (lambda: inputs.png_image(), (415, "unsupported_format")),
@@ -86,6 +92,7 @@ def test_sniff_by_magic_bytes():
         "empty",
         "gz-cut-in-header",
         "gz-cut-in-data",
+        "gz-corrupt-deflate",
         "nii-cut",
         "gif",
         "png",
