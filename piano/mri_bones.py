@@ -17,8 +17,9 @@ bone surfaces lie on that mask:
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
 the start). The solver's Jacobian of the data term is its linearisation (exact differences of the posed
 points, times the trilinear distance field's own gradient), not differences of distance samples: that
-skips 70-odd resamplings of the field per iteration. Voxels outside the scan's field of view carry no evidence: there the fit's distance field is 0
-and the FOV's edge is no bone surface, so cut-off bones keep the encoder's estimate.
+skips 70-odd resamplings of the field per iteration. Voxels outside the scan's field of view carry no
+evidence: there the fit's distance field is 0 and the FOV's edge is no bone surface, so cut-off bones keep
+the encoder's estimate.
 
 Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
 result (the world, or the world with x negated for a left hand, as in :mod:`piano.mri`).
