@@ -91,8 +91,9 @@ def best_slice(labels: np.ndarray) -> tuple[int, int]:
 def extract_slice(data: np.ndarray, labels: np.ndarray, spacing: np.ndarray) -> dict[str, np.ndarray]:
     """The slice :func:`best_slice` picks, as small arrays to store for a later :func:`render_slice`."""
     axis, index = best_slice(labels)
-    image = np.take(data, index, axis=axis).astype(np.float32)
-    label = np.take(labels, index, axis=axis).astype(np.uint8)
+    where = tuple(index if a == axis else slice(None) for a in range(3))  # a view (np.take copies slowly)
+    image = np.array(data[where])  # the scan's own dtype (int16 scans: half the bytes of float32)
+    label = np.asarray(labels[where], dtype=np.uint8)
     in_plane = np.array([s for a, s in enumerate(spacing) if a != axis], dtype=np.float64)
     return {"image": image, "labels": label, "spacing": in_plane, "axis": np.array(axis), "index": np.array(index)}
 
