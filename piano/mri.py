@@ -603,7 +603,7 @@ def _load_checked(
             raise ModelRuntimeError(f"{path} does not match the sha256 in {manifest_path}")
         if view is not None and manifest.get("view", "world_axes") != view:
             raise ModelRuntimeError(
-                f"{path} was trained on {manifest.get('view', 'world_axes')} crops, this pipeline shows it {VIEW} "
+                f"{path} was trained on {manifest.get('view', 'world_axes')} crops, this pipeline shows it {view} "
                 "views (see piano.mri.canonical_crop): train it again with model_export.mri"
             )
     return OnnxModel(path, intra_threads=intra_threads)

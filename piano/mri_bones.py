@@ -294,12 +294,13 @@ class BoneFit:
         mask = bones.mask
         sdf = bones.signed_distance(mask)
         edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin  # world
+        search_field = bones.boundary_distance(mask)  # the same for every search round
         theta, beta, trans = (np.asarray(a, dtype=np.float64) for a in (theta, beta, trans))
         rng = np.random.default_rng(0)
         fit = None
         for round_, radius in enumerate(COVERAGE_RADIUS_MM):
             if round_ in SEARCH_ROUNDS:
-                theta = self.search_fingers(bones, mask, theta, beta, trans, sign)
+                theta = self.search_fingers(bones, mask, search_field, theta, beta, trans, sign)
             world = self.points(theta[None], beta[None], trans[None])[0] * sign
             dist, nearest = cKDTree(world).query(edge) if len(edge) else (np.zeros(0), np.zeros(0, int))
             keep = np.flatnonzero(dist <= radius)
@@ -352,13 +353,13 @@ class BoneFit:
         return BoneFitResult(fit, surface, coverage)
 
     def search_fingers(
-        self, bones: BoneMap, mask: np.ndarray, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray,
-        sign: np.ndarray,
+        self, bones: BoneMap, mask: np.ndarray, field: np.ndarray, theta: np.ndarray, beta: np.ndarray,
+        trans: np.ndarray, sign: np.ndarray,
     ) -> np.ndarray:  # fmt: skip
-        """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept)."""
+        """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept);
+        ``field``: :meth:`BoneMap.boundary_distance` of ``mask``."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
-        field = bones.boundary_distance(mask)
         labels = None
         for finger in FINGERS:
             if labels is None:  # the current bones (again after a finger changed)

@@ -53,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from piano.fitting import Fitter
     from piano.lbs import NumpyPiano
     from piano.model import PianoModel
+    from piano.mri_bones import BoneFit
 
     model = PianoModel.load(args.model)
     layer = NumpyPiano(model, 10)
@@ -61,9 +62,7 @@ def run(args: argparse.Namespace) -> int:
     bonenet = None
     if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
         bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
-    from piano.mri_bones import BoneFit
-
-    bone_fit = BoneFit(model, fitter)  # built once for all files
+    bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
     files = _expand(args.inputs)
     failures = 0
     summary = []

@@ -208,7 +208,7 @@ def run_mri(state: ServiceState, job: Job, upload: Upload, side: str, series_uid
         label_volume = pipelines.mri_labels(hand, volume)
         labels[i] = Volume(label_volume, volume.affine).to_nifti_bytes(dtype=np.uint8)
         picked = preview.extract_slice(volume.data, label_volume, volume.spacing)
-        slices[i] = _npz(picked)
+        slices[i] = results.npz_bytes(**picked)
         if decoded.dicom_source is not None:
             segs[i] = _seg(decoded.dicom_source, label_volume, hand.side)
     timings["labels"] = _ms(t)
@@ -235,14 +235,6 @@ def _seg(source: object, labels: np.ndarray, side: str) -> bytes:
     from service import dicom_seg
 
     return dicom_seg.seg_bytes(dicom_seg.build_seg(source, labels, side=side))  # type: ignore[arg-type]
-
-
-def _npz(arrays: dict[str, np.ndarray]) -> bytes:
-    import io
-
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)  # one slice: deflating it took ~85 ms (444 -> 204 KB for a 384x384 int16 slice)
-    return buffer.getvalue()
 
 
 # -- photos --------------------------------------------------------------------------------------------------

@@ -169,12 +169,16 @@ def hand_json(
 
 
 def hand_npz(hand: HandResult) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(
-        buffer,
-        vertices=np.asarray(hand.vertices, dtype=np.float32),
-        joints=np.asarray(hand.joints, dtype=np.float32),
+    return npz_bytes(
+        vertices=np.asarray(hand.vertices, dtype=np.float32), joints=np.asarray(hand.joints, dtype=np.float32)
     )
+
+
+def npz_bytes(**arrays: np.ndarray) -> bytes:
+    """Arrays as an uncompressed ``.npz`` (for :func:`load_npz`): these are small, and deflate costs more time
+    than it saves space (a 384x384 int16 preview slice: ~85 ms for 444 -> 204 KB)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
     return buffer.getvalue()
 
 
