@@ -18,7 +18,9 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    back to the input's world (for left hands the layer frame is the world with x negated:
    ``HandResult.mirror = diag(-1, 1, 1, 1)``).
 5. With a bone net, :func:`bone_map` and :class:`piano.mri_bones.BoneFit` — the image resampled to a 2 mm grid
-   around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched).
+   around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched). With
+   ``side="auto"``, a fit too poor to trust is tried again as the other side's hand (from the encoder's other
+   view), which wins if its fit is trusted and better: ``extras["side_source"]`` says ``"bone_fit"`` then.
 6. :func:`label_volume` — the posed bones rasterised in the input's own grid (:func:`piano.labels.rasterize_bones`).
 
 Crop frame: origin at the grid centre, world axes (mirrored in x for mirrored crops), millimetres. The encoder
@@ -420,60 +422,104 @@ def predict(
     coarse = encoder_resolution(volume)  # box-filtered once for hand finding and both encoder crops
     location = find_hand(coarse)
     crop, affine = encoder_input(coarse, location.center)
-    mirrored, pred = _run(encoder, crop, side, fitter if refine else None)
-    confidence = hand_confidence(pred)
+    mirrored, first, other = _run(encoder, crop, side, fitter if refine else None)
+    confidence = hand_confidence(first)
     if confidence < _MIN_CONFIDENCE:
         raise NoHandFoundError(
-            f"no hand found (confidence {confidence:.2f}: encoder {pred.p_hand:.2f}, skeleton fit "
-            f"{pred.fit_rms if pred.fit_rms is not None else float('nan'):.1f} mm)",
+            f"no hand found (confidence {confidence:.2f}: encoder {first.p_hand:.2f}, skeleton fit "
+            f"{first.fit_rms if first.fit_rms is not None else float('nan'):.1f} mm)",
             confidence=confidence,
         )
+    args = (coarse, affine, encoder, layer, fitter if refine else None, recenter)
+    est = _estimate(first, mirrored, *args)
+    side_source = "request" if side != "auto" else "encoder"
+    if bonenet is not None:
+        bone_fit = bone_fit or BoneFit(model, fitter)
+        est = _bone_refined(est, volume, bonenet, bone_fit, layer)
+        if est.refinement != "bones" and other is not None:
+            # An untrusted fit is often the other side's hand (a mirror image turned over fits a hand's bones
+            # badly, never well): the other side's estimate, refined the same way, wins if it is trusted and
+            # fits better (on 48 tuning scans 5 of 5 wrong sides were put right, 1 right side made wrong).
+            alt = _bone_refined(_estimate(other, not mirrored, *args), volume, bonenet, bone_fit, layer)
+            if alt.refinement == "bones" and alt.surface_mm < est.surface_mm:
+                est, side_source = alt, "bone_fit"
+    sign = np.array([-1.0, 1.0, 1.0]) if est.mirrored else np.ones(3)
+    pred, out = est.pred, est.out
+    return [
+        HandResult(
+            side="left" if est.mirrored else "right",
+            confidence=hand_confidence(pred),
+            beta=est.beta,
+            theta=est.theta,
+            translation_mm=est.trans,
+            joints=out.joints[0] * sign,
+            vertices=out.vertices[0] * sign,
+            frame="world_ras_mm",
+            mirror=MIRROR.copy() if est.mirrored else np.eye(4),
+            extras={
+                "p_right": pred.p_right,
+                "crop_affine": est.crop_affine,
+                "foreground_ml": location.volume_ml,
+                "refinement": est.refinement,
+                "side_source": side_source,
+                **est.bone_quality,
+            },
+        )
+    ]
+
+
+@dataclass(frozen=True)
+class _Estimate:
+    """One side's estimate in its layer frame (world, or world with x negated when ``mirrored``)."""
+
+    mirrored: bool
+    pred: CropPrediction  # the encoder's, in the frame of ``crop_affine``'s crop
+    crop_affine: np.ndarray
+    theta: np.ndarray
+    beta: np.ndarray
+    trans: np.ndarray
+    out: object  # the layer's output for (theta, beta, trans)
+    refinement: str = "joints"
+    bone_quality: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def surface_mm(self) -> float:
+        return float(self.bone_quality.get("bone_surface_mm", np.inf))
+
+
+def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.ndarray, encoder: Infer,
+              layer: NumpyPiano, fitter: Fitter | None, recenter: bool) -> _Estimate:  # fmt: skip
+    """The encoder's estimate for one side from its first-pass prediction ``pred`` (crop ``affine``):
+    re-cropped around the estimated bones and predicted again (``recenter``), fitted to its joints (``fitter``)."""
     if recenter:
         theta, trans = crop_to_layer_frame(pred, affine, mirrored)
         out = layer(theta[None], pred.beta[None], trans[None])
         verts = out.vertices[0] * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
         # The bounding box centre of the estimated bones: how the training crops were centred.
         crop, affine = encoder_input(coarse, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
-    p_hand = pred.p_hand  # the first pass saw both views (see _run)
-    (pred,) = encode(encoder, side_views(crop, (mirrored,)))
-    pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
-    if refine and pred.joints is not None:
-        pred = fit_to_joints(pred, fitter)  # type: ignore[arg-type]
+        p_hand = pred.p_hand  # the first pass saw both views (see _run)
+        (pred,) = encode(encoder, side_views(crop, (mirrored,)))
+        pred = dataclasses.replace(pred, p_hand=max(pred.p_hand, p_hand))
+    if fitter is not None and pred.joints is not None:
+        pred = fit_to_joints(pred, fitter)
     theta, trans = crop_to_layer_frame(pred, affine, mirrored)
-    beta = pred.beta
+    out = layer(theta[None], pred.beta[None], trans[None])
+    return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
+
+
+def _bone_refined(est: _Estimate, volume: Volume, bonenet: Infer, bone_fit: BoneFit, layer: NumpyPiano) -> _Estimate:
+    """``est`` fitted to the bone net's mask (:mod:`piano.mri_bones`); the fit replaces it only if trusted
+    (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
+    sign = np.array([-1.0, 1.0, 1.0]) if est.mirrored else np.ones(3)
+    fitted = bone_fit.fit(bone_map(bonenet, volume, est.out.vertices[0] * sign), est.theta, est.beta, est.trans,
+                          est.mirrored)  # fmt: skip
+    quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
+    if fitted.surface_mm > BONE_SURFACE_MAX_MM:
+        return dataclasses.replace(est, bone_quality=quality)
+    theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
     out = layer(theta[None], beta[None], trans[None])
-    mirror = MIRROR.copy() if mirrored else np.eye(4)
-    sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
-    refinement = "joints"
-    bone_quality = {}
-    if bonenet is not None:
-        bone_fit = bone_fit or BoneFit(model, fitter)
-        fitted = bone_fit.fit(bone_map(bonenet, volume, out.vertices[0] * sign), theta, beta, trans, mirrored)
-        bone_quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
-        if fitted.surface_mm <= BONE_SURFACE_MAX_MM:
-            theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
-            out = layer(theta[None], beta[None], trans[None])
-            refinement = "bones"
-    return [
-        HandResult(
-            side="left" if mirrored else "right",
-            confidence=hand_confidence(pred),
-            beta=beta,
-            theta=theta,
-            translation_mm=trans,
-            joints=out.joints[0] * sign,
-            vertices=out.vertices[0] * sign,
-            frame="world_ras_mm",
-            mirror=mirror,
-            extras={
-                "p_right": pred.p_right,
-                "crop_affine": affine,
-                "foreground_ml": location.volume_ml,
-                "refinement": refinement,
-                **bone_quality,
-            },
-        )
-    ]
+    return dataclasses.replace(est, theta=theta, beta=beta, trans=trans, out=out, refinement="bones",
+                               bone_quality=quality)  # fmt: skip
 
 
 # A bone fit whose visible vertices lie farther than this (mean mm) from the bone net's boundaries is not
@@ -515,8 +561,11 @@ def _logit(p: float) -> float:
     return float(np.log(p / (1.0 - p)))
 
 
-def _run(encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = None) -> tuple[bool, CropPrediction]:
-    """Run the encoder on the crop and/or its mirror; returns (mirrored, prediction) of the chosen side.
+def _run(
+    encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = None
+) -> tuple[bool, CropPrediction, CropPrediction | None]:
+    """Run the encoder on the crop and/or its mirror; returns (mirrored, prediction) of the chosen side and,
+    for ``side="auto"``, the other side's prediction (else ``None``).
 
     With a ``fitter`` (and an encoder that regresses joints) the predictions are fitted (:func:`fit_to_joints`),
     and for ``side="auto"`` the side logits and the fit residuals decide together (:data:`SIDE_RMS_WEIGHT`).
@@ -525,15 +574,16 @@ def _run(encoder: Infer, crop: np.ndarray, side: str, fitter: Fitter | None = No
     if fitter is not None and preds[0].joints is not None:
         preds = [fit_to_joints(p, fitter, max_iter=12) for p in preds]
     if side != "auto":
-        return side == "left", preds[0]
+        return side == "left", preds[0], None
     plain, mirrored = preds
     evidence = _logit(mirrored.p_right) - _logit(plain.p_right)  # > 0: the mirror image is the right hand
     if plain.fit_rms is not None and mirrored.fit_rms is not None:
         evidence += SIDE_RMS_WEIGHT * (plain.fit_rms - mirrored.fit_rms)
     use_mirror = evidence > 0
     # Whether there is a hand does not depend on the side: either view may show it best.
-    chosen = dataclasses.replace(mirrored if use_mirror else plain, p_hand=max(plain.p_hand, mirrored.p_hand))
-    return use_mirror, chosen
+    p_hand = max(plain.p_hand, mirrored.p_hand)
+    chosen, other = (mirrored, plain) if use_mirror else (plain, mirrored)
+    return use_mirror, dataclasses.replace(chosen, p_hand=p_hand), dataclasses.replace(other, p_hand=p_hand)
 
 
 def label_volume(model: PianoModel, result: HandResult, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:

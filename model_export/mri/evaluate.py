@@ -128,7 +128,7 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
     store.ensure(128, None)
     hands = []
     for i in np.flatnonzero(store.get("present") > 0):
-        _, pred = mri._run(encoder, data.dequantise(store.get("crop")[i]), "auto", fitter)
+        _, pred, _ = mri._run(encoder, data.dequantise(store.get("crop")[i]), "auto", fitter)
         hands.append(pred.fit_rms)
     others = {}
     for name in NO_HAND_FILES:
@@ -140,7 +140,7 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
         except NoHandFoundError:
             others[name] = None
             continue
-        _, pred = mri._run(encoder, crop, "auto", fitter)
+        _, pred, _ = mri._run(encoder, crop, "auto", fitter)
         others[name] = pred.fit_rms
     return {
         "val_hands_fit_rms_mm": {p: float(np.percentile(hands, p)) for p in (5, 50, 80, 90, 95, 99.5, 100)},

@@ -69,7 +69,7 @@ class OracleEncoder:
     def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         x = inputs["volume"]
         assert x.shape[1:] == (1, mri.GRID, mri.GRID, mri.GRID) and x.dtype == np.float32
-        c = self.centres[min(self.calls, 1)]
+        c = self.centres[min(self.calls, len(self.centres) - 1)]
         self.calls += 1
         # Layer frame: world (right) or world with x negated (left); crop frame: that minus the centre.
         c_layer = c * MX if self.side == "left" else c
@@ -273,6 +273,61 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     assert np.mean(labels.data[truth > 0] == truth[truth > 0]) > 0.99
 
 
+def _spy_on_grids(monkeypatch) -> tuple[list[tuple[tuple[int, int, int], np.ndarray]], list[np.ndarray]]:
+    """Records the bone-map grids (for :class:`OracleBoneNet`) and the crop centres (for an oracle encoder's
+    ``centres``) that the pipeline chooses, in order."""
+    grids: list[tuple[tuple[int, int, int], np.ndarray]] = []
+    centres: list[np.ndarray] = []
+    original_grid, original_input = mri.map_grid, mri.encoder_input
+
+    def grid_spy(vertices: np.ndarray, *args: object) -> tuple[tuple[int, int, int], np.ndarray]:
+        grids.append(original_grid(vertices, *args))
+        return grids[-1]
+
+    def input_spy(vol: Volume, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        crop, affine = original_input(vol, center)
+        centres.append(mri.crop_centre(affine))
+        return crop, affine
+
+    monkeypatch.setattr(mri, "map_grid", grid_spy)
+    monkeypatch.setattr(mri, "encoder_input", input_spy)
+    return grids, centres
+
+
+class SideConfusedEncoder(OracleEncoder):
+    """An oracle that, shown both views, says the wrong one is the right hand."""
+
+    def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = super().__call__(inputs)
+        if len(out["logits"]) == 2:
+            out["logits"][:, 1] *= -1.0
+        return out
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_an_untrusted_bone_fit_is_retried_as_the_other_side(model, demo_poses, side: str, monkeypatch) -> None:
+    """The encoder picks the wrong side; its hand fits the bones badly, the other side's fits well and wins.
+    A side given by the caller is kept."""
+    theta = demo_poses[0].copy()
+    theta[0] = [0.3, 1.0, -0.5]
+    beta = np.linspace(100, -100, 10)
+    volume, joints, verts, trans = _phantom(model, theta, beta, side)
+    grids, centres = _spy_on_grids(monkeypatch)
+    encoder = SideConfusedEncoder(volume, theta, beta, trans, verts, side)
+    encoder.centres = centres
+    bonenet = OracleBoneNet(model, verts, grids)
+    (result,) = mri.predict(volume, encoder, model, bonenet=bonenet)
+    assert len(grids) == 2  # a bone map for each side
+    assert result.side == side
+    assert result.extras["side_source"] == "bone_fit" and result.extras["refinement"] == "bones"
+    assert np.linalg.norm(result.joints - joints, axis=1).mean() < 1.5
+    other = "left" if side == "right" else "right"
+    centres.clear()
+    encoder.calls = 0
+    (forced,) = mri.predict(volume, encoder, model, side=other, bonenet=bonenet)
+    assert forced.side == other and forced.extras["side_source"] == "request"
+
+
 class OracleBoneNet:
     """Answers the true bone mask on whatever grid the pipeline resampled the scan to (recorded by a spy on
     :func:`piano.mri_bones.map_grid`), as logits."""
@@ -304,23 +359,7 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     wrong = angles_to_theta(frames, angles, theta[0])
     shift = np.array([3.0, -2.0, 2.0])
     encoder = OracleEncoder(volume, wrong, beta, trans + shift, verts, side)
-    grids: list[tuple[tuple[int, int, int], np.ndarray]] = []
-    original = mri.map_grid
-
-    def spy(vertices: np.ndarray, *args: object) -> tuple[tuple[int, int, int], np.ndarray]:
-        grids.append(original(vertices, *args))
-        return grids[-1]
-
-    centres: list[np.ndarray] = []  # the crop centres the pipeline chose, for the oracle encoder
-    original_input = mri.encoder_input
-
-    def input_spy(vol: Volume, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        crop, affine = original_input(vol, center)
-        centres.append(mri.crop_centre(affine))
-        return crop, affine
-
-    monkeypatch.setattr(mri, "map_grid", spy)
-    monkeypatch.setattr(mri, "encoder_input", input_spy)
+    grids, centres = _spy_on_grids(monkeypatch)
     encoder.centres = centres
     (before,) = mri.predict(volume, encoder, model)
     centres.clear()
