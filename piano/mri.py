@@ -19,8 +19,9 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    ``HandResult.mirror = diag(-1, 1, 1, 1)``).
 5. With a bone net, :func:`bone_map` and :class:`piano.mri_bones.BoneFit` — the image resampled to a 2 mm grid
    around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched). With
-   ``side="auto"``, a fit too poor to trust is tried again as the other side's hand (from the encoder's other
-   view), which wins if its fit is trusted and better: ``extras["side_source"]`` says ``"bone_fit"`` then.
+   ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) is tried again as the other side's hand (from the
+   encoder's other view), which wins if its fit is trusted and better: ``extras["side_source"]`` says
+   ``"bone_fit"`` then.
 6. :func:`label_volume` — the posed bones rasterised in the input's own grid (:func:`piano.labels.rasterize_bones`).
 
 Crop frame: origin at the grid centre, world axes (mirrored in x for mirrored crops), millimetres. The encoder
@@ -436,10 +437,10 @@ def predict(
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
         est = _bone_refined(est, volume, bonenet, bone_fit, layer)
-        if est.refinement != "bones" and other is not None:
-            # An untrusted fit is often the other side's hand (a mirror image turned over fits a hand's bones
-            # badly, never well): the other side's estimate, refined the same way, wins if it is trusted and
-            # fits better (on 48 tuning scans 5 of 5 wrong sides were put right, 1 right side made wrong).
+        if est.surface_mm > SIDE_CHECK_SURFACE_MM and other is not None:
+            # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
+            # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
+            # is trusted and better.
             alt = _bone_refined(_estimate(other, not mirrored, *args), volume, bonenet, bone_fit, layer)
             if alt.refinement == "bones" and alt.surface_mm < est.surface_mm:
                 est, side_source = alt, "bone_fit"
@@ -529,6 +530,13 @@ def _bone_refined(est: _Estimate, volume: Volume, bonenet: Infer, bone_fit: Bone
 # stores it in bonenet.json: for the committed bone net 2.27 mm (35 of 48 fits trusted; mean joint error
 # 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.7 mm at the limit).
 BONE_SURFACE_MAX_MM = 2.27
+# With side="auto", a bone fit farther than this (mean mm) from the mask's boundaries is checked against the
+# other side's (see predict). On 102 tuning scans (seeds 8000000-79 and shifted 8500000-39, both sides fitted
+# on each) the encoder's side was wrong for 12; any value from 1.5 to 2.1 mm gives the same sides: 8 of those
+# put right, 1 right side made wrong (mean joint error 11.99 -> 10.29 mm, median 7.19 -> 6.19 mm); at 2.0 mm
+# 36 of the 102 scans get a second bone fit (~0.8 s). Checking only untrusted fits (above BONE_SURFACE_MAX_MM):
+# 6 put right, 1 made wrong (10.86 mm).
+SIDE_CHECK_SURFACE_MM = 2.0
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:

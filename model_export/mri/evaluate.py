@@ -101,6 +101,8 @@ def evaluate_set(
                 "shape": list(volume.shape), "spacing": volume.spacing.round(3).tolist(),
                 "contrast": str(s["contrast"]), "generator_version": str(s.get("generator_version", "?")),
                 "refinement": str(hand.extras.get("refinement", "joints")),
+                "side_source": str(hand.extras.get("side_source", "encoder")),
+                "bone_surface_mm": hand.extras.get("bone_surface_mm"),
             }
         )  # fmt: skip
         if len(shown) < examples:
@@ -244,6 +246,12 @@ def summarise(rows: list[dict]) -> dict:
         "seconds_p50": float(np.median([r["seconds"] for r in found])) if found else float("nan"),
         "generator_versions": sorted({r.get("generator_version", "?") for r in found}),
         "refined_by_bones": sum(r.get("refinement") == "bones" for r in found),
+        "side_from_bone_fit": sum(r.get("side_source") == "bone_fit" for r in found),
+        # checked: the final fit is the first side's and poor, or the other side's (which only a check gives)
+        "side_checked": sum(
+            r.get("side_source") == "bone_fit" or (r.get("bone_surface_mm") or 0.0) > mri.SIDE_CHECK_SURFACE_MM
+            for r in found
+        ),
     }
 
 
@@ -362,7 +370,10 @@ def write_report(
             f" Bone net `models/mri/bonenet.onnx` (sha256 `{bonenet_manifest.get('sha256', '?')[:16]}...`), trained"
             f" with `{bonenet_manifest.get('training_command', '?')}`; the fit to its bone mask refined "
             f"{ho['refined_by_bones']} of {ho['found']} held-out and {sh['refined_by_bones']} of "
-            f"{sh['found']} shifted results (the others kept the encoder's estimate)."
+            f"{sh['found']} shifted results (the others kept the encoder's estimate); the side was checked against"
+            f" the other side's bone fit for {ho.get('side_checked', 0)} held-out and {sh.get('side_checked', 0)}"
+            f" shifted scans (`piano.mri.SIDE_CHECK_SURFACE_MM`) and taken from it for"
+            f" {ho.get('side_from_bone_fit', 0)} and {sh.get('side_from_bone_fit', 0)}."
             if bonenet_manifest
             else " No bone net: the encoder's estimate, fitted to its regressed joints."
         ),
