@@ -442,7 +442,8 @@ def predict(
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
             # is trusted and better.
             alt = _bone_refined(_estimate(other, not mirrored, *args), volume, bonenet, bone_fit, layer)
-            if alt.refinement == "bones" and alt.surface_mm < est.surface_mm:
+            trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
+            if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source = alt, "bone_fit"
     sign = np.array([-1.0, 1.0, 1.0]) if est.mirrored else np.ones(3)
     pred, out = est.pred, est.out
