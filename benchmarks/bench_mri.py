@@ -8,6 +8,11 @@ resample, run the encoder (onnxruntime, both mirror images), the layer, the seco
 refinement on the bone net's mask (when one is committed), the label volume in the input grid and the GLB.
 Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's maximum resident set size
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
+
+A second scan of the same size (:data:`CHECKED_SEED`) is one whose first bone fit is poor, so its side is
+checked by a second bone fit (``piano.mri.SIDE_CHECK_SURFACE_MM``; the encoder names the wrong side for it):
+the slow path (6 of the 40 scans of this size with seeds 7000001-40 take it, 36 of the 102 tuning scans).
+Its total is measured in the same interleaved loop.
 """
 
 from __future__ import annotations
@@ -36,15 +41,16 @@ from piano.volume import Volume
 ROOT = Path(__file__).resolve().parents[1]
 SHAPE = (384, 384, 128)
 SEED = 7_000_000
+CHECKED_SEED = 7_000_033
 
 
-def scan_bytes(cache: Path) -> bytes:
-    """The benchmark scan as .nii.gz bytes (generated on first use)."""
-    path = cache / f"bench_scan_{SEED}.nii.gz"
+def scan_bytes(cache: Path, seed: int = SEED) -> bytes:
+    """A benchmark scan as .nii.gz bytes (generated on first use)."""
+    path = cache / f"bench_scan_{seed}.nii.gz"
     if not path.exists():
         from model_export.synth import SynthConfig, generate_sample
 
-        s = generate_sample(SEED, SynthConfig(scanner_shape=SHAPE, fov_cut_prob=0.0))
+        s = generate_sample(seed, SynthConfig(scanner_shape=SHAPE, fov_cut_prob=0.0))
         cache.mkdir(parents=True, exist_ok=True)
         path.write_bytes(Volume(s.volume.data, s.volume.affine).to_nifti_bytes())
     return path.read_bytes()
@@ -63,6 +69,8 @@ def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano,
     t4 = time.perf_counter()
     assert labels.shape == SHAPE and len(glb) > 1000
     times.update(decode=t1 - t0, predict=t2 - t1, labels=t3 - t2, glb=t4 - t3, total=t4 - t0)
+    surface = hand.extras.get("bone_surface_mm", 0.0)
+    times["checked"] = hand.extras["side_source"] == "bone_fit" or surface > mri.SIDE_CHECK_SURFACE_MM
     return times
 
 
@@ -73,7 +81,7 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=ROOT / "artifacts" / "mri")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "mri_bench.md")
     args = parser.parse_args()
-    raw = scan_bytes(args.cache)
+    raw, raw_checked = scan_bytes(args.cache), scan_bytes(args.cache, CHECKED_SEED)
     model = PianoModel.load()
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
@@ -81,11 +89,17 @@ def main() -> None:
     fitter = Fitter(model, 10)
     run_once(raw, encoder, bonenet, model, layer, fitter)  # warm-up
     # Interleaved with and without the bone refinement, so both see the same machine load.
-    pairs = [
-        (run_once(raw, encoder, bonenet, model, layer, fitter), run_once(raw, encoder, None, model, layer, fitter))
+    rounds = [
+        (
+            run_once(raw, encoder, bonenet, model, layer, fitter),
+            run_once(raw, encoder, None, model, layer, fitter),
+            run_once(raw_checked, encoder, bonenet, model, layer, fitter) if bonenet is not None else None,
+        )
         for _ in range(args.repeats)
     ]
-    runs, plain = [a for a, _ in pairs], [b for _, b in pairs]
+    runs, plain = [a for a, _, _ in rounds], [b for _, b, _ in rounds]
+    checked = [c for _, _, c in rounds if c is not None]
+    assert not any(r["checked"] for r in runs) and all(c["checked"] for c in checked), "scans no longer as described"
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     keys = ["decode", "predict", "labels", "glb", "total"]
     p50 = {k: statistics.median(r[k] for r in runs) for k in keys}
@@ -107,7 +121,10 @@ def main() -> None:
         f"Peak resident memory of the whole process: {peak_mib:.0f} MiB (target < 2048). "
         f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}."
         + (
-            f" Without the bone refinement (same run, interleaved): total p50 {plain_p50:.3f} s."
+            f" Without the bone refinement (same run, interleaved): total p50 {plain_p50:.3f} s. A scan whose side"
+            f" is checked by a second bone fit (seed {CHECKED_SEED}, same size; 6 of 40 scans of this size and 36"
+            f" of 102 tuning scans take this path): total p50 {statistics.median(c['total'] for c in checked):.3f} s,"
+            f" p90 {float(np.percentile([c['total'] for c in checked], 90)):.3f} s."
             if bonenet is not None
             else ""
         ),
