@@ -41,7 +41,7 @@ from scipy import ndimage
 
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
-from piano.lbs import NumpyPiano
+from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import N_BONES, PianoModel
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri_bones import BoneFit, BoneMap, map_grid
@@ -480,7 +480,7 @@ class _Estimate:
     theta: np.ndarray
     beta: np.ndarray
     trans: np.ndarray
-    out: object  # the layer's output for (theta, beta, trans)
+    out: PianoOutput  # the layer's output for (theta, beta, trans)
     refinement: str = "joints"
     bone_quality: dict = dataclasses.field(default_factory=dict)
 
@@ -679,7 +679,14 @@ def result_to_json(result: HandResult, model: PianoModel) -> dict:
         "translation_mm": result.translation_mm.tolist(),
         "mirror": result.mirror.tolist(),
         "joints": {name: xyz for name, xyz in zip(model.joint_names, result.joints.round(3).tolist(), strict=True)},
+        # how the estimate was made: "bones" (fitted to the bone net's mask) or "joints" (the encoder's), the side's
+        # source (encoder / bone_fit / request) and how far the fitted bones lie from the mask (mm, when fitted)
+        **{k: _plain(result.extras[k]) for k in ("refinement", "side_source", "bone_surface_mm") if k in result.extras},
     }
+
+
+def _plain(value: object) -> object:
+    return round(float(value), 4) if isinstance(value, float | np.floating) else value
 
 
 def process_file(

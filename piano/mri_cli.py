@@ -1,6 +1,7 @@
 """The ``piano mri INPUT... --out DIR`` subcommand (registered by :mod:`piano.cli`).
 
-For each NIfTI input: ``<stem>.json`` (side, confidence, beta, theta, translation, named joints in world mm),
+For each NIfTI input: ``<stem>.json`` (side, confidence, beta, theta, translation, named joints in world mm;
+``refinement``, ``side_source`` and ``bone_surface_mm``: how the estimate was made, see :func:`piano.mri.predict`),
 ``<stem>.glb`` (bones, metres) and ``<stem>_labels.nii.gz`` (20 bone labels in the input's grid); a scan
 without a hand gets only a JSON with ``"error": "no_hand_found"``. A progress bar runs over the files.
 Exit status 0 when every file gave a hand, 1 when some had none or failed to read.

@@ -265,6 +265,7 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     written = json.loads((tmp_path / "out" / "scan.json").read_text())
     (hand,) = written["hands"]
     assert hand["side"] == "left" and hand["frame"] == "world_ras_mm"
+    assert hand["refinement"] == "joints" and hand["side_source"] == "encoder"  # no bone net here
     np.testing.assert_allclose(hand["joints"]["dis2_end"], joints[9], atol=1e-2)
     assert (tmp_path / "out" / "scan.glb").read_bytes()[:4] == b"glTF"
     labels = Volume.from_nifti(tmp_path / "out" / "scan_labels.nii.gz")
