@@ -163,7 +163,10 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
     bone_fit = BoneFit(model, fitter)
-    saved, mri.BONE_SURFACE_MAX_MM = mri.BONE_SURFACE_MAX_MM, float("inf")
+    # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
+    # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
+    saved = mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM
+    mri.BONE_SURFACE_MAX_MM = mri.SIDE_CHECK_SURFACE_MM = float("inf")
     rows = []
     try:
         seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
@@ -184,7 +187,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
                  "bones_mm": float(metrics.per_joint_error(fitted.joints, s["joints"]).mean())}
             )  # fmt: skip
     finally:
-        mri.BONE_SURFACE_MAX_MM = saved
+        mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM = saved
 
     def mean_error(limit: float) -> float:
         return float(np.mean([r["bones_mm"] if r["surface_mm"] <= limit else r["encoder_mm"] for r in rows]))
