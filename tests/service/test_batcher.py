@@ -21,8 +21,10 @@ class RecordingModel:
         self.delay_s = delay_s
         self.gate = threading.Event()
         self.gate.set()
+        self.entered = threading.Event()  # set once a batch has reached the model
 
     def __call__(self, inputs):
+        self.entered.set()
         self.gate.wait(5)
         self.batches.append(inputs["x"].shape[0])
         if self.delay_s:
@@ -71,7 +73,9 @@ def test_different_signatures_are_not_mixed():
     batcher = DynamicBatcher(model, max_batch_size=8, max_queue_delay_s=0.05)
     try:
         first = batcher.submit({"x": np.zeros((1, 2)), "y": np.zeros((1, 1))})  # blocks the worker at the gate
-        time.sleep(0.05)
+        # Wait until it is in the model, not a fixed time: a sleep as long as the batcher's queue delay let the
+        # worker still be collecting when the others arrived (seen once in CI: batches [3, 4]).
+        assert model.entered.wait(5)
         futures = [batcher.submit({"x": np.zeros((1, 2 + i % 2)), "y": np.zeros((1, 1))}) for i in range(6)]
         model.gate.set()
         first.result(5)
@@ -88,7 +92,7 @@ def test_full_queue_refuses_at_once():
     batcher = DynamicBatcher(model, max_batch_size=1, max_queue_size=2, retry_after_s=3)
     try:
         running = batcher.submit({"x": np.zeros((1, 1)), "y": np.zeros((1, 1))})
-        time.sleep(0.05)  # the worker holds this one at the gate; the queue is empty again
+        assert model.entered.wait(5)  # the worker holds this one at the gate; the queue is empty again
         queued = [batcher.submit({"x": np.zeros((1, 1)), "y": np.zeros((1, 1))}) for _ in range(2)]
         with pytest.raises(QueueFullError) as info:
             batcher.submit({"x": np.zeros((1, 1)), "y": np.zeros((1, 1))})
@@ -133,7 +137,7 @@ def test_close_fails_queued_requests():
     model.gate.clear()
     batcher = DynamicBatcher(model, max_batch_size=1)
     running = batcher.submit({"x": np.zeros((1, 1)), "y": np.zeros((1, 1))})
-    time.sleep(0.05)
+    assert model.entered.wait(5)
     queued = batcher.submit({"x": np.zeros((1, 1)), "y": np.zeros((1, 1))})
     closer = threading.Thread(target=batcher.close, kwargs={"timeout": 0.2})
     closer.start()
