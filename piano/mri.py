@@ -396,7 +396,9 @@ def predict(
         volume: any grid (oblique, anisotropic), world RAS mm.
         encoder: the MRI encoder (``{"volume": [B,1,G,G,G]} -> rot6d, beta, trans, logits``).
         model: the PIANO model (for the layer).
-        side: ``"auto"`` (the encoder decides), ``"left"`` or ``"right"``.
+        side: ``"auto"`` (the encoder decides; with a ``bonenet``, a fit farther than
+            :data:`SIDE_CHECK_SURFACE_MM` from the bone mask is checked against the other side's), ``"left"`` or
+            ``"right"`` (kept as given).
         layer: a prebuilt :class:`NumpyPiano` (saves ~10 ms per call).
         recenter: crop a second time around the first estimate's hand centre and predict again
             (the encoder was trained on crops centred on the tissue centroid ± jitter; the second crop puts
@@ -409,7 +411,9 @@ def predict(
         bone_fit: a prebuilt :class:`piano.mri_bones.BoneFit` for ``bonenet``.
 
     Returns:
-        One :class:`HandResult` in ``frame="world_ras_mm"``.
+        One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
+        ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
+        ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit.
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
