@@ -69,8 +69,7 @@ def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano,
     t4 = time.perf_counter()
     assert labels.shape == SHAPE and len(glb) > 1000
     times.update(decode=t1 - t0, predict=t2 - t1, labels=t3 - t2, glb=t4 - t3, total=t4 - t0)
-    surface = hand.extras.get("bone_surface_mm", 0.0)
-    times["checked"] = hand.extras["side_source"] == "bone_fit" or surface > mri.SIDE_CHECK_SURFACE_MM
+    times["checked"] = mri.side_was_checked(hand)
     return times
 
 

@@ -449,8 +449,7 @@ def predict(
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source = alt, "bone_fit"
-    sign = np.array([-1.0, 1.0, 1.0]) if est.mirrored else np.ones(3)
-    pred, out = est.pred, est.out
+    sign, pred, out = est.sign, est.pred, est.out
     return [
         HandResult(
             side="left" if est.mirrored else "right",
@@ -492,6 +491,11 @@ class _Estimate:
     def surface_mm(self) -> float:
         return float(self.bone_quality.get("bone_surface_mm", np.inf))
 
+    @property
+    def sign(self) -> np.ndarray:
+        """Layer frame -> world, per axis."""
+        return np.array([-1.0, 1.0, 1.0]) if self.mirrored else np.ones(3)
+
 
 def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.ndarray, encoder: Infer,
               layer: NumpyPiano, fitter: Fitter | None, recenter: bool) -> _Estimate:  # fmt: skip
@@ -516,9 +520,8 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
 def _bone_refined(est: _Estimate, volume: Volume, bonenet: Infer, bone_fit: BoneFit, layer: NumpyPiano) -> _Estimate:
     """``est`` fitted to the bone net's mask (:mod:`piano.mri_bones`); the fit replaces it only if trusted
     (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
-    sign = np.array([-1.0, 1.0, 1.0]) if est.mirrored else np.ones(3)
-    fitted = bone_fit.fit(bone_map(bonenet, volume, est.out.vertices[0] * sign), est.theta, est.beta, est.trans,
-                          est.mirrored)  # fmt: skip
+    fitted = bone_fit.fit(bone_map(bonenet, volume, est.out.vertices[0] * est.sign), est.theta, est.beta,
+                          est.trans, est.mirrored)  # fmt: skip
     quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
     if fitted.surface_mm > BONE_SURFACE_MAX_MM:
         return dataclasses.replace(est, bone_quality=quality)
@@ -542,6 +545,13 @@ BONE_SURFACE_MAX_MM = 2.27
 # 36 of the 102 scans get a second bone fit (~0.8 s). Checking only untrusted fits (above BONE_SURFACE_MAX_MM):
 # 6 put right, 1 made wrong (10.86 mm).
 SIDE_CHECK_SURFACE_MM = 2.0
+
+
+def side_was_checked(result: HandResult) -> bool:
+    """Whether :func:`predict` bone-fitted the other side too: the side came from that fit, or the encoder's
+    side was kept with a fit farther than :data:`SIDE_CHECK_SURFACE_MM` from the mask."""
+    source, surface = result.extras.get("side_source"), result.extras.get("bone_surface_mm", 0.0)
+    return source == "bone_fit" or (source == "encoder" and surface > SIDE_CHECK_SURFACE_MM)
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:

@@ -103,6 +103,7 @@ def evaluate_set(
                 "refinement": str(hand.extras.get("refinement", "joints")),
                 "side_source": str(hand.extras.get("side_source", "encoder")),
                 "bone_surface_mm": hand.extras.get("bone_surface_mm"),
+                "side_checked": mri.side_was_checked(hand),
             }
         )  # fmt: skip
         if len(shown) < examples:
@@ -250,11 +251,7 @@ def summarise(rows: list[dict]) -> dict:
         "generator_versions": sorted({r.get("generator_version", "?") for r in found}),
         "refined_by_bones": sum(r.get("refinement") == "bones" for r in found),
         "side_from_bone_fit": sum(r.get("side_source") == "bone_fit" for r in found),
-        # checked: the final fit is the first side's and poor, or the other side's (which only a check gives)
-        "side_checked": sum(
-            r.get("side_source") == "bone_fit" or (r.get("bone_surface_mm") or 0.0) > mri.SIDE_CHECK_SURFACE_MM
-            for r in found
-        ),
+        "side_checked": sum(bool(r.get("side_checked")) for r in found),
     }
 
 

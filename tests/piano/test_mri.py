@@ -327,6 +327,7 @@ def test_an_untrusted_bone_fit_is_retried_as_the_other_side(model, demo_poses, s
     encoder.calls = 0
     (forced,) = mri.predict(volume, encoder, model, side=other, bonenet=bonenet)
     assert forced.side == other and forced.extras["side_source"] == "request"
+    assert mri.side_was_checked(result) and not mri.side_was_checked(forced)
 
 
 class OracleBoneNet:
