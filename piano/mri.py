@@ -43,8 +43,8 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import N_BONES, PianoModel
+from piano.mri_bones import MARGIN_MM, BoneFit, BoneMap, map_grid
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
-from piano.mri_bones import BoneFit, BoneMap, map_grid
 from piano.result import HandResult
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
@@ -440,12 +440,16 @@ def predict(
     side_source = "request" if side != "auto" else "encoder"
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
-        est = _bone_refined(est, volume, bonenet, bone_fit, layer)
+        bones = bone_map(bonenet, volume, est.world_vertices)
+        est = _bone_refined(est, bones, bone_fit, layer)
         if est.surface_mm > SIDE_CHECK_SURFACE_MM and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
-            # is trusted and better.
-            alt = _bone_refined(_estimate(other, not mirrored, *args), volume, bonenet, bone_fit, layer)
+            # is trusted and better. Both estimates cover the same tissue, so the bone map is usually reused.
+            alt = _estimate(other, not mirrored, *args)
+            if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
+                bones = bone_map(bonenet, volume, alt.world_vertices)
+            alt = _bone_refined(alt, bones, bone_fit, layer)
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source = alt, "bone_fit"
@@ -496,6 +500,10 @@ class _Estimate:
         """Layer frame -> world, per axis."""
         return np.array([-1.0, 1.0, 1.0]) if self.mirrored else np.ones(3)
 
+    @property
+    def world_vertices(self) -> np.ndarray:
+        return self.out.vertices[0] * self.sign
+
 
 def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.ndarray, encoder: Infer,
               layer: NumpyPiano, fitter: Fitter | None, recenter: bool) -> _Estimate:  # fmt: skip
@@ -517,11 +525,10 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
 
 
-def _bone_refined(est: _Estimate, volume: Volume, bonenet: Infer, bone_fit: BoneFit, layer: NumpyPiano) -> _Estimate:
-    """``est`` fitted to the bone net's mask (:mod:`piano.mri_bones`); the fit replaces it only if trusted
-    (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
-    fitted = bone_fit.fit(bone_map(bonenet, volume, est.out.vertices[0] * est.sign), est.theta, est.beta,
-                          est.trans, est.mirrored)  # fmt: skip
+def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano) -> _Estimate:
+    """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri_bones`); the fit replaces it only if
+    trusted (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
+    fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
     quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
     if fitted.surface_mm > BONE_SURFACE_MAX_MM:
         return dataclasses.replace(est, bone_quality=quality)

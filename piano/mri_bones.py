@@ -114,6 +114,12 @@ class BoneMap:
             inside &= (src >= -0.5) & (src <= size - 0.5)
         return inside
 
+    def covers(self, world: np.ndarray, margin_mm: float) -> bool:
+        """Whether every point ``[N, 3]`` (world mm) lies inside the grid, at least ``margin_mm`` from its faces."""
+        idx = (np.asarray(world) - self.origin) / SPACING_MM
+        inner = margin_mm / SPACING_MM
+        return bool(np.all(idx >= inner) and np.all(idx <= np.array(self.prob.shape) - 1 - inner))
+
     @property
     def mask(self) -> np.ndarray:
         return (self.prob > 0.5) & self.fov

@@ -318,7 +318,7 @@ def test_an_untrusted_bone_fit_is_retried_as_the_other_side(model, demo_poses, s
     encoder.centres = centres
     bonenet = OracleBoneNet(model, verts, grids)
     (result,) = mri.predict(volume, encoder, model, bonenet=bonenet)
-    assert len(grids) == 2  # a bone map for each side
+    assert len(grids) == 1  # the other side's estimate covers the same tissue: its bone map is reused
     assert result.side == side
     assert result.extras["side_source"] == "bone_fit" and result.extras["refinement"] == "bones"
     assert np.linalg.norm(result.joints - joints, axis=1).mean() < 1.5

@@ -56,6 +56,10 @@ def test_map_grid_covers_the_bones_with_a_margin() -> None:
     ijk = (verts - affine[:3, 3]) / SPACING_MM
     assert ijk.min() >= 10.0 / SPACING_MM - 1e-9
     assert np.all(ijk.max(axis=0) <= np.array(shape) - 1 - 10.0 / SPACING_MM + 1e-9)
+    # The map says whether other points lie as far inside it (the side check reuses a map when they do).
+    bones = BoneMap(np.zeros(shape, np.float32), affine, np.ones(shape, bool))
+    assert bones.covers(verts, 10.0 - 1e-6) and bones.covers(verts - [0, 0, 5.0], 5.0 - 1e-6)
+    assert not bones.covers(verts - [0, 0, 5.0], 10.0) and not bones.covers(verts - [12.0, 0, 0], 0.0)
 
 
 def test_signed_distance_and_field_of_view() -> None:
