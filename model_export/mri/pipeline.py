@@ -4,7 +4,7 @@ From a fresh clone (with ``PIANO_MODEL`` set) it generates the synthetic data, t
 committed models' schedule, refits its read-outs, calibrates the no-hand threshold, trains the bone net,
 calibrates the bone fit's trust limit, exports everything to ``models/mri`` and writes the evaluation table
 (``benchmarks/results/mri_eval.md``). On this project's 2-core machine that is about 6 hours of one CPU
-thread (the encoder 3 h 45 min, the bone net about 2 h 20 min, data generation beside them).
+thread (the encoder 3 h 45 min, the bone net an hour, data generation beside them).
 
 Each stage is one of the modules' own commands (listed by ``--dry-run``), run as a subprocess; finished stages
 are recorded in ``artifacts/mri/pipeline.json`` and skipped when the command is run again, so a stopped run
@@ -38,9 +38,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("encoder-34000", "model_export.mri.train", f"--out {RUN} --resume --items 24576 --steps 34000 --ramp 1.1"),
     ("read-outs", "model_export.mri.presence", f"--checkpoint {RUN}/final.pt --export {EXPORT}"),
     ("no-hand-calibration", "model_export.mri.evaluate", "--calibrate"),
-    ("bonenet-2500", "model_export.mri.bonenet", f"--out {BONENET_RUN} --steps 2500 --width 12"),
-    ("bonenet-5000", "model_export.mri.bonenet",
-     f"--out {BONENET_RUN} --steps 5000 --width 12 --resume --export {EXPORT}"),
+    ("bonenet", "model_export.mri.bonenet", f"--out {BONENET_RUN} --steps 3000 --width 8 --export {EXPORT}"),
     ("bone-calibration", "model_export.mri.evaluate", "--calibrate-bones 32"),
     ("evaluation", "model_export.mri.evaluate", f"--n 24 --run-dir {RUN}"),
 )  # fmt: skip
