@@ -453,7 +453,7 @@ def predict(
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source = alt, "bone_fit"
-    sign, pred, out = est.sign, est.pred, est.out
+    pred = est.pred
     return [
         HandResult(
             side="left" if est.mirrored else "right",
@@ -461,8 +461,8 @@ def predict(
             beta=est.beta,
             theta=est.theta,
             translation_mm=est.trans,
-            joints=out.joints[0] * sign,
-            vertices=out.vertices[0] * sign,
+            joints=est.out.joints[0] * est.sign,
+            vertices=est.world_vertices,
             frame="world_ras_mm",
             mirror=MIRROR.copy() if est.mirrored else np.eye(4),
             extras={
@@ -502,6 +502,7 @@ class _Estimate:
 
     @property
     def world_vertices(self) -> np.ndarray:
+        """The layer's vertices ``[V, 3]`` in world mm."""
         return self.out.vertices[0] * self.sign
 
 
