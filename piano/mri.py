@@ -43,7 +43,7 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import N_BONES, PianoModel
-from piano.mri_bones import MARGIN_MM, BoneFit, BoneMap, map_grid
+from piano.mri_bones import MARGIN_MM, BoneFit, BoneMap, layer_sign, map_grid
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.result import HandResult
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
@@ -373,7 +373,7 @@ def crop_to_layer_frame(pred: CropPrediction, affine: np.ndarray, mirrored: bool
     The crop's axes are world-aligned, so the rotation is unchanged and only the origin moves: the crop
     centre is ``c`` in the world, ``Mx c`` in the mirrored world (crop mirroring is about ``c``).
     """
-    c = crop_centre(affine) * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
+    c = crop_centre(affine) * layer_sign(mirrored)
     return pred.theta.copy(), pred.trans + c
 
 
@@ -498,7 +498,7 @@ class _Estimate:
     @property
     def sign(self) -> np.ndarray:
         """Layer frame -> world, per axis."""
-        return np.array([-1.0, 1.0, 1.0]) if self.mirrored else np.ones(3)
+        return layer_sign(self.mirrored)
 
     @property
     def world_vertices(self) -> np.ndarray:
@@ -513,7 +513,7 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     if recenter:
         theta, trans = crop_to_layer_frame(pred, affine, mirrored)
         out = layer(theta[None], pred.beta[None], trans[None])
-        verts = out.vertices[0] * (np.array([-1.0, 1.0, 1.0]) if mirrored else 1.0)
+        verts = out.vertices[0] * layer_sign(mirrored)
         # The bounding box centre of the estimated bones: how the training crops were centred.
         crop, affine = encoder_input(coarse, (verts.min(axis=0) + verts.max(axis=0)) / 2.0)
         p_hand = pred.p_hand  # the first pass saw both views (see _run)

@@ -70,6 +70,12 @@ PENALTY_DILATION = 3
 FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
 
 
+def layer_sign(mirrored: bool) -> np.ndarray:
+    """Per-axis factors between the layer frame of a result and the world (its own inverse): x negated for a
+    mirrored (left) hand, the identity otherwise."""
+    return np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+
+
 def _deg_range(lo: float, hi: float, step: float) -> np.ndarray:
     return np.radians(np.arange(lo, hi + 1e-6, step))
 
@@ -296,7 +302,7 @@ class BoneFit:
     ) -> BoneFitResult:
         """Fit from ``theta, beta, trans`` (layer frame; ``mirrored``: the layer frame is the world with x
         negated)."""
-        sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+        sign = layer_sign(mirrored)
         mask = bones.mask
         sdf = bones.signed_distance(mask)
         edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin  # world
