@@ -98,6 +98,29 @@ def camera_for_image(
     return Camera(width, height, f, f, cx, cy, source)
 
 
+def exif_tags(image: Any) -> dict[int, Any]:
+    """A PIL image's EXIF tags as one flat ``tag -> value`` dict for :func:`focal_from_exif`.
+
+    The focal-length tags live in the Exif sub-IFD (0x8769), not in IFD0; both are merged. Rationals become
+    floats, binary blobs are dropped.
+    """
+    tags = image.getexif()
+    out = {int(k): _exif_value(v) for k, v in tags.get_ifd(0x8769).items()}
+    out.update({int(k): _exif_value(v) for k, v in tags.items() if k != 0x8769})
+    return out
+
+
+def _exif_value(value: object) -> object:
+    try:
+        if hasattr(value, "numerator") and hasattr(value, "denominator"):
+            return float(value)  # type: ignore[arg-type]
+    except (ZeroDivisionError, ValueError, TypeError):
+        return None
+    if isinstance(value, bytes):
+        return None
+    return value
+
+
 def _f35_to_px(f35: float, width: int, height: int) -> float:
     return f35 / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
 

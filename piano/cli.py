@@ -369,6 +369,15 @@ def add_mri(sub: argparse._SubParsersAction) -> None:
     mri_cli.add_parser(sub)
 
 
+# -- rgb (piano.rgb_cli) ---------------------------------------------------------------------------------
+
+
+def add_rgb(sub: argparse._SubParsersAction) -> None:
+    from piano import rgb_cli
+
+    rgb_cli.add_parser(sub)
+
+
 # -- entry point -----------------------------------------------------------------------------------------
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
@@ -378,6 +387,7 @@ COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     add_mesh,
     add_labels,
     add_mri,
+    add_rgb,
 )
 
 

@@ -45,7 +45,7 @@ from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import N_BONES, PianoModel
 from piano.mri_bones import MARGIN_MM, BoneFit, BoneMap, layer_sign, map_grid
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
-from piano.result import HandResult
+from piano.result import HandResult, result_record
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
 from piano.volume import Volume
@@ -691,24 +691,13 @@ def _load_checked(
 
 
 def result_to_json(result: HandResult, model: PianoModel) -> dict:
-    """A JSON-ready dict of one MRI result (mm, world RAS; arrays as nested lists)."""
-    return {
-        "side": result.side,
-        "confidence": round(float(result.confidence), 4),
-        "frame": result.frame,
-        "beta": result.beta.tolist(),
-        "theta": result.theta.tolist(),
-        "translation_mm": result.translation_mm.tolist(),
-        "mirror": result.mirror.tolist(),
-        "joints": {name: xyz for name, xyz in zip(model.joint_names, result.joints.round(3).tolist(), strict=True)},
-        # how the estimate was made: "bones" (fitted to the bone net's mask) or "joints" (the encoder's), the side's
-        # source (encoder / bone_fit / request) and how far the fitted bones lie from the mask (mm, when fitted)
-        **{k: _plain(result.extras[k]) for k in ("refinement", "side_source", "bone_surface_mm") if k in result.extras},
-    }
+    """A JSON-ready dict of one MRI result (mm, world RAS; arrays as nested lists).
 
-
-def _plain(value: object) -> object:
-    return round(float(value), 4) if isinstance(value, float | np.floating) else value
+    Besides :func:`piano.result.result_record`'s fields: how the estimate was made, ``refinement`` ("bones":
+    fitted to the bone net's mask, or "joints": the encoder's), the side's source (``side_source``: encoder /
+    bone_fit / request) and how far the fitted bones lie from the mask (``bone_surface_mm``, when fitted).
+    """
+    return result_record(result, model, ("refinement", "side_source", "bone_surface_mm"))
 
 
 def process_file(

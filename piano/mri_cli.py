@@ -10,47 +10,32 @@ Exit status 0 when every file gave a hand, 1 when some had none or failed to rea
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``mri`` on the ``piano`` command's subparsers."""
-    p = subparsers.add_parser(
+    from piano.cli_files import add_file_command
+
+    p = add_file_command(
+        subparsers,
         "mri",
-        help="hand MRI (NIfTI) -> beta, theta, joints (JSON), bones (GLB), bone labels (NIfTI)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "hand MRI (NIfTI) -> beta, theta, joints (JSON), bones (GLB), bone labels (NIfTI)",
+        __doc__,
+        "NIfTI files (.nii, .nii.gz) or folders of them",
     )
-    p.add_argument("inputs", nargs="+", type=Path, help="NIfTI files (.nii, .nii.gz) or folders of them")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--side", choices=["auto", "left", "right"], default="auto")
     p.add_argument("--encoder", type=Path, default=None, help="ONNX encoder (default: the committed one)")
     p.add_argument("--bonenet", type=Path, default=None, help="ONNX bone net (default: the committed one, if any)")
     p.add_argument("--no-bonenet", action="store_true", help="skip the refinement on the image's bones")
-    p.add_argument("--model", type=Path, default=None, help="PIANO model file (default: $PIANO_MODEL / cache)")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.set_defaults(func=run)
     return p
 
 
-def _expand(inputs: list[Path]) -> list[Path]:
-    files: list[Path] = []
-    for path in inputs:
-        if path.is_dir():
-            files += sorted(p for p in path.iterdir() if p.name.endswith((".nii", ".nii.gz")))
-        else:
-            files.append(path)
-    return files
-
-
 def run(args: argparse.Namespace) -> int:
     """Process the files; prints one summary line per file that gave no hand or failed."""
-    from tqdm import tqdm
-
     from piano import mri
-    from piano.errors import PianoError
+    from piano.cli_files import expand_inputs, run_over_files
     from piano.fitting import Fitter
     from piano.lbs import NumpyPiano
     from piano.model import PianoModel
@@ -64,24 +49,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
         bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
-    files = _expand(args.inputs)
-    failures = 0
-    summary = []
-    for path in tqdm(files, desc="piano mri", unit="file"):
-        try:
-            record = mri.process_file(
-                path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
-                bone_fit=bone_fit,
-            )  # fmt: skip
-        except PianoError as exc:
-            failures += 1
-            tqdm.write(f"{path}: {exc.code}: {exc.message}", file=sys.stderr)
-            summary.append({"input": str(path), "error": exc.code, "detail": exc.message})
-            continue
-        if "error" in record:
-            failures += 1
-            tqdm.write(f"{path}: {record['error']}: {record['detail']}", file=sys.stderr)
-        summary.append({k: v for k, v in record.items() if k != "hands"})
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return 1 if failures else 0
+
+    def process(path: Path) -> dict:
+        return mri.process_file(
+            path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
+            bone_fit=bone_fit,
+        )  # fmt: skip
+
+    return run_over_files(expand_inputs(args.inputs, (".nii", ".nii.gz")), process, args.out, "piano mri")

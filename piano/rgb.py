@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from piano.anatomy import limit_excess, theta_to_angles
-from piano.camera import Camera, camera_for_image
+from piano.camera import Camera, camera_for_image, exif_tags
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter, Priors
 from piano.hand_detect import HandKeypoints, detect_hands
@@ -40,10 +40,11 @@ from piano.keypoint_lift import lift
 from piano.keypoint_map import KeypointMap
 from piano.model import PianoModel
 from piano.render import composite, overlay, rasterize
-from piano.result import HandResult
+from piano.result import HandResult, result_record
 from piano.runtime import Infer, OnnxModel
 
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[1] / "models" / "rgb"
+DEFAULT_DETECTOR_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "rgb"  # built by scripts/setup.sh
 PALM_FILE, LANDMARK_FILE = "palm_detection_full.onnx", "hand_landmark_full.onnx"
 LIFT_FILE, KEYPOINT_MAP_FILE = "keypoint_lift.onnx", "keypoint_map.json"
 REFERENCE_BOX_PX = 256.0  # reprojection errors are also reported scaled to a hand box of this size
@@ -291,6 +292,93 @@ def draw_overlay(
     return overlay(image, labels, model.bone_colours, skeletons=skeletons, points=points)
 
 
+# what a photo result's JSON carries besides result_record's fields (see predict for their meaning)
+JSON_EXTRAS = (
+    "keypoints_2d_px", "fitted_keypoints_2d_px", "joints_2d_px", "world_keypoints_mm", "reprojection_error_px",
+    "reprojection_error_px_at_256", "hand_box_px", "camera", "anatomy",
+)  # fmt: skip
+
+
+def result_to_json(result: HandResult, model: PianoModel) -> dict:
+    """A JSON-ready dict of one photo result: :func:`piano.result.result_record` (``camera_mm``) plus the 2D
+    keypoints (MediaPipe order), the PIANO joints projected, the reprojection error, camera and anatomy checks."""
+    return result_record(result, model, JSON_EXTRAS)
+
+
+def read_photo(path: str | Path) -> tuple[np.ndarray, dict[int, Any]]:
+    """A JPEG/PNG file as (RGB ``uint8 [H, W, 3]`` with its EXIF orientation applied, flat EXIF tags).
+
+    Raises:
+        InvalidInputError: the file cannot be read or decoded as an image.
+    """
+    from PIL import Image, ImageOps
+
+    try:
+        with Image.open(path) as img:
+            img.load()
+            exif = exif_tags(img)
+            image = np.asarray(ImageOps.exif_transpose(img).convert("RGB"), dtype=np.uint8)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+        raise InvalidInputError(f"cannot read {path} as a photo: {exc}", code="unreadable_image") from None
+    return image, exif
+
+
+def process_photo(
+    path: str | Path,
+    out_dir: str | Path,
+    models: RgbModels,
+    model: PianoModel,
+    *,
+    context: RgbContext | None = None,
+    side: str = "auto",
+    focal_px: float | None = None,
+) -> dict:
+    """Run :func:`predict` on one photo file and write ``<stem>.json``, ``<stem>_hand<k>.glb`` per hand (bones in
+    camera space, metres), ``<stem>_labels.png`` (bone id + 1 per pixel, all hands, the photo's size) and
+    ``<stem>_overlay.png``.
+
+    A photo without a hand writes only ``<stem>.json`` with ``{"error": "no_hand_detected", ...}``.
+    Returns the JSON written (plus ``"files"``).
+
+    Raises:
+        InvalidInputError: unreadable image, bad ``side`` or ``focal_px`` (nothing written).
+    """
+    import json
+    import time
+
+    from PIL import Image
+
+    from piano.mesh import bones_to_glb
+
+    path, out_dir = Path(path), Path(out_dir)
+    t0 = time.perf_counter()
+    image, exif = read_photo(path)
+    ctx = context or RgbContext(model)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = path.stem
+    try:
+        hands = predict(image, models, model, focal_px=focal_px, exif=exif, context=ctx, side=side)
+    except NoHandFoundError as exc:
+        record = {"input": str(path), "error": exc.code, "detail": exc.message}
+        (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))
+        return record | {"files": [f"{stem}.json"]}
+    files = [f"{stem}.json", f"{stem}_labels.png", f"{stem}_overlay.png"]
+    labels = label_image(hands, model)
+    Image.fromarray(labels).save(out_dir / files[1])
+    Image.fromarray(draw_overlay(image, hands, model, ctx, labels=labels)).save(out_dir / files[2])
+    for k, hand in enumerate(hands):
+        files.append(f"{stem}_hand{k}.glb")
+        (out_dir / files[-1]).write_bytes(bones_to_glb(model, hand.vertices, hand.joints, name=f"{stem}_hand{k}"))
+    record = {
+        "input": str(path),
+        "image_size": [int(image.shape[1]), int(image.shape[0])],
+        "hands": [result_to_json(h, model) for h in hands],
+        "seconds": time.perf_counter() - t0,
+    }
+    (out_dir / files[0]).write_text(json.dumps(record, indent=1))
+    return record | {"files": files}
+
+
 __all__ = [
     "RgbContext",
     "RgbModels",
@@ -299,4 +387,7 @@ __all__ = [
     "label_image",
     "load_models",
     "predict",
+    "process_photo",
+    "read_photo",
+    "result_to_json",
 ]

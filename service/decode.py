@@ -21,6 +21,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from isal import isal_zlib  # zlib's API, twice as fast at inflating
 
+from piano.camera import exif_tags
 from piano.errors import PianoError
 from piano.volume import Volume
 from service.config import Settings
@@ -357,8 +358,7 @@ def decode_image(path: Path, settings: Settings) -> DecodedImage:
             if width < 1 or height < 1 or width * height > settings.max_image_pixels:
                 raise too_large("image_too_large", f"{width}x{height} pixels exceed {settings.max_image_pixels}")
             img.load()
-            exif = {int(k): _exif_value(v) for k, v in img.getexif().get_ifd(0x8769).items()}
-            exif.update({int(k): _exif_value(v) for k, v in img.getexif().items() if k != 0x8769})
+            exif = exif_tags(img)
             img = ImageOps.exif_transpose(img)
             rgb = np.asarray(img.convert("RGB"), dtype=np.uint8)
     except ServiceError:
@@ -368,15 +368,3 @@ def decode_image(path: Path, settings: Settings) -> DecodedImage:
     except (OSError, ValueError, SyntaxError, struct.error, zlib.error) as exc:
         raise bad_request("truncated_input", f"cannot decode the image: {type(exc).__name__}") from None
     return DecodedImage(rgb=rgb, format=kind, exif=exif)
-
-
-def _exif_value(value: object) -> object:
-    """EXIF values as plain Python (rationals to float); long binary blobs dropped."""
-    try:
-        if hasattr(value, "numerator") and hasattr(value, "denominator"):
-            return float(value)  # type: ignore[arg-type]
-    except (ZeroDivisionError, ValueError, TypeError):
-        return None
-    if isinstance(value, bytes):
-        return None
-    return value

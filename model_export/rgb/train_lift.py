@@ -153,6 +153,8 @@ def train(
     depth: int = 3,
     log_every: int = 500,
     eval_n: int = 4000,
+    lr: float = 1e-3,
+    init: Path | None = None,
 ) -> tuple:
     torch.manual_seed(seed)
     sampler = HandSampler(model, kmap)
@@ -160,8 +162,10 @@ def train(
     held_out = Batches(sampler, seed + 1000, noise=NoiseModel(), max_tilt_deg=60.0)
     layer = JointsLayer(model)
     net = LiftNet(hidden, depth)
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=steps, pct_start=max(0.05, 2.0 / steps))
+    if init is not None:
+        load_onnx_weights(net, init)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=max(0.05, 2.0 / steps))
     start = time.perf_counter()
     for step in range(1, steps + 1):
         x, r6, ang, beta = batches.draw(batch)
@@ -180,6 +184,19 @@ def train(
                   f"{time.perf_counter() - start:.0f}s", flush=True)  # fmt: skip
     metrics = evaluate(net, held_out, layer, eval_n)
     return net, metrics, time.perf_counter() - start
+
+
+def load_onnx_weights(net: LiftNet, path: Path) -> None:
+    """Load the weights of an exported regressor (same ``hidden``/``depth``) into ``net``, to train on from it."""
+    import onnx
+    from onnx import numpy_helper
+
+    weights = {i.name.removeprefix("inner."): numpy_helper.to_array(i) for i in onnx.load(str(path)).graph.initializer}
+    state = net.state_dict()
+    missing = sorted(set(state) - set(weights))
+    if missing or any(tuple(weights[k].shape) != tuple(v.shape) for k, v in state.items()):
+        raise SystemExit(f"{path} does not match a LiftNet of this size (missing {missing})")
+    net.load_state_dict({k: torch.from_numpy(weights[k].copy()) for k in state})
 
 
 def export(net: LiftNet, out: Path) -> None:
@@ -210,12 +227,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--hidden", type=int, default=1024)
     parser.add_argument("--depth", type=int, default=3)
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate of the one-cycle schedule")
+    parser.add_argument("--init", type=Path, default=None, help="start from this exported regressor's weights")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     model = PianoModel.load(args.model)
     kmap = KeypointMap.load(args.keypoint_map)
     net, metrics, seconds = train(
-        model, kmap, steps=args.steps, batch=args.batch, seed=args.seed, hidden=args.hidden, depth=args.depth
+        model, kmap, steps=args.steps, batch=args.batch, seed=args.seed, hidden=args.hidden, depth=args.depth,
+        lr=args.lr, init=args.init,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     export(net, args.out)

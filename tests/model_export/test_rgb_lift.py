@@ -67,6 +67,14 @@ def test_tiny_training_exports_matching_onnx(model, kmap, tmp_path):
     got = OnnxModel(path, intra_threads=1)({"keypoints": x.numpy()})
     for name, w in zip(("rot6d", "angles", "beta"), want, strict=True):
         assert np.allclose(got[name], w, atol=1e-3), name
+    # Training can start from an exported regressor: its weights come back exactly, and a size mismatch is refused.
+    again = train_lift.LiftNet(net.head.in_features, 3)
+    train_lift.load_onnx_weights(again, path)
+    with torch.no_grad():
+        for a, b in zip(again(x), net(x), strict=True):
+            assert torch.equal(a, b)
+    with pytest.raises(SystemExit, match="does not match"):
+        train_lift.load_onnx_weights(train_lift.LiftNet(64, 3), path)
 
 
 def test_committed_regressor(model, kmap):
