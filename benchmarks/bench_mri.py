@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import os
-import platform
 import resource
 import statistics
 import time
@@ -30,6 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # as scripts/serve.sh and the Doc
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
+from bench_service import cpu_description
 
 from piano import mri
 from piano.fitting import Fitter
@@ -110,7 +110,7 @@ def main() -> None:
         "",
         f"Scan: synthetic T1 hand, {SHAPE[0]}x{SHAPE[1]}x{SHAPE[2]} int16 (.nii.gz, {len(raw) / 1e6:.1f} MB), "
         f"seed {SEED}. {args.repeats} repeats after a warm-up; onnxruntime threads: "
-        f"{args.threads or 'default'}. Machine: {platform.machine()}, {os.cpu_count()} cores, shared with other "
+        f"{args.threads or 'default'}. Machine: {cpu_description()}, {os.cpu_count()} cores, shared with other "
         f"jobs (load average at the end {load[0]:.1f}). {dt.date.today().isoformat()}.",
         "",
         "| step | p50 (s) | p90 (s) |",

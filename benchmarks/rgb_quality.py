@@ -31,6 +31,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from bench_service import cpu_description
 from PIL import Image, ImageOps
 
 from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
@@ -183,21 +184,42 @@ def _timed(fn, repeats: int) -> tuple[list[float], list[float]]:
     return sorted(wall), sorted(cpu)
 
 
+def _lift_fit_error(models, model, ctx, noise: NoiseModel, n: int, seed: int) -> float:
+    """Root-aligned mean joint error (mm) of lift + fit on ``n`` synthetic hands under ``noise``."""
+    hands = HandSampler(model, models.keypoint_map, noise).sample(np.random.default_rng(seed), n, scene=True)
+    init = lift(hands.world_noisy, hands.keypoints_px, hands.camera, models.lift, ctx.fitter.frames)
+    err = []
+    for k in range(n):
+        fit = fit_keypoints(ctx.fitter, models.keypoint_map, hands.camera, hands.keypoints_px[k],
+                            hands.world_noisy[k], init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
+        err.append(root_aligned_error(fit.joints, hands.joints[k]))
+    return float(np.mean(err))
+
+
 def noise_sensitivity(models, model, ctx, n: int, seed: int, factors=(0.75, 0.5)) -> dict[float, float]:
-    """Root-aligned mean joint error (mm) of lift + fit with every term of the benchmark's noise scaled."""
+    """Root-aligned error with every term of the benchmark's noise scaled by each factor (same hands)."""
     base = NoiseModel()
-    errors = {}
-    for f in factors:
-        noise = NoiseModel(**{k: v * f for k, v in vars(base).items()})
-        hands = HandSampler(model, models.keypoint_map, noise).sample(np.random.default_rng(seed), n, scene=True)
-        init = lift(hands.world_noisy, hands.keypoints_px, hands.camera, models.lift, ctx.fitter.frames)
-        err = []
-        for k in range(n):
-            fit = fit_keypoints(ctx.fitter, models.keypoint_map, hands.camera, hands.keypoints_px[k],
-                                hands.world_noisy[k], init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
-            err.append(root_aligned_error(fit.joints, hands.joints[k]))
-        errors[f] = float(np.mean(err))
-    return errors
+    return {
+        f: _lift_fit_error(models, model, ctx, NoiseModel(**{k: v * f for k, v in vars(base).items()}), n, seed)
+        for f in factors
+    }
+
+
+# Which detector error costs what: the benchmark's noise with one kind of error removed at a time.
+ABLATIONS = {
+    "no 2D keypoint noise": {"sigma_2d": 0.0},
+    "no per-keypoint metric noise": {"sigma_xy": 0.0, "sigma_z": 0.0},
+    "no metric scale error": {"sigma_scale": 0.0},
+    "no noise at all": {"sigma_2d": 0.0, "sigma_xy": 0.0, "sigma_z": 0.0, "sigma_scale": 0.0},
+}
+
+
+def noise_ablation(models, model, ctx, n: int, seed: int) -> dict[str, float]:
+    """Root-aligned error with each kind of detector error of :data:`ABLATIONS` removed (same hands)."""
+    return {
+        name: _lift_fit_error(models, model, ctx, replace(NoiseModel(), **zeroed), n, seed)
+        for name, zeroed in ABLATIONS.items()
+    }
 
 
 def speed(models, model, ctx, photo: Path, repeats: int) -> dict:
@@ -246,6 +268,7 @@ def main() -> None:
     rows = photo_rows(photos, models, model, ctx, ranges, overlay_dir)
     syn = synthetic(models, model, ctx, args.synthetic, args.seed)
     sensitivity = noise_sensitivity(models, model, ctx, args.synthetic, args.seed)
+    ablation = noise_ablation(models, model, ctx, args.synthetic, args.seed)
     sp = speed(models, model, ctx, photos[-1], args.repeats)
 
     fitted = [r for r in rows if "px" in r]
@@ -253,7 +276,7 @@ def main() -> None:
         "# RGB path: quality and speed",
         "",
         f"Measured {dt.date.today().isoformat()} with `benchmarks/rgb_quality.py` on "
-        f"{platform.processor() or platform.machine()} "
+        f"{cpu_description()} "
         f"({os.cpu_count()} cores, CPython {platform.python_version()}, numpy {np.__version__}); onnxruntime and numpy "
         f"on one thread. 1-minute load average at the start: {load:.1f} (other jobs share the machine). Detector: "
         "MediaPipe Hands 0.10.14 palm_detection_full + hand_landmark_full converted to ONNX; regressor "
@@ -328,6 +351,11 @@ def main() -> None:
         "With less detector noise (every noise term above scaled, same seed), root-aligned mean: "
         + ", ".join([f"x1: {syn['root_mm_mean']:.2f} mm"] + [f"x{f:g}: {e:.2f} mm" for f, e in sensitivity.items()])
         + ".",
+        "",
+        "One kind of detector error removed at a time (same hands, root-aligned mean): "
+        + ", ".join(f"{name}: {e:.2f} mm" for name, e in ablation.items())
+        + ". Without noise the remaining error is the prior's: the regressor's estimate, which the fit is pulled "
+        "towards, is made for noisy keypoints.",
         "",
         f"## Speed (target: p50 under {TARGET_SPEED_MS:g} ms for a 1-megapixel photo with one hand)",
         "",

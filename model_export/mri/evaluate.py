@@ -64,9 +64,16 @@ def _sample(seed: int, shifted: bool, cache: Path | None) -> dict:
 
 
 def evaluate_set(
-    name: str, n: int, encoder_path: Path, cache: Path | None, examples: int = 0, bonenet_path: Path | None = None
+    name: str,
+    n: int,
+    encoder_path: Path,
+    cache: Path | None,
+    examples: int = 0,
+    bonenet_path: Path | None = None,
+    seeds: list[int] | None = None,
 ) -> tuple[dict, list[dict], list[dict]]:
-    """Run the pipeline on ``n`` scans of set ``name``; returns (summary, per-case rows, example slices)."""
+    """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
+    per-case rows, example slices)."""
     from piano.volume import Volume
 
     first, shifted = SETS[name]
@@ -77,7 +84,7 @@ def evaluate_set(
     bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
     bone_fit = BoneFit(model, fitter)
     rows, shown = [], []
-    for seed in tqdm(range(first, first + n), desc=name, mininterval=5):
+    for seed in tqdm(seeds if seeds is not None else range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
         volume = Volume(s["data"], s["affine"])
         t0 = time.perf_counter()
@@ -320,6 +327,9 @@ def _figures(out: Path, results: dict, examples: list[dict], run_dir: Path | Non
         fig.tight_layout()
         fig.savefig(out / "mri_training.png", dpi=110)
         plt.close(fig)
+        names.append("mri_training.png")
+    elif (out / "mri_training.png").exists():
+        # a re-evaluation without the training logs (a fresh clone) keeps the committed models' training curves
         names.append("mri_training.png")
 
     if examples:
