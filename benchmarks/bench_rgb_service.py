@@ -26,7 +26,6 @@ import asyncio
 import datetime as dt
 import io
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -35,7 +34,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from bench_service import ROOT, batch_stats, load_average, start_server
+from bench_service import ROOT, batch_stats, cpu_description, load_average, start_server
 from PIL import Image
 
 PHOTO = ROOT.parent / "shared" / "hand_photos" / "photo3.jpg"
@@ -143,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="per concurrent round")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--max-batch-size", type=int, default=32)
+    parser.add_argument("--onnx-threads", type=int, default=1, help="the server's ONNX_THREADS (1: the default)")
     parser.add_argument("--max-queue-delay-ms", type=float, default=0.0, help="the service default")
     parser.add_argument("--layer-onnx", default=str(ROOT / "artifacts" / "piano_layer.onnx"))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "rgb_service.md"))
@@ -189,8 +189,9 @@ def report(args, photo: bytes, size, started: str, load_before: str, load_after:
         "# RGB path through the service: one photo's latency, and batching under concurrency",
         "",
         f"Measured {started} by `python benchmarks/bench_rgb_service.py` on this project's development machine "
-        f"({platform.machine()}, {os.cpu_count()} CPU cores, shared with other jobs: load average {load_before} "
-        f"before, {load_after} after). onnxruntime and numpy on one thread. The photo: `{args.photo.name}` of the "
+        f"({cpu_description()}, {os.cpu_count()} CPU cores, shared with other jobs: load average {load_before} "
+        f"before, {load_after} after). onnxruntime intra-op threads per model: {args.onnx_threads} (the server's "
+        f"ONNX_THREADS); numpy on one thread. The photo: `{args.photo.name}` of the "
         f"shared samples resized to {size[0]}x{size[1]} ({size[0] * size[1] / 1e6:.2f} MP, one right hand), "
         f"JPEG quality 90, {len(photo) / 1024:.0f} KiB, sent as the multipart field `file` over real HTTP to "
         f"`POST /v1/rgb`. Batching on: max_batch_size {args.max_batch_size}, max_queue_delay "

@@ -196,7 +196,7 @@ def start_server(workdir: Path, batching: bool, args: argparse.Namespace) -> tup
         "PIANO_SERVE_MAX_QUEUE_SIZE": "1024",
         "PIANO_SERVE_LAYER_BACKEND": "onnx",
         "PIANO_SERVE_LAYER_ONNX": str(Path(args.layer_onnx).resolve()),
-        "PIANO_SERVE_ONNX_THREADS": "1",
+        "PIANO_SERVE_ONNX_THREADS": str(getattr(args, "onnx_threads", 1)),
         "PIANO_SERVE_STORE_DIR": str(workdir / "results"),
         "PIANO_SERVE_STORE_MAX_BYTES": str(256 * 1024 * 1024),
         "PIANO_SERVE_LOG_LEVEL": "warning",
