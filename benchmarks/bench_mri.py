@@ -29,8 +29,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # as scripts/serve.sh and the Doc
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
-from bench_service import cpu_description
 
+from model_export.machine import cpu_description
 from piano import mri
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano

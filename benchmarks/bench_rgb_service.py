@@ -34,8 +34,10 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from bench_service import ROOT, batch_stats, cpu_description, load_average, start_server
+from bench_service import ROOT, batch_stats, load_average, start_server
 from PIL import Image
+
+from model_export.machine import cpu_description
 
 PHOTO = ROOT.parent / "shared" / "hand_photos" / "photo3.jpg"
 MODELS = ("rgb_palm", "rgb_landmarks", "rgb_lift")

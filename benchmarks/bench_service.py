@@ -384,18 +384,6 @@ def model_costs(path: str, sizes=(1, 4, 16, 32), repeats: int = 50) -> dict[int,
     return costs
 
 
-def cpu_description() -> str:
-    """The CPU model and its widest vector extension (timings differ by ~2x between AVX2 and AVX-512 machines)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.machine()
-    model = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), []))
-    vector = next((f for f in ("avx512f", "avx2", "avx") if f in flags), "no AVX")
-    return f"{platform.machine()} {model}, {vector.upper().replace('512F', '-512')}"
-
-
 def load_average() -> str:
     try:
         return "/".join(f"{x:.1f}" for x in os.getloadavg())

@@ -31,9 +31,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from bench_service import cpu_description
 from PIL import Image, ImageOps
 
+from model_export.machine import cpu_description
 from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
 from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles

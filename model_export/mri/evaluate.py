@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from model_export import metrics
+from model_export.machine import cpu_description
 from piano import mri
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
@@ -408,6 +409,11 @@ def write_report(
         "Dice, Hausdorff and HD95 per bone between the predicted bones rasterised in the scan's own grid and the "
         "generator's labels (surface voxels, mm; `model_export/metrics.py`), averaged over bones, then scans. "
         "The paper's Table 1 reports its metric as 'MSE' in mm; we compare it with our mean joint error.",
+        "",
+        f"Machine: {cpu_description()}. The scans are generated afresh from their seeds (as on a new clone). A fit "
+        "that can end in one of several local minima may end in another on a CPU with other vector extensions "
+        "(floating-point differences in numpy's and onnxruntime's kernels): per-scan results of such scans, and "
+        "the means with them, differ between machines; timings differ too.",
         "",
         *(
             [

@@ -1,0 +1,21 @@
+"""The machine a measurement ran on, for the reports: timings, and the outcome of fits that can end in another
+local minimum after floating-point differences, depend on the CPU's vector extensions (AVX2 vs AVX-512 builds
+of numpy's and onnxruntime's kernels)."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+
+def cpu_description() -> str:
+    """``"<arch> <CPU model>, <widest vector extension>"``, e.g. ``"x86_64 AMD EPYC, AVX2"``."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine()
+    model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), "?")
+    flags = set(next((line.split(":", 1)[1].split() for line in info if line.startswith("flags")), []))
+    vector = next((name for flag, name in (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX")) if flag in flags),
+                  "no AVX")  # fmt: skip
+    return f"{platform.machine()} {model}, {vector}"
