@@ -64,6 +64,9 @@ LM_INPUT, LM_SCREEN, LM_PRESENCE, LM_HANDEDNESS, LM_WORLD = (
 
 _MIN_SCORE = 0.5
 _NMS_IOU = 0.3
+# Palm crops whose centres lie closer than this fraction of the crop size find the same hand (two distinct
+# hands' crops lie at least ~0.7 crop sizes apart in the sample photos; duplicates 0.03-0.05).
+_DUPLICATE_CENTRE = 0.2
 _PALM_ROI_SCALE, _PALM_ROI_SHIFT_Y = 2.6, -0.5
 _LM_ROI_SCALE, _LM_ROI_SHIFT_Y = 2.0, -0.1
 _LM_ROI_POINTS = (0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18)  # wrist, thumb base joints, finger MCP and PIP joints
@@ -343,8 +346,18 @@ def detect_hands(
     pil_image = Image.fromarray(image)  # converted once for all crops
     palms = detect_palms(image, palm_model, min_palm_score, pil_image)[:max_hands]
     rois = [roi_from_palm(p) for p in palms]
-    first = run_landmarks(image, rois, landmark_model, pil_image)
-    keep = [k for k, r in enumerate(first) if r[3] >= min_presence]
+    # A hand is often found twice: a weaker palm at the same place, turned half round, whose crop gives no
+    # hand. Such a duplicate gets its landmark pass only when the stronger palm's crop gives no hand either.
+    duplicate_of = _duplicate_of(rois)
+    first: list[tuple | None] = [None] * len(rois)
+    primary = [k for k, d in enumerate(duplicate_of) if d is None]
+    for k, r in zip(primary, run_landmarks(image, [rois[k] for k in primary], landmark_model, pil_image), strict=True):
+        first[k] = r
+    retry = [k for k, d in enumerate(duplicate_of) if d is not None and first[d][3] < min_presence]
+    if retry:
+        for k, r in zip(retry, run_landmarks(image, [rois[k] for k in retry], landmark_model, pil_image), strict=True):
+            first[k] = r
+    keep = [k for k, r in enumerate(first) if r is not None and r[3] >= min_presence]
     palms, rois, results = [palms[k] for k in keep], [rois[k] for k in keep], [first[k] for k in keep]
     if refine_roi and results:
         rois2 = [roi_from_keypoints(r[0]) for r in results]
@@ -365,6 +378,19 @@ def detect_hands(
         for palm, roi, (px, depth, world, presence, right) in zip(palms, rois, results, strict=True)
     ]
     return _dedupe(hands)
+
+
+def _duplicate_of(rois: list[HandRoi]) -> list[int | None]:
+    """For each crop (strongest palm first), the stronger crop it duplicates (centres closer than
+    :data:`_DUPLICATE_CENTRE` of the larger crop's size), or None."""
+    out: list[int | None] = []
+    for k, roi in enumerate(rois):
+        out.append(next(
+            (j for j in range(k) if out[j] is None and np.linalg.norm(roi.center - rois[j].center)
+             < _DUPLICATE_CENTRE * max(roi.size, rois[j].size)),
+            None,
+        ))  # fmt: skip
+    return out
 
 
 def _box(kp: np.ndarray) -> np.ndarray:

@@ -118,3 +118,37 @@ def test_rejects_bad_images():
         hd.detect_palms(np.zeros((10, 10, 3), np.uint8), lambda x: {})
     with pytest.raises(InvalidInputError):
         hd.detect_palms(np.zeros((100, 100, 4), np.uint8), lambda x: {})
+
+
+def _palm_at(x: float, y: float, score: float, size: float = 60.0) -> hd.PalmDetection:
+    keypoints = np.tile([x, y], (7, 1)).astype(float)
+    keypoints[2] = [x, y - 30.0]  # middle-finger base above the wrist: fingers up
+    return hd.PalmDetection(score=score, box=np.array([x, y, size, size]), keypoints=keypoints)
+
+
+def test_a_palm_found_twice_gets_one_landmark_pass(monkeypatch):
+    # the strongest palm, the same palm again (weaker, a little smaller), and another hand further right
+    palms = [_palm_at(300, 300, 0.8), _palm_at(304, 302, 0.55, size=50.0), _palm_at(600, 300, 0.7)]
+    keys = [tuple(np.round(hd.roi_from_palm(p).center, 1)) for p in palms]
+    monkeypatch.setattr(hd, "detect_palms", lambda *a, **k: palms)
+    presence = dict.fromkeys(keys, 0.95)  # what the fake landmark model says for each crop
+    calls: list[list[int]] = []
+
+    def fake_landmarks(image, rois, model, pil_image=None):
+        calls.append([keys.index(tuple(np.round(r.center, 1))) for r in rois])
+        rng = np.random.default_rng(0)
+        return [
+            (r.center + rng.normal(size=(21, 2)) * 20.0, np.zeros(21), np.zeros((21, 3)),
+             presence[tuple(np.round(r.center, 1))], 0.9)
+            for r in rois
+        ]  # fmt: skip
+
+    monkeypatch.setattr(hd, "run_landmarks", fake_landmarks)
+    image = np.zeros((600, 900, 3), np.uint8)
+    hands = hd.detect_hands(image, None, None, refine_roi=False)
+    assert calls == [[0, 2]] and len(hands) == 2  # the duplicate's crop is not run
+    # when the stronger palm's crop shows no hand, the duplicate's crop is tried
+    calls.clear()
+    presence[keys[0]] = 0.1
+    hands = hd.detect_hands(image, None, None, refine_roi=False)
+    assert calls == [[0, 2], [1]] and len(hands) == 2
