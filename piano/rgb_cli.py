@@ -33,7 +33,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--focal-px", type=float, default=None, help="focal length, pixels (default: EXIF, else 28 mm eq.)")
     p.add_argument("--detector", type=Path, default=None, help="converted hand detector (default: artifacts/rgb)")
     p.add_argument("--models", type=Path, default=None, help="regressor and keypoint map (default: models/rgb)")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default, one per core)")
     p.set_defaults(func=run)
     return p
 

@@ -47,6 +47,10 @@ class OnnxModel:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if intra_threads:
             options.intra_op_num_threads = intra_threads
+        if intra_threads != 1:
+            # Idle intra-op threads spin after each run and take the cores from the numpy work between calls: on
+            # 2 cores a 1 MP photo took 115 ms with 2 spinning threads, 83 ms with 2 that sleep, 100 ms on one.
+            options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own untyped errors

@@ -31,3 +31,11 @@ def test_chunked_runs_equal_one_call(layer_onnx, batch: int) -> None:
     np.testing.assert_array_equal(
         OnnxModel(layer_onnx, intra_threads=1, chunk=32)(strided)["joints"], whole["joints"][::-1]
     )
+
+
+@pytest.mark.parametrize("threads", [0, 2])
+def test_worker_threads_sleep_between_runs(layer_onnx, threads: int) -> None:
+    # several intra-op threads must not spin after a run: they would take the cores from the numpy work between
+    # model calls (the RGB path got slower with 2 threads than with 1 until they slept)
+    options = OnnxModel(layer_onnx, intra_threads=threads).session.get_session_options()
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
