@@ -350,13 +350,15 @@ def detect_hands(
     # hand. Such a duplicate gets its landmark pass only when the stronger palm's crop gives no hand either.
     duplicate_of = _duplicate_of(rois)
     first: list[tuple | None] = [None] * len(rois)
-    primary = [k for k, d in enumerate(duplicate_of) if d is None]
-    for k, r in zip(primary, run_landmarks(image, [rois[k] for k in primary], landmark_model, pil_image), strict=True):
-        first[k] = r
-    retry = [k for k, d in enumerate(duplicate_of) if d is not None and first[d][3] < min_presence]
-    if retry:
-        for k, r in zip(retry, run_landmarks(image, [rois[k] for k in retry], landmark_model, pil_image), strict=True):
-            first[k] = r
+
+    def landmarks_of(crops: list[int]) -> None:
+        if crops:
+            results = run_landmarks(image, [rois[k] for k in crops], landmark_model, pil_image)
+            for k, r in zip(crops, results, strict=True):
+                first[k] = r
+
+    landmarks_of([k for k, d in enumerate(duplicate_of) if d is None])
+    landmarks_of([k for k, d in enumerate(duplicate_of) if d is not None and first[d][3] < min_presence])
     keep = [k for k, r in enumerate(first) if r is not None and r[3] >= min_presence]
     palms, rois, results = [palms[k] for k in keep], [rois[k] for k in keep], [first[k] for k in keep]
     if refine_roi and results:

@@ -311,16 +311,23 @@ def read_photo(path: str | Path) -> tuple[np.ndarray, dict[int, Any]]:
     Raises:
         InvalidInputError: the file cannot be read or decoded as an image.
     """
-    from PIL import Image, ImageOps
+    from PIL import Image
 
     try:
         with Image.open(path) as img:
-            img.load()
-            exif = exif_tags(img)
-            image = np.asarray(ImageOps.exif_transpose(img).convert("RGB"), dtype=np.uint8)
+            return photo_pixels(img)
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise InvalidInputError(f"cannot read {path} as a photo: {exc}", code="unreadable_image") from None
-    return image, exif
+
+
+def photo_pixels(img: Any) -> tuple[np.ndarray, dict[int, Any]]:
+    """An opened PIL image as (RGB ``uint8 [H, W, 3]`` with its EXIF orientation applied, flat EXIF tags for the
+    focal length); what :func:`read_photo` and the service's decoder both use."""
+    from PIL import ImageOps
+
+    img.load()
+    exif = exif_tags(img)
+    return np.asarray(ImageOps.exif_transpose(img).convert("RGB"), dtype=np.uint8), exif
 
 
 def process_photo(

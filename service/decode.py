@@ -21,7 +21,6 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from isal import isal_zlib  # zlib's API, twice as fast at inflating
 
-from piano.camera import exif_tags
 from piano.errors import PianoError
 from piano.volume import Volume
 from service.config import Settings
@@ -340,7 +339,9 @@ def decode_image(path: Path, settings: Settings) -> DecodedImage:
     Raises:
         ServiceError: 400 empty_file / truncated_input, 413 image_too_large, 415 unsupported_format.
     """
-    from PIL import Image, ImageOps
+    from PIL import Image
+
+    from piano.rgb import photo_pixels
 
     size = path.stat().st_size
     if size == 0:
@@ -357,10 +358,7 @@ def decode_image(path: Path, settings: Settings) -> DecodedImage:
             width, height = img.size
             if width < 1 or height < 1 or width * height > settings.max_image_pixels:
                 raise too_large("image_too_large", f"{width}x{height} pixels exceed {settings.max_image_pixels}")
-            img.load()
-            exif = exif_tags(img)
-            img = ImageOps.exif_transpose(img)
-            rgb = np.asarray(img.convert("RGB"), dtype=np.uint8)
+            rgb, exif = photo_pixels(img)
     except ServiceError:
         raise
     except Image.DecompressionBombError:
