@@ -1,0 +1,130 @@
+"""Where an MRI fit goes wrong, finger by finger: ``python -m model_export.mri.diagnose SEED [SEED ...]``.
+
+For synthetic scans (seeds as in :mod:`model_export.mri.evaluate`: held-out from 5_000_000, ``--shifted``
+from 6_000_000) this runs the whole pipeline (:func:`piano.mri.predict`) and prints, per finger (its
+metacarpal included):
+
+* ``err`` / ``max``: mean and largest error of the finger's joints (mm);
+* ``fov``: the share of the finger's true vertices inside the scan's field of view;
+* ``recall``: the share of the finger's bone voxels (its true bones rasterised on the 2 mm bone map around
+  them, inside the FOV) that the bone net marks as bone (probability > 0.5);
+* ``true`` / ``fitted``: mean absolute distance (mm) of the finger's true and fitted vertices to the bone
+  mask's boundary (:meth:`piano.mri_bones.BoneMap.signed_distance`).
+
+How to read it: a finger outside the FOV has nothing to fit; a low recall means the bone net does not show
+it (evidence); a true distance well below the fitted one means the mask does show the right finger and the
+fit did not get there (search and optimisation); a fitted distance below the true one means the fit's
+objective prefers the wrong pose. On the committed models (2026-12-21): the worst held-out scans (5000003,
+5000012, 5000017) are of the search kind: whole fingers 10-50 mm off, in the FOV, recall 0.77-0.95, true
+vertices 1.1-1.4 mm from the boundary and the fitted ones 1.6-2.2 mm; 5000014's thumb (19 mm off) is of the
+objective kind (1.99 true, 1.90 fitted). Shifted scans add evidence failures: recall 0.45-0.6 on 6000005.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+import numpy as np
+
+from piano.labels import rasterize_bones
+from piano.model import PianoModel
+from piano.mri_bones import BoneMap
+from piano.volume import Volume
+
+# Bones (official ids) of each finger, its metacarpal included.
+FINGER_BONES = {
+    "thumb": (1, 2, 3),
+    "index": (4, 5, 6, 7),
+    "middle": (8, 9, 10, 11),
+    "ring": (12, 13, 14, 15),
+    "little": (16, 17, 18, 19),
+}
+
+
+@dataclass(frozen=True)
+class FingerReport:
+    """One finger of one fit (see the module docstring for the fields)."""
+
+    finger: str
+    err_mm: float
+    max_mm: float
+    fov: float
+    recall: float
+    true_mm: float
+    fitted_mm: float
+
+    def line(self) -> str:
+        return (
+            f"{self.finger:7s} err {self.err_mm:6.2f} max {self.max_mm:6.2f}  fov {self.fov:.2f}  "
+            f"recall {self.recall:.2f}  boundary distance: true {self.true_mm:5.2f} fitted {self.fitted_mm:5.2f}"
+        )
+
+
+def finger_reports(
+    model: PianoModel, volume: Volume, true_joints: np.ndarray, true_vertices: np.ndarray, joints: np.ndarray,
+    vertices: np.ndarray, bones: BoneMap,
+) -> list[FingerReport]:  # fmt: skip
+    """Per finger: how far the fit (``joints [25, 3]``, ``vertices [3345, 3]``, world mm) is from the truth
+    (``true_*``) and what the bone map ``bones`` of ``volume`` shows of it."""
+    joint_bone = np.asarray(model.joint_bone)
+    vertex_bone = np.asarray(model.vertex_bone)
+    sdf = bones.signed_distance()
+    err = np.linalg.norm(joints - true_joints, axis=1)
+    inverse = np.linalg.inv(volume.affine)
+    true_labels = rasterize_bones(model, true_vertices, bones.prob.shape, bones.affine)
+    mask = bones.mask
+    out = []
+    for name, ids in FINGER_BONES.items():
+        on = np.isin(vertex_bone, ids)
+        index = true_vertices[on] @ inverse[:3, :3].T + inverse[:3, 3]
+        in_fov = np.all((index >= -0.5) & (index <= np.array(volume.shape) - 0.5), axis=1)
+        visible = np.isin(true_labels, np.array(ids) + 1) & bones.fov
+        recall = float(mask[visible].mean()) if visible.any() else float("nan")
+        finger_err = err[np.isin(joint_bone, ids)]
+        out.append(
+            FingerReport(
+                name,
+                float(finger_err.mean()),
+                float(finger_err.max()),
+                float(in_fov.mean()),
+                recall,
+                float(np.abs(bones.sample(sdf, true_vertices[on])).mean()),
+                float(np.abs(bones.sample(sdf, vertices[on])).mean()),
+            )
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("seeds", type=int, nargs="+")
+    parser.add_argument("--shifted", action="store_true", help="generate with the shifted ranges")
+    args = parser.parse_args(argv)
+
+    from model_export.synth import SynthConfig, generate_sample
+    from piano import mri
+    from piano.fitting import Fitter
+    from piano.lbs import NumpyPiano
+    from piano.mri_bones import BoneFit
+
+    model = PianoModel.load()
+    layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
+    encoder, bonenet = mri.load_encoder(), mri.load_bonenet()
+    bone_fit = BoneFit(model, fitter)
+    for seed in args.seeds:
+        s = generate_sample(seed, SynthConfig(shifted=args.shifted))
+        hand = mri.predict(s.volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit)[0]
+        bones = mri.bone_map(bonenet, s.volume, s.vertices_world)
+        err = np.linalg.norm(hand.joints - s.joints_world, axis=1).mean()
+        print(
+            f"seed {seed}: joint error {err:.2f} mm, side {hand.side} (true {s.side}), refinement "
+            f"{hand.extras.get('refinement')}, bone surface {hand.extras.get('bone_surface_mm', float('nan')):.2f} mm"
+        )
+        reports = finger_reports(model, s.volume, s.joints_world, s.vertices_world, hand.joints, hand.vertices, bones)
+        for report in reports:
+            print("  " + report.line())
+
+
+if __name__ == "__main__":
+    main()

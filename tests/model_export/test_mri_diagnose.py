@@ -1,0 +1,69 @@
+"""The per-finger diagnosis of an MRI fit tells a finger that is off from one the scan does not show."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model_export.mri.diagnose import FINGER_BONES, finger_reports
+from piano.labels import rasterize_bones
+from piano.lbs import NumpyPiano
+from piano.mri_bones import BoneMap, map_grid
+from piano.volume import Volume
+
+
+@pytest.fixture(scope="module")
+def truth(model, demo_poses):
+    out = NumpyPiano(model, 10)(demo_poses[1][None], np.zeros((1, 10)), np.zeros((1, 3)))
+    return out.joints[0], out.vertices[0]
+
+
+def _scan(vertices: np.ndarray, top_z: float) -> Volume:
+    """A 1.5 mm scan of the bones up to ``top_z`` (world mm)."""
+    lo = vertices.min(axis=0) - 5.0
+    shape = tuple(int(n) for n in np.ceil((np.append(vertices.max(axis=0)[:2], top_z) + 5.0 - lo) / 1.5))
+    affine = np.diag([1.5, 1.5, 1.5, 1.0])
+    affine[:3, 3] = lo
+    return Volume(np.zeros(shape, np.int16), affine)
+
+
+def _exact_map(model, vertices: np.ndarray, volume: Volume) -> BoneMap:
+    shape, affine = map_grid(vertices)
+    fov = BoneMap.fov_of(volume, shape, affine)
+    return BoneMap((rasterize_bones(model, vertices, shape, affine) > 0).astype(np.float32), affine, fov)
+
+
+def test_a_displaced_finger_is_off_while_the_mask_shows_the_truth(model, truth) -> None:
+    joints, vertices = truth
+    volume = _scan(vertices, vertices[:, 2].max())
+    moved_joints, moved_vertices = joints.copy(), vertices.copy()
+    index = FINGER_BONES["index"]
+    moved_joints[np.isin(model.joint_bone, index)] += [10.0, 0.0, 0.0]
+    moved_vertices[np.isin(model.vertex_bone, index)] += [10.0, 0.0, 0.0]
+    reports = {
+        r.finger: r
+        for r in finger_reports(
+            model, volume, joints, vertices, moved_joints, moved_vertices, _exact_map(model, vertices, volume)
+        )
+    }
+    assert reports["index"].err_mm == pytest.approx(10.0) and reports["index"].max_mm == pytest.approx(10.0)
+    assert reports["index"].fitted_mm > reports["index"].true_mm + 3.0
+    for name in ("thumb", "middle", "ring", "little"):
+        assert reports[name].err_mm == 0.0
+        assert reports[name].fitted_mm == pytest.approx(reports[name].true_mm)
+    for r in reports.values():
+        assert r.fov == 1.0 and r.recall == 1.0 and r.true_mm < 1.5
+
+
+def test_field_of_view_share_per_finger(model, truth) -> None:
+    joints, vertices = truth
+    cut = float(np.percentile(vertices[:, 2], 70))
+    volume = _scan(vertices, cut)
+    bones = _exact_map(model, vertices, volume)
+    reports = finger_reports(model, volume, joints, vertices, joints, vertices, bones)
+    top = volume.affine[2, 3] + 1.5 * (volume.shape[2] - 0.5)  # the last slice's outer face
+    for r in reports:
+        on = np.isin(model.vertex_bone, FINGER_BONES[r.finger])
+        assert r.fov == pytest.approx(np.mean(vertices[on, 2] <= top))
+        assert r.recall == 1.0  # of what the scan shows
+    assert min(r.fov for r in reports) < 1.0
