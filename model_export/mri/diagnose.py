@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from model_export.synth import SynthConfig, generate_sample
     from piano import mri
+    from piano.errors import NoHandFoundError
     from piano.fitting import Fitter
     from piano.lbs import NumpyPiano
     from piano.mri_bones import BoneFit
@@ -114,7 +115,13 @@ def main(argv: list[str] | None = None) -> None:
     bone_fit = BoneFit(model, fitter)
     for seed in args.seeds:
         s = generate_sample(seed, SynthConfig(shifted=args.shifted))
-        hand = mri.predict(s.volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit)[0]
+        try:
+            (hand,) = mri.predict(
+                s.volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
+            )
+        except NoHandFoundError as exc:
+            print(f"seed {seed}: {exc}")
+            continue
         bones = mri.bone_map(bonenet, s.volume, s.vertices_world)
         err = np.linalg.norm(hand.joints - s.joints_world, axis=1).mean()
         print(

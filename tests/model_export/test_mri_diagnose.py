@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export.mri.diagnose import FINGER_BONES, finger_reports
+from model_export.mri.diagnose import FINGER_BONES, finger_reports, main
+from piano import mri
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
 from piano.mri_bones import BoneMap, map_grid
@@ -67,3 +68,13 @@ def test_field_of_view_share_per_finger(model, truth) -> None:
         assert r.fov == pytest.approx(np.mean(vertices[on, 2] <= top))
         assert r.recall == 1.0  # of what the scan shows
     assert min(r.fov for r in reports) < 1.0
+
+
+def test_command_reports_every_finger_and_scans_without_a_hand(capsys) -> None:
+    if not mri.default_encoder_path().is_file() or not mri.default_bonenet_path().is_file():
+        pytest.skip("no committed MRI models")
+    main(["--shifted", "6000014", "6000016"])  # 6000014: the shifted scan the pipeline finds no hand in
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("seed 6000014: no hand found")
+    assert lines[1].startswith("seed 6000016: joint error")
+    assert [line.split()[0] for line in lines[2:]] == list(FINGER_BONES)
