@@ -18,6 +18,11 @@ objective prefers the wrong pose. On the committed models (2026-12-21): the wors
 5000012, 5000017) are of the search kind: whole fingers 10-50 mm off, in the FOV, recall 0.77-0.95, true
 vertices 1.1-1.4 mm from the boundary and the fitted ones 1.6-2.2 mm; 5000014's thumb (19 mm off) is of the
 objective kind (1.99 true, 1.90 fitted). Shifted scans add evidence failures: recall 0.45-0.6 on 6000005.
+
+Each finger more than 10 mm off is sorted into one of those kinds (:attr:`FingerReport.kind`), and the
+command ends with the counts. On the committed models, 24 held-out scans: 19 of 120 fingers off, 14 search,
+4 evidence, 1 objective; 24 shifted (23 with a hand found): 43 of 115 off, 30 evidence, 9 search,
+3 objective, 1 FOV.
 """
 
 from __future__ import annotations
@@ -42,6 +47,13 @@ FINGER_BONES = {
 }
 
 
+# How :attr:`FingerReport.kind` sorts a finger: off when its joints are more than OFF_MM off on average.
+OFF_MM = 10.0
+MIN_FOV = 0.8
+MIN_RECALL = 0.7
+SEARCH_MARGIN_MM = 0.1
+
+
 @dataclass(frozen=True)
 class FingerReport:
     """One finger of one fit (see the module docstring for the fields)."""
@@ -54,10 +66,25 @@ class FingerReport:
     true_mm: float
     fitted_mm: float
 
+    @property
+    def kind(self) -> str:
+        """``"ok"`` (mean joint error within :data:`OFF_MM`), else why the finger is off: ``"fov"`` (less than
+        :data:`MIN_FOV` of it in the scan), ``"evidence"`` (bone net recall below :data:`MIN_RECALL`),
+        ``"search"`` (the true bones lie nearer the mask boundary than the fitted ones, by
+        :data:`SEARCH_MARGIN_MM`) or ``"objective"`` (they do not)."""
+        if self.err_mm <= OFF_MM:
+            return "ok"
+        if self.fov < MIN_FOV:
+            return "fov"
+        if self.recall < MIN_RECALL:
+            return "evidence"
+        return "search" if self.true_mm < self.fitted_mm - SEARCH_MARGIN_MM else "objective"
+
     def line(self) -> str:
         return (
             f"{self.finger:7s} err {self.err_mm:6.2f} max {self.max_mm:6.2f}  fov {self.fov:.2f}  "
             f"recall {self.recall:.2f}  boundary distance: true {self.true_mm:5.2f} fitted {self.fitted_mm:5.2f}"
+            f"  {self.kind}"
         )
 
 
@@ -113,6 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(), mri.load_bonenet()
     bone_fit = BoneFit(model, fitter)
+    kinds: dict[str, int] = {}
     for seed in args.seeds:
         s = generate_sample(seed, SynthConfig(shifted=args.shifted))
         try:
@@ -131,6 +159,8 @@ def main(argv: list[str] | None = None) -> None:
         reports = finger_reports(model, s.volume, s.joints_world, s.vertices_world, hand.joints, hand.vertices, bones)
         for report in reports:
             print("  " + report.line())
+            kinds[report.kind] = kinds.get(report.kind, 0) + 1
+    print("fingers:", ", ".join(f"{kind} {count}" for kind, count in sorted(kinds.items())))
 
 
 if __name__ == "__main__":

@@ -39,18 +39,19 @@ def test_a_displaced_finger_is_off_while_the_mask_shows_the_truth(model, truth) 
     volume = _scan(vertices, vertices[:, 2].max())
     moved_joints, moved_vertices = joints.copy(), vertices.copy()
     index = FINGER_BONES["index"]
-    moved_joints[np.isin(model.joint_bone, index)] += [10.0, 0.0, 0.0]
-    moved_vertices[np.isin(model.vertex_bone, index)] += [10.0, 0.0, 0.0]
+    moved_joints[np.isin(model.joint_bone, index)] += [12.0, 0.0, 0.0]
+    moved_vertices[np.isin(model.vertex_bone, index)] += [12.0, 0.0, 0.0]
     reports = {
         r.finger: r
         for r in finger_reports(
             model, volume, joints, vertices, moved_joints, moved_vertices, _exact_map(model, vertices, volume)
         )
     }
-    assert reports["index"].err_mm == pytest.approx(10.0) and reports["index"].max_mm == pytest.approx(10.0)
+    assert reports["index"].err_mm == pytest.approx(12.0) and reports["index"].max_mm == pytest.approx(12.0)
     assert reports["index"].fitted_mm > reports["index"].true_mm + 3.0
+    assert reports["index"].kind == "search"  # the mask shows the true finger; the fit is elsewhere
     for name in ("thumb", "middle", "ring", "little"):
-        assert reports[name].err_mm == 0.0
+        assert reports[name].err_mm == 0.0 and reports[name].kind == "ok"
         assert reports[name].fitted_mm == pytest.approx(reports[name].true_mm)
     for r in reports.values():
         assert r.fov == 1.0 and r.recall == 1.0 and r.true_mm < 1.5
@@ -77,4 +78,5 @@ def test_command_reports_every_finger_and_scans_without_a_hand(capsys) -> None:
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("seed 6000014: no hand found")
     assert lines[1].startswith("seed 6000016: joint error")
-    assert [line.split()[0] for line in lines[2:]] == list(FINGER_BONES)
+    assert [line.split()[0] for line in lines[2:7]] == list(FINGER_BONES)
+    assert lines[7].startswith("fingers: ") and len(lines) == 8
