@@ -28,23 +28,26 @@ command ends with the counts. On the committed models, 24 held-out scans: 19 of 
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
 
+from model_export.metrics import per_joint_error
 from piano.labels import rasterize_bones
-from piano.model import PianoModel
+from piano.model import N_BONES, PianoModel
 from piano.mri_bones import BoneMap
 from piano.volume import Volume
 
-# Bones (official ids) of each finger, its metacarpal included.
-FINGER_BONES = {
-    "thumb": (1, 2, 3),
-    "index": (4, 5, 6, 7),
-    "middle": (8, 9, 10, 11),
-    "ring": (12, 13, 14, 15),
-    "little": (16, 17, 18, 19),
-}
+FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
+
+
+def finger_bones(model: PianoModel) -> dict[str, tuple[int, ...]]:
+    """The bones (official ids) of each finger, its metacarpal included, by :data:`FINGER_NAMES`."""
+    return {
+        name: tuple(b for b in range(1, N_BONES) if model.finger_of_bone(b) == finger)
+        for finger, name in enumerate(FINGER_NAMES, start=1)
+    }
 
 
 # How :attr:`FingerReport.kind` sorts a finger: off when its joints are more than OFF_MM off on average.
@@ -97,14 +100,13 @@ def finger_reports(
     joint_bone = np.asarray(model.joint_bone)
     vertex_bone = np.asarray(model.vertex_bone)
     sdf = bones.signed_distance()
-    err = np.linalg.norm(joints - true_joints, axis=1)
-    inverse = np.linalg.inv(volume.affine)
+    err = per_joint_error(joints, true_joints)
     true_labels = rasterize_bones(model, true_vertices, bones.prob.shape, bones.affine)
     mask = bones.mask
     out = []
-    for name, ids in FINGER_BONES.items():
+    for name, ids in finger_bones(model).items():
         on = np.isin(vertex_bone, ids)
-        index = true_vertices[on] @ inverse[:3, :3].T + inverse[:3, 3]
+        index = volume.world_to_voxel(true_vertices[on])
         in_fov = np.all((index >= -0.5) & (index <= np.array(volume.shape) - 0.5), axis=1)
         visible = np.isin(true_labels, np.array(ids) + 1) & bones.fov
         recall = float(mask[visible].mean()) if visible.any() else float("nan")
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(), mri.load_bonenet()
     bone_fit = BoneFit(model, fitter)
-    kinds: dict[str, int] = {}
+    kinds: Counter[str] = Counter()
     for seed in args.seeds:
         s = generate_sample(seed, SynthConfig(shifted=args.shifted))
         try:
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"seed {seed}: {exc}")
             continue
         bones = mri.bone_map(bonenet, s.volume, s.vertices_world)
-        err = np.linalg.norm(hand.joints - s.joints_world, axis=1).mean()
+        err = per_joint_error(hand.joints, s.joints_world).mean()
         print(
             f"seed {seed}: joint error {err:.2f} mm, side {hand.side} (true {s.side}), refinement "
             f"{hand.extras.get('refinement')}, bone surface {hand.extras.get('bone_surface_mm', float('nan')):.2f} mm"
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None) -> None:
         reports = finger_reports(model, s.volume, s.joints_world, s.vertices_world, hand.joints, hand.vertices, bones)
         for report in reports:
             print("  " + report.line())
-            kinds[report.kind] = kinds.get(report.kind, 0) + 1
+            kinds[report.kind] += 1
     print("fingers:", ", ".join(f"{kind} {count}" for kind, count in sorted(kinds.items())))
 
 

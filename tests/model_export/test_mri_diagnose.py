@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export.mri.diagnose import FINGER_BONES, finger_reports, main
+from model_export.mri.diagnose import FINGER_NAMES, finger_bones, finger_reports, main
 from piano import mri
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
@@ -38,7 +38,7 @@ def test_a_displaced_finger_is_off_while_the_mask_shows_the_truth(model, truth) 
     joints, vertices = truth
     volume = _scan(vertices, vertices[:, 2].max())
     moved_joints, moved_vertices = joints.copy(), vertices.copy()
-    index = FINGER_BONES["index"]
+    index = finger_bones(model)["index"]
     moved_joints[np.isin(model.joint_bone, index)] += [12.0, 0.0, 0.0]
     moved_vertices[np.isin(model.vertex_bone, index)] += [12.0, 0.0, 0.0]
     reports = {
@@ -65,7 +65,7 @@ def test_field_of_view_share_per_finger(model, truth) -> None:
     reports = finger_reports(model, volume, joints, vertices, joints, vertices, bones)
     top = volume.affine[2, 3] + 1.5 * (volume.shape[2] - 0.5)  # the last slice's outer face
     for r in reports:
-        on = np.isin(model.vertex_bone, FINGER_BONES[r.finger])
+        on = np.isin(model.vertex_bone, finger_bones(model)[r.finger])
         assert r.fov == pytest.approx(np.mean(vertices[on, 2] <= top))
         assert r.recall == 1.0  # of what the scan shows
     assert min(r.fov for r in reports) < 1.0
@@ -78,5 +78,5 @@ def test_command_reports_every_finger_and_scans_without_a_hand(capsys) -> None:
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("seed 6000014: no hand found")
     assert lines[1].startswith("seed 6000016: joint error")
-    assert [line.split()[0] for line in lines[2:7]] == list(FINGER_BONES)
+    assert [line.split()[0] for line in lines[2:7]] == list(FINGER_NAMES)
     assert lines[7].startswith("fingers: ") and len(lines) == 8
