@@ -41,9 +41,10 @@ from scipy import ndimage
 
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
+from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import N_BONES, PianoModel
-from piano.mri_bones import MARGIN_MM, BoneFit, BoneMap, layer_sign, map_grid
+from piano.mri_bones import MARGIN_MM, N_PARTS, BoneFit, BoneMap, layer_sign, map_grid, prior_channels
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.result import HandResult, result_record
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
@@ -440,7 +441,7 @@ def predict(
     side_source = "request" if side != "auto" else "encoder"
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
-        bones = bone_map(bonenet, volume, est.world_vertices)
+        bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer)
         if est.surface_mm > SIDE_CHECK_SURFACE_MM and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
@@ -448,7 +449,7 @@ def predict(
             # is trusted and better. Both estimates cover the same tissue, so the bone map is usually reused.
             alt = _estimate(other, not mirrored, *args)
             if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
-                bones = bone_map(bonenet, volume, alt.world_vertices)
+                bones = bone_map(bonenet, volume, alt.world_vertices, model)
             alt = _bone_refined(alt, bones, bone_fit, layer)
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
             if trusted and alt.surface_mm < est.surface_mm:
@@ -619,8 +620,6 @@ def _run(
 
 def label_volume(model: PianoModel, result: HandResult, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
     """The result's bones as a ``uint8`` label volume (0 background, bone id + 1) on the grid ``(shape, affine)``."""
-    from piano.labels import rasterize_bones
-
     return rasterize_bones(model, result.vertices, shape, affine)
 
 
@@ -629,9 +628,14 @@ def default_encoder_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "mri" / "encoder.onnx"
 
 
-def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray) -> BoneMap:
+def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray, model: PianoModel) -> BoneMap:
     """The bone net on ``volume`` resampled (:func:`resample`, :func:`normalise`) to the 2 mm grid around the
-    estimated bones ``vertices [V, 3]`` (world mm; :func:`piano.mri_bones.map_grid`)."""
+    estimated bones ``vertices [V, 3]`` (world mm; :func:`piano.mri_bones.map_grid`).
+
+    A finger net (``logits`` per part: background, carpus, thumb .. little finger, forearm; it also takes the
+    estimate, rasterised per part, as ``prior``) gives the map its :attr:`BoneMap.parts`; a bone net (one
+    ``logits`` channel) the bone mask alone. The prior is made unless ``bonenet`` names its inputs
+    (``input_names``, as :class:`piano.runtime.OnnxModel` and the service's batcher do) without it."""
     shape, affine = map_grid(vertices)
     lo = affine[:3, 3]
     # Only the map's region is box-filtered (not the whole scan), padded with the whole scan's background.
@@ -642,9 +646,18 @@ def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray) -> BoneMap:
     step = tuple(max(1, n // 48) for n in volume.shape)
     background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
     image = normalise(resample(region, affine, shape, background=background))
-    logits = np.asarray(bonenet({"volume": np.ascontiguousarray(image[None, None], dtype=np.float32)})["logits"])
-    prob = _sigmoid(logits[0, 0].astype(np.float64)).astype(np.float32)
-    return BoneMap(prob, affine, BoneMap.fov_of(volume, shape, affine))
+    inputs = {"volume": image[None, None]}
+    if "prior" in (getattr(bonenet, "input_names", None) or ("prior",)):  # a bone net has no use for it
+        inputs["prior"] = prior_channels(model, rasterize_bones(model, vertices, shape, affine))[None]
+    logits = np.asarray(bonenet({k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()})["logits"])
+    fov = BoneMap.fov_of(volume, shape, affine)
+    if logits.shape[1] == 1:
+        return BoneMap(_sigmoid(logits[0, 0].astype(np.float64)).astype(np.float32), affine, fov)
+    z = logits[0].astype(np.float64)
+    p = np.exp(z - z.max(axis=0))
+    hand = p[1 : 1 + N_PARTS]
+    prob = (hand.sum(axis=0) / p.sum(axis=0)).astype(np.float32)
+    return BoneMap(prob, affine, fov, parts=np.argmax(hand, axis=0).astype(np.int8))
 
 
 def default_bonenet_path() -> Path:
@@ -653,13 +666,14 @@ def default_bonenet_path() -> Path:
 
 
 def load_bonenet(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
-    """Open the MRI bone net; with ``verify``, check its sha256 against ``bonenet.json`` beside it.
+    """Open the MRI bone net (or finger net, see :func:`bone_map`); with ``verify``, check its sha256 against
+    the manifest beside it (``bonenet.json`` for ``bonenet.onnx``, ``fingernet.json`` for ``fingernet.onnx``).
 
     Raises:
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
     path = Path(path) if path is not None else default_bonenet_path()
-    return _load_checked(path, path.with_name("bonenet.json"), intra_threads, verify, view=None)
+    return _load_checked(path, path.with_suffix(".json"), intra_threads, verify, view=None)
 
 
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:

@@ -2,8 +2,11 @@
 
 The encoder (:mod:`piano.mri`) places the hand to about a centimetre, a finger to a few; bones are narrower
 than that. The bone net (``models/mri/bonenet.onnx``, :mod:`model_export.mri.bonenet`) answers a local
-question on a grid fine enough for finger bones: which voxels are bone. This module then moves PIANO so its
-bone surfaces lie on that mask:
+question on a grid fine enough for finger bones: which voxels are bone. The finger net
+(``models/mri/fingernet.onnx``, :mod:`model_export.mri.fingernet`) also says which part (carpus, thumb ..
+little finger) each bone voxel belongs to; with its :attr:`BoneMap.parts` every term below is taken per part
+(a finger's vertices against its own part's boundary only), which keeps a finger off its neighbour's bones,
+and the search includes the metacarpals. This module moves PIANO so its bone surfaces lie on the mask:
 
 * **surface term**: every (sampled) PIANO vertex should sit on the mask's boundary, i.e. at signed distance 0
   (a distance field, so no correspondences and a smooth objective; clipped at :data:`SDF_CLIP_MM` so a
@@ -12,7 +15,8 @@ bone surfaces lie on that mask:
   correspondences, refreshed each round); without it the surface term is content with two fingers on one;
 * **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so before the
   rounds in :data:`SEARCH_ROUNDS` each finger's bones are searched on a grid of flexion/abduction angles,
-  proximal bone first (a beam of :data:`BEAM`); bone that the other bones already explain counts as a miss.
+  proximal bone first (a beam of :data:`BEAM`); on a mask without parts, bone that the other bones already
+  explain counts as a miss.
 
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
 the start). The solver's Jacobian of the data term is its linearisation (exact differences of the posed
@@ -68,6 +72,22 @@ SEARCH_GAIN = 0.8
 PENALTY_DILATION = 3
 # Fingers by bone id (thumb: met1, pro1, dis1; fingers: pro, int, dis; the metacarpals move with the palm).
 FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
+N_PARTS = 6  # the finger net's hand parts: the carpus and five fingers (metacarpals with their finger)
+PRIOR_BLUR, PRIOR_BOX = 3, 5
+
+
+def prior_channels(model: PianoModel, labels: np.ndarray) -> np.ndarray:
+    """The finger net's ``prior`` input: ``[6, X, Y, Z]`` float32, per part (carpus, thumb .. little finger) the
+    estimated bones' mask from their label volume (bone id + 1, :func:`piano.labels.rasterize_bones`), blurred
+    by :data:`PRIOR_BLUR` box filters of :data:`PRIOR_BOX` voxels (a 2.5-voxel Gaussian, reaching 12 mm): the
+    estimate is that far off, and the blur says which part is near a voxel that the estimate misses."""
+    lut = np.full(N_BONES + 1, -1)
+    lut[1:] = [model.finger_of_bone(b) for b in range(N_BONES)]
+    parts = lut[labels]
+    prior = np.stack([parts == p for p in range(N_PARTS)]).astype(np.float32)
+    for _ in range(PRIOR_BLUR):
+        prior = ndimage.uniform_filter(prior, size=(1, PRIOR_BOX, PRIOR_BOX, PRIOR_BOX), mode="constant")
+    return prior
 
 
 def layer_sign(mirrored: bool) -> np.ndarray:
@@ -94,19 +114,62 @@ _FINGER_SEARCH = (
 )
 
 
-def _search_grid(finger: tuple[int, ...]) -> list[tuple[int, np.ndarray, np.ndarray]]:
+# A finger's metacarpal (its joint limits), searched with the finger where the map tells the fingers apart.
+# On the bone net's single mask searching it made the fit worse (any metacarpal pose that lays the finger on
+# some bone scores well there); with parts (true parts on the bone net's mask, 24 held-out scans) it takes
+# the mean joint error from 3.29 to 3.01 mm.
+_MET_SEARCH = (_deg_range(-15, 25, 10), _deg_range(-15, 25, 10))
+
+
+def _search_grid(finger: tuple[int, ...], metacarpal: bool) -> list[tuple[int, np.ndarray, np.ndarray]]:
     grid = _THUMB_SEARCH if finger[0] == 1 else _FINGER_SEARCH
-    return [(bone, *values) for bone, values in zip(finger, grid, strict=True)]
+    out = [(bone, *values) for bone, values in zip(finger, grid, strict=True)]
+    if metacarpal and finger[0] != 1:
+        out.insert(0, (finger[0] - 1, *_MET_SEARCH))
+    return out
+
+
+def _edge(mask: np.ndarray, fov: np.ndarray) -> np.ndarray:
+    return mask & ~ndimage.binary_erosion(mask | ~fov, border_value=1)
+
+
+def _signed_distance(mask: np.ndarray, fov: np.ndarray) -> np.ndarray:
+    outside = ndimage.distance_transform_edt(~mask)
+    inside = ndimage.distance_transform_edt(mask | ~fov)  # the FOV's edge is no boundary
+    sdf = np.clip((outside - inside) * SPACING_MM, -SDF_CLIP_MM, SDF_CLIP_MM).astype(np.float32)
+    sdf[~fov] = 0.0
+    return sdf
+
+
+def _boundary_distance(mask: np.ndarray, fov: np.ndarray) -> np.ndarray:
+    dist = ndimage.distance_transform_edt(~_edge(mask, fov)) * SPACING_MM
+    dist = np.minimum(dist, SDF_CLIP_MM).astype(np.float32)
+    dist[~fov] = OUTSIDE_FOV_MM
+    return dist
+
+
+@dataclass(frozen=True)
+class MaskFields:
+    """What a fit needs of a mask, per part (the whole mask as one part, or the finger net's parts): ``sdf
+    [P, X, Y, Z]`` (:meth:`BoneMap.signed_distance`), ``search [P, X, Y, Z]`` (:meth:`BoneMap.boundary_distance`)
+    and ``edges`` (per part, the world positions of its boundary voxels, :meth:`BoneMap.edge`)."""
+
+    sdf: np.ndarray
+    search: np.ndarray
+    edges: list[np.ndarray]
 
 
 @dataclass(frozen=True)
 class BoneMap:
-    """The bone net's answer on a world-aligned grid: ``prob`` (bone probability), ``affine`` (voxel -> world
-    mm, axes world-aligned, spacing :data:`SPACING_MM`) and ``fov`` (voxel inside the scan)."""
+    """The bone net's answer on a world-aligned grid: ``prob`` (hand bone probability), ``affine`` (voxel ->
+    world mm, axes world-aligned, spacing :data:`SPACING_MM`), ``fov`` (voxel inside the scan) and, from the
+    finger net, ``parts`` (per voxel the likeliest hand part: 0 carpus, 1 thumb .. 5 little finger, as
+    :meth:`PianoModel.finger_of_bone`; ``None`` from the bone net, which does not tell the bones apart)."""
 
     prob: np.ndarray
     affine: np.ndarray
     fov: np.ndarray
+    parts: np.ndarray | None = None
 
     @classmethod
     def fov_of(cls, volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
@@ -137,54 +200,83 @@ class BoneMap:
     def edge(self, mask: np.ndarray | None = None) -> np.ndarray:
         """The boundary voxels of ``mask`` (default :attr:`mask`): bone voxels next to non-bone inside the scan
         (where the field of view cuts a bone is no bone surface)."""
-        m = self.mask if mask is None else mask
-        return m & ~ndimage.binary_erosion(m | ~self.fov, border_value=1)
+        return _edge(self.mask if mask is None else mask, self.fov)
 
     def signed_distance(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Signed distance (mm, > 0 outside bone) to the boundary of ``mask`` (default :attr:`mask`), clipped
         to :data:`SDF_CLIP_MM`; 0 outside the scan."""
-        m = self.mask if mask is None else mask
-        outside = ndimage.distance_transform_edt(~m)
-        inside = ndimage.distance_transform_edt(m | ~self.fov)  # the FOV's edge is no boundary
-        sdf = np.clip((outside - inside) * SPACING_MM, -SDF_CLIP_MM, SDF_CLIP_MM).astype(np.float32)
-        sdf[~self.fov] = 0.0
-        return sdf
+        return _signed_distance(self.mask if mask is None else mask, self.fov)
 
     def boundary_distance(self, mask: np.ndarray) -> np.ndarray:
         """Distance (mm) to :meth:`edge` of ``mask`` on either side, clipped as :meth:`signed_distance` (one
         distance transform instead of two: enough where only its square counts), :data:`OUTSIDE_FOV_MM`
         outside the scan."""
-        dist = ndimage.distance_transform_edt(~self.edge(mask)) * SPACING_MM
-        dist = np.minimum(dist, SDF_CLIP_MM).astype(np.float32)
-        dist[~self.fov] = OUTSIDE_FOV_MM
-        return dist
+        return _boundary_distance(mask, self.fov)
 
-    def sample(self, field: np.ndarray, world: np.ndarray) -> np.ndarray:
-        """``field`` trilinearly at world points ``[..., 3]`` (nearest edge value beyond the grid)."""
+    def fields(self) -> MaskFields:
+        """:class:`MaskFields` of the whole mask (one part) or, with :attr:`parts`, of each of the six parts.
+
+        A part's fields are computed on its bounding box plus the clip distance (beyond it they are the clip
+        value anyway): six small distance transforms instead of six of the whole grid."""
+        mask = self.mask
+        if self.parts is None:
+            edge = np.argwhere(self.edge(mask)) * SPACING_MM + self.origin
+            return MaskFields(self.signed_distance(mask)[None], self.boundary_distance(mask)[None], [edge])
+        n = N_PARTS
+        sdf = np.full((n, *mask.shape), SDF_CLIP_MM, np.float32)
+        search = np.full((n, *mask.shape), SDF_CLIP_MM, np.float32)
+        sdf[:, ~self.fov] = 0.0
+        search[:, ~self.fov] = OUTSIDE_FOV_MM
+        edges = []
+        pad = int(np.ceil(SDF_CLIP_MM / SPACING_MM)) + 1
+        for part in range(n):
+            m = mask & (self.parts == part)
+            found = np.argwhere(m)
+            if not len(found):
+                edges.append(np.zeros((0, 3)))
+                continue
+            lo = np.maximum(found.min(axis=0) - pad, 0)
+            hi = np.minimum(found.max(axis=0) + pad + 1, mask.shape)
+            box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+            sdf[(part, *box)] = _signed_distance(m[box], self.fov[box])
+            search[(part, *box)] = _boundary_distance(m[box], self.fov[box])
+            edges.append((np.argwhere(_edge(m[box], self.fov[box])) + lo) * SPACING_MM + self.origin)
+        return MaskFields(sdf, search, edges)
+
+    def sample(self, field: np.ndarray, world: np.ndarray, part: np.ndarray | None = None) -> np.ndarray:
+        """``field`` trilinearly at world points ``[..., 3]`` (nearest edge value beyond the grid); with
+        ``part`` (per point, broadcast against ``world[..., 0]``), ``field [P, X, Y, Z]`` at each point's part."""
         idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
+        if part is not None:
+            idx = np.vstack([np.broadcast_to(part, world.shape[:-1]).reshape(1, -1), idx])
         return ndimage.map_coordinates(field, idx, order=1, mode="nearest").reshape(world.shape[:-1])
 
-    def sample_gradient(self, steps: tuple[np.ndarray, ...], world: np.ndarray) -> np.ndarray:
+    def sample_gradient(self, steps: tuple[np.ndarray, ...], world: np.ndarray, part: np.ndarray | None = None
+                        ) -> np.ndarray:  # fmt: skip
         """The gradient (per mm) of :meth:`sample` of a field at world points ``[..., 3]``: ``[..., 3]``, 0 beyond
-        the grid. ``steps``: the field's differences along each axis (:func:`cell_steps`).
+        the grid. ``steps``: the field's differences along each axis (:func:`cell_steps`); ``part`` as in
+        :meth:`sample`.
 
         Along an axis the trilinear field is linear within a cell, so its derivative there is the cell's
         difference along that axis, interpolated bilinearly across the other two.
         """
         idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
+        lead = [] if part is None else [np.broadcast_to(part, world.shape[:-1]).reshape(-1).astype(np.float64)]
         out = np.zeros(idx.shape[::-1])
         for axis in range(3):
-            n = steps[axis].shape[axis] + 1
+            n = steps[axis].shape[len(lead) + axis] + 1
             inside = (idx[axis] >= 0) & (idx[axis] <= n - 1)
             at = idx[:, inside].copy()
             at[axis] = np.clip(np.floor(at[axis]), 0, n - 2)  # the cell, on the differences' own grid
+            at = np.vstack([p[inside] for p in lead] + [at])
             out[inside, axis] = ndimage.map_coordinates(steps[axis], at, order=1, mode="nearest") / SPACING_MM
         return out.reshape(world.shape)
 
 
 def cell_steps(field: np.ndarray) -> tuple[np.ndarray, ...]:
-    """``field``'s differences between neighbouring voxels along each axis (for :meth:`BoneMap.sample_gradient`)."""
-    return tuple(np.diff(field, axis=axis) for axis in range(3))
+    """``field``'s differences between neighbouring voxels along each of its last three (spatial) axes (for
+    :meth:`BoneMap.sample_gradient`)."""
+    return tuple(np.diff(field, axis=field.ndim - 3 + axis) for axis in range(3))
 
 
 def map_grid(vertices: np.ndarray, margin_mm: float = MARGIN_MM) -> tuple[tuple[int, int, int], np.ndarray]:
@@ -296,6 +388,12 @@ class BoneFit:
             PosedPoints(model, self.fitter, np.flatnonzero(vertex_bone == b)[::SURFACE_POINTS_EVERY], self.points)
             for b in range(N_BONES)
         ]
+        self.bone_part = np.array([model.finger_of_bone(b) for b in range(N_BONES)])
+
+    def point_parts(self, bones: BoneMap) -> np.ndarray:
+        """The part (index into :class:`MaskFields`) of each of :attr:`points`: its finger with the finger net's
+        parts, 0 (the whole mask) otherwise."""
+        return self.bone_part[self.points.bone] if bones.parts is not None else np.zeros(len(self.points.bone), int)
 
     def fit(
         self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool
@@ -304,34 +402,34 @@ class BoneFit:
         negated)."""
         sign = layer_sign(mirrored)
         mask = bones.mask
-        sdf = bones.signed_distance(mask)
-        edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin  # world
-        search_field = bones.boundary_distance(mask)  # the same for every search round
+        fields = bones.fields()
+        parts = self.point_parts(bones)
         theta, beta, trans = (np.asarray(a, dtype=np.float64) for a in (theta, beta, trans))
         rng = np.random.default_rng(0)
         fit = None
         for round_, radius in enumerate(COVERAGE_RADIUS_MM):
             if round_ in SEARCH_ROUNDS:
-                theta = self.search_fingers(bones, mask, search_field, theta, beta, trans, sign)
+                theta = self.search_fingers(bones, mask, fields, theta, beta, trans, sign)
             world = self.points(theta[None], beta[None], trans[None])[0] * sign
-            dist, nearest = cKDTree(world).query(edge) if len(edge) else (np.zeros(0), np.zeros(0, int))
+            edge, nearest, dist = _correspondences(world, parts, fields.edges)
             keep = np.flatnonzero(dist <= radius)
             if len(keep) > MAX_COVERAGE_POINTS:
                 keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
-            residual, derivative = self._data_term(bones, sdf, edge[keep], nearest[keep], sign)
+            residual, derivative = self._data_term(bones, fields.sdf, edge[keep], nearest[keep], sign, parts)
             fit = self.fitter.fit_parameters(
                 residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS, derivative=derivative
             )
             theta, beta, trans = fit.theta, fit.beta, fit.trans
         assert fit is not None
-        return self._quality(bones, sdf, edge, fit, sign)
+        return self._quality(bones, fields, fit, sign)
 
     def _data_term(
-        self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray
-    ) -> tuple[ParamResidual, ParamDerivative]:
-        """The data term for :meth:`Fitter.fit_parameters` and its linearisation: signed distances of the
-        sampled vertices (:attr:`points`) and offsets of the mask boundary ``points`` (world) from their
-        vertices ``corr``."""
+        self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray,
+        parts: np.ndarray,
+    ) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
+        """The data term for :meth:`Fitter.fit_parameters` and its linearisation: signed distances ``sdf [P, X,
+        Y, Z]`` of the sampled vertices (:attr:`points`, each in its part's field) and offsets of the mask
+        boundary ``points`` (world) from their vertices ``corr``."""
         w_surface = np.sqrt(DATA_WEIGHT / len(self.points.index))
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
         steps = cell_steps(sdf)
@@ -339,50 +437,55 @@ class BoneFit:
         def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
             v = self.points(theta, beta, trans) * sign
             cover = (v[:, corr] - points).reshape(len(v), -1)
-            return np.concatenate([w_surface * bones.sample(sdf, v), w_cover * cover], axis=1)
+            return np.concatenate([w_surface * bones.sample(sdf, v, parts), w_cover * cover], axis=1)
 
         def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
             # The rows each move one parameter: most move one finger's points, the rest are row 0's.
             v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans)) * sign
             dv = v[1:] - v[0]  # exact point differences, 0 for points a row does not move
-            g = bones.sample_gradient(steps, v[0])  # [S, 3]
+            g = bones.sample_gradient(steps, v[0], parts)  # [S, 3]
             surface = np.einsum("psc,sc->ps", dv, g)
             return np.concatenate([w_surface * surface, w_cover * dv[:, corr].reshape(len(dv), -1)], axis=1)
 
         return residual, derivative
 
-    def _quality(
-        self, bones: BoneMap, sdf: np.ndarray, edge: np.ndarray, fit: FitResult, sign: np.ndarray
-    ) -> BoneFitResult:
+    def _quality(self, bones: BoneMap, fields: MaskFields, fit: FitResult, sign: np.ndarray) -> BoneFitResult:
         world = fit.vertices * sign
+        parts = self.bone_part[np.asarray(self.model.vertex_bone)] if bones.parts is not None else 0
         visible = bones.sample(bones.fov.astype(np.float32), world) > 0.5
-        surface = float(np.abs(bones.sample(sdf, world[visible])).mean()) if visible.any() else float("inf")
+        sdf = np.abs(bones.sample(fields.sdf, world, parts))
+        surface = float(sdf[visible].mean()) if visible.any() else float("inf")
         coverage = 0.0
-        if len(edge):
-            dist, _ = cKDTree(world).query(edge)
-            near = dist <= COVERAGE_RADIUS_MM[0]
-            coverage = float(np.mean(dist[near] <= 2 * SPACING_MM)) if near.any() else 0.0
+        _, _, dist = _correspondences(world, np.broadcast_to(parts, len(world)), fields.edges)
+        near = dist <= COVERAGE_RADIUS_MM[0]
+        if near.any():
+            coverage = float(np.mean(dist[near] <= 2 * SPACING_MM))
         return BoneFitResult(fit, surface, coverage)
 
     def search_fingers(
-        self, bones: BoneMap, mask: np.ndarray, field: np.ndarray, theta: np.ndarray, beta: np.ndarray,
+        self, bones: BoneMap, mask: np.ndarray, fields: MaskFields, theta: np.ndarray, beta: np.ndarray,
         trans: np.ndarray, sign: np.ndarray,
     ) -> np.ndarray:  # fmt: skip
-        """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept);
-        ``field``: :meth:`BoneMap.boundary_distance` of ``mask``."""
+        """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept).
+
+        With the finger net's parts each finger is scored on its own part's boundary distance; on the bone
+        net's single mask, bone that the other (current) bones explain costs as much as a miss."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
         labels = None
         for finger in FINGERS:
-            if labels is None:  # the current bones (again after a finger changed)
-                world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
-                labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
-            # Bone that the other bones already explain costs this finger as much as a miss.
-            others = (labels > 0) & ~np.isin(labels - 1, finger)
-            others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
-            free = np.where(others & mask, np.float32(SDF_CLIP_MM), field)
+            if bones.parts is not None:
+                free = fields.search[self.bone_part[finger[0]]]
+            else:
+                if labels is None:  # the current bones (again after a finger changed)
+                    world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
+                    labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
+                others = (labels > 0) & ~np.isin(labels - 1, finger)
+                others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
+                free = np.where(others & mask, np.float32(SDF_CLIP_MM), fields.search[0])
             beam = [(0.0, angles)]
-            for bone, flexion, abduction in _search_grid(finger):
+            levels = _search_grid(finger, metacarpal=bones.parts is not None)
+            for bone, flexion, abduction in levels:
                 candidates = []
                 for cost, a0 in beam:
                     for f, b in [(a0[bone - 1, 0], a0[bone - 1, 1]), *itertools.product(flexion, abduction)]:
@@ -394,7 +497,8 @@ class BoneFit:
                 )
                 beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
             current = sum(
-                float(self._bone_cost(bones, free, angles[None], theta[0], beta, trans, sign, b)[0]) for b in finger
+                float(self._bone_cost(bones, free, angles[None], theta[0], beta, trans, sign, b)[0])
+                for b, _, _ in levels
             )
             if beam[0][0] < SEARCH_GAIN * current:
                 angles, labels = beam[0][1], None
@@ -410,3 +514,21 @@ class BoneFit:
         points = self.bone_points[bone]
         world = points(theta, np.broadcast_to(beta, (k, len(beta))), np.broadcast_to(trans, (k, 3))) * sign
         return np.mean(bones.sample(field, world) ** 2, axis=1)
+
+
+def _correspondences(
+    world: np.ndarray, parts: np.ndarray, edges: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each part's boundary voxels (world) with their nearest point of ``world [S, 3]`` of the same part
+    (``parts [S]``): ``(edge points [E, 3], point index [E], distance [E])``."""
+    out = [], [], []
+    for part, edge in enumerate(edges):
+        own = np.flatnonzero(parts == part)
+        if not len(edge) or not len(own):
+            continue
+        dist, nearest = cKDTree(world[own]).query(edge)
+        for acc, value in zip(out, (edge, own[nearest], dist), strict=True):
+            acc.append(value)
+    if not out[0]:
+        return np.zeros((0, 3)), np.zeros(0, int), np.zeros(0)
+    return tuple(np.concatenate(acc) for acc in out)  # type: ignore[return-value]

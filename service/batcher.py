@@ -96,6 +96,11 @@ class DynamicBatcher:
     # -- callers ---------------------------------------------------------------------------------------------
 
     @property
+    def input_names(self) -> list[str] | None:
+        """The wrapped model's inputs, where it says (:attr:`piano.runtime.OnnxModel.input_names`)."""
+        return getattr(self.infer, "input_names", None)
+
+    @property
     def queue_depth(self) -> int:
         """Requests waiting (not counting the batch being run)."""
         return len(self._queue)

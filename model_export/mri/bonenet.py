@@ -24,6 +24,7 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -93,15 +94,23 @@ def make_sample(seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _Stream(torch.utils.data.IterableDataset):
-    def __init__(self, start: int) -> None:
-        self.start = start
+    """Training tensors of consecutive seeds from ``start``: ``tensors(seed)`` is one sample's (inputs...,
+    target), without the batch axis."""
+
+    def __init__(self, start: int, tensors: Callable[[int], tuple[torch.Tensor, ...]]) -> None:
+        self.start, self.tensors = start, tensors
 
     def __iter__(self):
         seed = self.start
         while True:
-            image, mask = make_sample(seed)
-            yield torch.from_numpy(image[None]), torch.from_numpy(mask[None])
+            yield self.tensors(seed)
             seed += 1
+
+
+def sample_tensors(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`make_sample` as training tensors: (image ``[1, P, P, P]``, mask ``[1, P, P, P]``)."""
+    image, mask = make_sample(seed)
+    return torch.from_numpy(image[None]), torch.from_numpy(mask[None])
 
 
 def loss_fn(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -117,20 +126,34 @@ def dice(logits: torch.Tensor, mask: torch.Tensor) -> float:
     return float((2 * (pred * mask).sum() + 1e-6) / (pred.sum() + mask.sum() + 1e-6))
 
 
-def validate(net: BoneNet, val: list[tuple[np.ndarray, np.ndarray]]) -> float:
+def validate(net: BoneNet, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     net.eval()
     with torch.no_grad():
         scores = [dice(net(torch.from_numpy(x[None, None])), torch.from_numpy(m[None, None])) for x, m in val]
     net.train()
-    return float(np.mean(scores))
+    return {"dice": float(np.mean(scores))}
 
 
 def train(args: argparse.Namespace) -> Path:
+    return train_patches(
+        BoneNet(args.width), args, sample_tensors, loss_fn, validate,
+        [make_sample(VAL_SEED + i) for i in range(args.val_samples)], SEED_BASE, "bonenet",
+    )  # fmt: skip
+
+
+def train_patches(
+    net: nn.Module, args: argparse.Namespace, tensors: Callable[[int], tuple[torch.Tensor, ...]],
+    loss: Callable[..., torch.Tensor], validate: Callable[[nn.Module, list], dict[str, float]], val: list,
+    seed_base: int, desc: str, validate_at_start: bool = False,
+) -> Path:  # fmt: skip
+    """The patch nets' training loop (this net's and :mod:`model_export.mri.fingernet`'s): AdamW with a cosine
+    schedule over ``args.steps``, samples ``tensors(seed)`` from ``seed_base`` made in ``args.workers`` worker
+    processes, ``loss(net(*inputs), target)``; logs ``log.jsonl`` (loss) and ``val.jsonl`` (``validate(net,
+    val)``), checkpoints ``last.pt`` (``args.resume`` goes on from it, with new samples)."""
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    net = BoneNet(args.width)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     step = 0
     if args.resume and (out / "last.pt").exists():
@@ -141,32 +164,49 @@ def train(args: argparse.Namespace) -> Path:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s / args.steps, 1.0))))
     for _ in range(step):
         sched.step()
-    val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
-    seeds = SEED_BASE + step * args.batch  # a resumed run goes on with new samples
-    loader = torch.utils.data.DataLoader(_Stream(seeds), batch_size=args.batch, num_workers=args.workers)
-    batches = iter(loader)
+    stream = _Stream(seed_base + step * args.batch, tensors)  # a resumed run goes on with new samples
+    batches = iter(torch.utils.data.DataLoader(stream, batch_size=args.batch, num_workers=args.workers))
     with open(out / "log.jsonl", "a") as log, open(out / "val.jsonl", "a") as vlog:
-        bar = tqdm(range(step, args.steps), desc="bonenet", mininterval=10, initial=step, total=args.steps)
+        if validate_at_start and step == 0:
+            vlog.write(json.dumps({"step": 0, **validate(net, val)}) + "\n")
+            vlog.flush()
+        bar = tqdm(range(step, args.steps), desc=desc, mininterval=10, initial=step, total=args.steps)
         running = []
         for step in bar:
-            x, m = next(batches)
-            loss = loss_fn(net(x), m)
+            *inputs, target = next(batches)
+            value = loss(net(*inputs), target)
             opt.zero_grad()
-            loss.backward()
+            value.backward()
             opt.step()
             sched.step()
-            running.append(loss.item())
+            running.append(value.item())
             if (step + 1) % args.log_every == 0:
                 log.write(json.dumps({"step": step + 1, "loss": float(np.mean(running)), "time": time.time()}) + "\n")
                 log.flush()
                 bar.set_postfix(loss=f"{np.mean(running):.3f}")
                 running = []
             if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
-                vlog.write(json.dumps({"step": step + 1, "dice": validate(net, val)}) + "\n")
+                vlog.write(json.dumps({"step": step + 1, **validate(net, val)}) + "\n")
                 vlog.flush()
                 torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "step": step + 1, "width": args.width},
                            out / "last.pt")  # fmt: skip
     return out / "last.pt"
+
+
+def add_training_arguments(p: argparse.ArgumentParser, *, out: str, steps: int, lr: float, val_samples: int) -> None:
+    """The patch nets' common options (:func:`train_patches`)."""
+    p.add_argument("--out", default=out)
+    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--width", type=int, default=8)
+    p.add_argument("--lr", type=float, default=lr)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--log-every", type=int, default=25)
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--val-samples", type=int, default=val_samples)
+    p.add_argument("--resume", action="store_true")
 
 
 def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
@@ -174,17 +214,8 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
     state = torch.load(checkpoint, weights_only=False)
     net = BoneNet(state["width"])
     net.load_state_dict(state["net"])
-    net.eval()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / ONNX_NAME
-    dummy = torch.zeros(1, 1, 32, 32, 32)
-    axes = {0: "batch", 2: "x", 3: "y", 4: "z"}
-    torch.onnx.export(
-        net, (dummy,), str(path), input_names=["volume"], output_names=["logits"],
-        dynamic_axes={"volume": axes, "logits": axes}, opset_version=17, dynamo=False,
-    )  # fmt: skip
-    val_log = checkpoint.parent / "val.jsonl"
-    vals = [json.loads(line) for line in val_log.read_text().splitlines()] if val_log.exists() else []
+    path = write_onnx(net, {"volume": 1}, out_dir / ONNX_NAME)
+    vals = validation_log(checkpoint)
     from model_export.synth import GENERATOR_VERSION
 
     manifest = {
@@ -204,20 +235,29 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
     return path
 
 
+def write_onnx(net: nn.Module, channels: dict[str, int], path: Path) -> Path:
+    """Export a patch net with inputs ``channels`` (name -> channel count) and output ``logits``, batch and
+    spatial axes dynamic."""
+    net.eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dummy = tuple(torch.zeros(1, c, 32, 32, 32) for c in channels.values())
+    axes = {0: "batch", 2: "x", 3: "y", 4: "z"}
+    torch.onnx.export(
+        net, dummy, str(path), input_names=list(channels), output_names=["logits"],
+        dynamic_axes={name: axes for name in [*channels, "logits"]}, opset_version=17, dynamo=False,
+    )  # fmt: skip
+    return path
+
+
+def validation_log(checkpoint: Path) -> list[dict]:
+    """The ``val.jsonl`` records beside ``checkpoint``, oldest first."""
+    log = checkpoint.parent / "val.jsonl"
+    return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model_export.mri.bonenet", description=__doc__.split("\n")[0])
-    p.add_argument("--out", default="artifacts/mri/bonenet")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=2)
-    p.add_argument("--width", type=int, default=8)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--log-every", type=int, default=25)
-    p.add_argument("--val-every", type=int, default=250)
-    p.add_argument("--val-samples", type=int, default=N_VAL)
-    p.add_argument("--resume", action="store_true")
+    add_training_arguments(p, out="artifacts/mri/bonenet", steps=3000, lr=2e-3, val_samples=N_VAL)
     p.add_argument("--export", default=None, help="folder to write bonenet.onnx and bonenet.json into")
     return p
 

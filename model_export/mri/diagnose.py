@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> None:
         except NoHandFoundError as exc:
             print(f"seed {seed}: {exc}")
             continue
-        bones = mri.bone_map(bonenet, s.volume, s.vertices_world)
+        bones = mri.bone_map(bonenet, s.volume, s.vertices_world, model)
         err = per_joint_error(hand.joints, s.joints_world).mean()
         print(
             f"seed {seed}: joint error {err:.2f} mm, side {hand.side} (true {s.side}), refinement "

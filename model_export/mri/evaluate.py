@@ -378,8 +378,9 @@ def write_report(
         f"Command: `{command}`. Encoder `models/mri/encoder.onnx` (sha256 `{manifest.get('sha256', '?')[:16]}...`),"
         f" trained with `{manifest.get('training_command', '?')}`."
         + (
-            f" Bone net `models/mri/bonenet.onnx` (sha256 `{bonenet_manifest.get('sha256', '?')[:16]}...`), trained"
-            f" with `{bonenet_manifest.get('training_command', '?')}`; the fit to its bone mask refined "
+            f" Bone net `models/mri/{bonenet_manifest.get('file', 'bonenet.onnx')}` (sha256"
+            f" `{bonenet_manifest.get('sha256', '?')[:16]}...`), trained with"
+            f" `{bonenet_manifest.get('training_command', '?')}`; the fit to its bones refined "
             f"{ho['refined_by_bones']} of {ho['found']} held-out and {sh['refined_by_bones']} of "
             f"{sh['found']} shifted results (the others kept the encoder's estimate); the side was checked against"
             f" the other side's bone fit for {ho.get('side_checked', 0)} held-out and {sh.get('side_checked', 0)}"
@@ -496,7 +497,7 @@ def main(argv: list[str] | None = None) -> None:
         result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache)
         print(json.dumps({k: v for k, v in result.items() if k != "cases"}, indent=1))
         if not args.no_manifest:
-            _add_to_manifest(bonenet_path.with_name("bonenet.json"), "surface_calibration", result)
+            _add_to_manifest(bonenet_path.with_suffix(".json"), "surface_calibration", result)
         return
     if args.prepare:
         for name, (first, shifted) in SETS.items():
@@ -520,7 +521,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     no_hand = no_hand_check(args.encoder, bonenet_path)
     print("no hand:", no_hand)
-    bonenet_manifest_path = bonenet_path.with_name("bonenet.json") if bonenet_path else None
+    bonenet_manifest_path = bonenet_path.with_suffix(".json") if bonenet_path else None
     bonenet_manifest = (
         json.loads(bonenet_manifest_path.read_text())
         if bonenet_manifest_path and bonenet_manifest_path.exists()

@@ -9,7 +9,8 @@ import pytest
 from piano.anatomy import angles_to_theta, theta_to_angles
 from piano.fitting import Fitter
 from piano.labels import rasterize_bones
-from piano.mri_bones import SPACING_MM, BoneFit, BoneMap, PosedPoints, map_grid
+from piano.model import N_BONES
+from piano.mri_bones import N_PARTS, SPACING_MM, BoneFit, BoneMap, PosedPoints, map_grid
 from piano.volume import Volume
 
 
@@ -105,7 +106,8 @@ def test_data_term_linearisation_matches_finite_differences(model, demo_poses, b
     rng = np.random.default_rng(3)
     edge = verts[rng.choice(len(verts), 50, replace=False)] + rng.normal(0, 1.0, (50, 3))
     corr = rng.choice(len(bone_fit.points.index), 50, replace=False)
-    residual, derivative = bone_fit._data_term(bones, sdf, edge, corr, np.ones(3))
+    parts = np.zeros(len(bone_fit.points.index), int)
+    residual, derivative = bone_fit._data_term(bones, sdf[None], edge, corr, np.ones(3), parts)
 
     frames = bone_fit.fitter.frames
     x = np.concatenate([theta[0], theta_to_angles(frames, theta).ravel(), beta / 300.0, trans])
@@ -166,3 +168,49 @@ def test_bones_outside_the_field_of_view_keep_the_start(model, demo_poses, bone_
     assert hidden.any()
     assert err[~hidden].mean() < 1.5
     assert err[hidden].max() < 6.0
+
+
+def _true_parts_map(model, verts: np.ndarray) -> BoneMap:
+    """The exact bone mask with each voxel's part (carpus, thumb .. little finger), as the finger net gives."""
+    shape, affine = map_grid(verts)
+    labels = rasterize_bones(model, verts, shape, affine)
+    part = np.array([0] + [model.finger_of_bone(b) for b in range(N_BONES)])
+    return BoneMap((labels > 0).astype(np.float32), affine, np.ones(shape, bool), parts=part[labels].astype(np.int8))
+
+
+def test_part_fields_are_the_whole_grid_fields_of_each_part(model, demo_poses, bone_fit) -> None:
+    """Each part's fields, computed on its bounding box, equal those of the part's mask on the whole grid."""
+    out = bone_fit.fitter.layer(demo_poses[1][None], np.zeros((1, 10)), np.zeros((1, 3)))
+    bones = _true_parts_map(model, out.vertices[0])
+    fov = np.ones(bones.prob.shape, bool)
+    fov[:, :, -6:] = False  # a field of view that cuts the grid
+    bones = BoneMap(bones.prob * fov, bones.affine, fov, parts=bones.parts)
+    fields = bones.fields()
+    assert fields.sdf.shape == (N_PARTS, *bones.prob.shape) and len(fields.edges) == N_PARTS
+    for part in range(N_PARTS):
+        mask = bones.mask & (bones.parts == part)
+        assert mask.any()
+        np.testing.assert_allclose(fields.sdf[part], bones.signed_distance(mask))
+        np.testing.assert_allclose(fields.search[part], bones.boundary_distance(mask))
+        edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin
+        np.testing.assert_allclose(np.sort(fields.edges[part], axis=0), np.sort(edge, axis=0))
+
+
+def test_parts_keep_a_finger_off_its_neighbours_bones(model, demo_poses, bone_fit) -> None:
+    """A ring finger estimated on the middle finger's bones: on a map that tells the fingers apart the fit
+    takes it back to its own."""
+    theta = demo_poses[0].copy()
+    theta[0] = [0.2, -0.3, 0.4]
+    beta = np.linspace(100, -100, 10)
+    trans = np.array([-5.0, 10.0, 20.0])
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    bones = _true_parts_map(model, out.vertices[0])
+    frames = bone_fit.fitter.frames
+    angles = theta_to_angles(frames, theta)
+    angles[12 - 1, 1] += np.radians(20.0)  # met4 turned toward the middle finger
+    angles[13 - 1, 1] += np.radians(25.0)
+    start = angles_to_theta(frames, angles, theta[0])
+    result = bone_fit.fit(bones, start, beta, trans + np.array([1.0, -2.0, 1.0]), False)
+    err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
+    assert err.mean() < 1.0 and err.max() < 3.0
+    assert result.surface_mm < 1.2 and result.coverage > 0.95
