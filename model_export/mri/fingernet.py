@@ -17,13 +17,13 @@ random amount up to about the encoder's centimetre), so the net learns to trust 
 The net starts from the bone net's weights and the estimate's nearest part (``--init``, see
 :class:`FingerNet`), which makes the fine-tuning short.
 
-Status (2026-12-22): not yet better than its start. The estimate's nearest part is right for 74% of the hand
-voxels of the validation patches; 600 steps of fine-tuning took that to 70% (the bone mask's Dice went from
-0.74 to 0.77), so no finger net is committed and the pipeline keeps the bone net (README, MRI path). With the
-true parts the fit reaches 3.0 mm on the held-out scans, so a labeller that beats the estimate is worth a
-longer run or a wider net.
+Status (2026-12-22): not yet better than its start. The estimate's likeliest part is right for 74% of the
+hand voxels of the validation patches; with ``--freeze-trunk`` (the bone net's filters kept, the heads and the
+4 mm :class:`PartContext` learnt) 600-900 steps took that to 75%, and its fits on tuning scans were worse
+than the bone net's (README, MRI path), so no finger net is committed. With the true parts the fit reaches
+3.0 mm on the held-out scans: a labeller that beats the estimate is worth a longer run or a wider net.
 
-Train: ``python -m model_export.mri.fingernet --init models/mri/bonenet.onnx --export models/mri``. Logs
+Train: ``python -m model_export.mri.fingernet --init models/mri/bonenet.onnx --freeze-trunk --export DIR``. Logs
 ``DIR/log.jsonl`` (loss) and ``DIR/val.jsonl`` (mean Dice of the six hand classes, of hand bone vs the rest,
 and the share of hand voxels given their own part, on :data:`N_VAL` fixed samples); checkpoints
 ``DIR/last.pt`` (``--resume``).
@@ -62,6 +62,7 @@ MANIFEST_NAME = "fingernet.json"
 GLOBAL_DEG, TRANS_MM, FLEX_DEG, ABD_DEG, TWIST_DEG, BETA_SD = 6.0, 4.0, 12.0, 6.0, 4.0, 0.5
 # The prior's gain in the part logits at the start.
 PRIOR_GAIN = 20.0
+CONTEXT_WIDTH = 12
 FOREARM_START = 3.0
 
 
@@ -74,8 +75,30 @@ def part_of_label(model: PianoModel) -> np.ndarray:
     return lut
 
 
-def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, 1), nn.ReLU(inplace=True))
+def _conv(c_in: int, c_out: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, dilation, dilation), nn.ReLU(inplace=True))
+
+
+class PartContext(nn.Module):
+    """Which part, from the whole hand: a small U-Net on the input pooled to 4 mm, its 8 mm level dilated, so
+    that a voxel's answer sees about 13 cm around it (the trunk sees 7): enough to count fingers from the
+    thumb or the little finger. Its part logits (at 4 mm, upsampled) start at zero."""
+
+    def __init__(self, c_in: int, width: int = CONTEXT_WIDTH) -> None:
+        super().__init__()
+        w = width
+        self.enc0 = nn.Sequential(_conv(c_in, w), _conv(w, w))
+        self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), *[_conv(2 * w, 2 * w, dilation=2) for _ in range(3)])
+        self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
+        self.dec0 = _conv(2 * w, w)
+        self.out = nn.Conv3d(w, N_PARTS, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x0 = self.enc0(F.avg_pool3d(x, 2))
+        y0 = self.dec0(torch.cat([torch.relu(self.up1(self.enc1(x0))), x0], dim=1))
+        return F.interpolate(self.out(y0), scale_factor=2.0, mode="trilinear", align_corners=False)
 
 
 class FingerNet(nn.Module):
@@ -101,21 +124,27 @@ class FingerNet(nn.Module):
         self.dec0 = _conv(2 * w, w)
         self.head = nn.Conv3d(w, 3, 1)  # background, hand bone, forearm
         self.part_head = nn.Conv3d(w, N_PARTS, 1)
+        self.context = PartContext(1 + N_PARTS)
         self.prior_gain = nn.Parameter(torch.tensor(PRIOR_GAIN))
 
     def forward(self, volume: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        x0 = self.enc0(torch.cat([volume, prior], dim=1))
+        x = torch.cat([volume, prior], dim=1)
+        x0 = self.enc0(x)
         x1 = self.enc1(x0)
         x2 = self.enc2(x1)
         y1 = self.dec1(torch.cat([torch.relu(self.up2(x2)), x1], dim=1))
         y0 = self.dec0(torch.cat([torch.relu(self.up1(y1)), x0], dim=1))
         kind = self.head(y0)
-        part = torch.log_softmax(self.prior_gain * prior + self.part_head(y0), dim=1)
+        part = torch.log_softmax(self.prior_gain * prior + self.part_head(y0) + self.context(x), dim=1)
         return torch.cat([kind[:, :1], kind[:, 1:2] + part, kind[:, 2:]], dim=1)
 
+    def trunk(self) -> list[nn.Module]:
+        """The bone net's layers (what ``--freeze-trunk`` keeps as the bone net has them)."""
+        return [self.enc0, self.enc1, self.enc2, self.up2, self.dec1, self.up1, self.dec0]
+
     def convs(self) -> list[nn.Conv3d]:
-        """The 3x3x3 convolutions in the order the bone net's ONNX graph holds them."""
-        return [m for m in self.modules() if isinstance(m, nn.Conv3d) and m.kernel_size == (3, 3, 3)]
+        """The trunk's 3x3x3 convolutions in the order the bone net's ONNX graph holds them."""
+        return [m for t in self.trunk() for m in t.modules() if isinstance(m, nn.Conv3d)]
 
     def init_from_bonenet(self, path: str | Path) -> None:
         """Start from the bone net's weights (its ONNX file): same image filters, the prior's input weights
@@ -251,6 +280,9 @@ def train(args: argparse.Namespace) -> Path:
     net = FingerNet(args.width)
     if args.init:
         net.init_from_bonenet(args.init)
+    if args.freeze_trunk:  # the parts are what is learnt; the bone net's filters stay as they are
+        for layer in net.trunk():
+            layer.requires_grad_(False)
     val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
     return bonenet.train_patches(net, args, sample_tensors, loss_fn, validate, val, SEED_BASE, "fingernet",
                                  validate_at_start=True)  # fmt: skip
@@ -290,6 +322,7 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model_export.mri.fingernet", description=__doc__.split("\n")[0])
     bonenet.add_training_arguments(p, out="artifacts/mri/fingernet", steps=1500, lr=1e-3, val_samples=N_VAL)
     p.add_argument("--init", default=None, help="the bone net's ONNX file to start from (models/mri/bonenet.onnx)")
+    p.add_argument("--freeze-trunk", action="store_true", help="train the heads and the part context only")
     p.add_argument("--export", default=None, help="folder to write fingernet.onnx and fingernet.json into")
     return p
 

@@ -87,3 +87,18 @@ def test_smoke_training_exports_a_net_the_pipeline_reads_parts_from(tmp_path, mo
     (tmp_path / "export" / "fingernet.json").write_text(json.dumps(manifest | {"sha256": "0" * 64}))
     with pytest.raises(ModelRuntimeError, match="sha256"):
         mri.load_bonenet(onnx_path)
+
+
+def test_a_frozen_trunk_stays_the_bone_nets_while_the_part_context_learns(tmp_path) -> None:
+    args = fingernet.parser().parse_args(
+        ["--init", str(BONENET), "--freeze-trunk", "--out", str(tmp_path), "--steps", "2", "--batch", "1",
+         "--workers", "0", "--val-every", "2", "--val-samples", "1"]
+    )  # fmt: skip
+    state = torch.load(fingernet.train(args), weights_only=False)
+    start = fingernet.FingerNet()
+    start.init_from_bonenet(BONENET)
+    trained = fingernet.FingerNet()
+    trained.load_state_dict(state["net"])
+    for a, b in zip(start.convs(), trained.convs(), strict=True):
+        torch.testing.assert_close(a.weight, b.weight)
+    assert not torch.equal(start.context.out.weight, trained.context.out.weight)
