@@ -19,9 +19,10 @@ The net starts from the bone net's weights and the estimate's nearest part (``--
 
 Status (2026-12-22): not yet better than its start. The estimate's likeliest part is right for 74% of the
 hand voxels of the validation patches; with ``--freeze-trunk`` (the bone net's filters kept, the heads and the
-4 mm :class:`PartContext` learnt) 600-900 steps took that to 75%, and its fits on tuning scans were worse
-than the bone net's (README, MRI path), so no finger net is committed. With the true parts the fit reaches
-3.0 mm on the held-out scans: a labeller that beats the estimate is worth a longer run or a wider net.
+4 mm :class:`PartContext` learnt) 600 steps took that to 75%, where it stayed through 1800; its fits on tuning
+scans were worse than the bone net's (README, MRI path), so no finger net is committed. With the true parts
+the fit reaches 3.0 mm on the held-out scans: a labeller that beats the estimate (seeing the whole hand at
+once, say, or the encoder's features) is worth the work.
 
 Train: ``python -m model_export.mri.fingernet --init models/mri/bonenet.onnx --freeze-trunk --export DIR``. Logs
 ``DIR/log.jsonl`` (loss) and ``DIR/val.jsonl`` (mean Dice of the six hand classes, of hand bone vs the rest,
