@@ -76,14 +76,17 @@ N_PARTS = 6  # the finger net's hand parts: the carpus and five fingers (metacar
 PRIOR_BLUR, PRIOR_BOX = 3, 5
 
 
+def part_of_bone(model: PianoModel) -> np.ndarray:
+    """``[20]`` each bone's part (:attr:`BoneMap.parts`): 0 carpus, 1 thumb .. 5 little finger."""
+    return np.array([model.finger_of_bone(b) for b in range(N_BONES)])
+
+
 def prior_channels(model: PianoModel, labels: np.ndarray) -> np.ndarray:
     """The finger net's ``prior`` input: ``[6, X, Y, Z]`` float32, per part (carpus, thumb .. little finger) the
     estimated bones' mask from their label volume (bone id + 1, :func:`piano.labels.rasterize_bones`), blurred
     by :data:`PRIOR_BLUR` box filters of :data:`PRIOR_BOX` voxels (a 2.5-voxel Gaussian, reaching 12 mm): the
     estimate is that far off, and the blur says which part is near a voxel that the estimate misses."""
-    lut = np.full(N_BONES + 1, -1)
-    lut[1:] = [model.finger_of_bone(b) for b in range(N_BONES)]
-    parts = lut[labels]
+    parts = np.concatenate([[-1], part_of_bone(model)])[labels]
     prior = np.stack([parts == p for p in range(N_PARTS)]).astype(np.float32)
     for _ in range(PRIOR_BLUR):
         prior = ndimage.uniform_filter(prior, size=(1, PRIOR_BOX, PRIOR_BOX, PRIOR_BOX), mode="constant")
@@ -388,7 +391,7 @@ class BoneFit:
             PosedPoints(model, self.fitter, np.flatnonzero(vertex_bone == b)[::SURFACE_POINTS_EVERY], self.points)
             for b in range(N_BONES)
         ]
-        self.bone_part = np.array([model.finger_of_bone(b) for b in range(N_BONES)])
+        self.bone_part = part_of_bone(model)
 
     def point_parts(self, bones: BoneMap) -> np.ndarray:
         """The part (index into :class:`MaskFields`) of each of :attr:`points`: its finger with the finger net's

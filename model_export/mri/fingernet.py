@@ -48,7 +48,7 @@ from model_export.mri import bonenet
 from piano.anatomy import angles_to_theta, theta_to_angles
 from piano.labels import rasterize_bones
 from piano.model import N_BONES, PianoModel
-from piano.mri_bones import N_PARTS, prior_channels
+from piano.mri_bones import N_PARTS, part_of_bone, prior_channels
 from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 CLASSES = ("background", "carpus", "thumb", "index", "middle", "ring", "little", "forearm")
@@ -71,8 +71,7 @@ def part_of_label(model: PianoModel) -> np.ndarray:
     """``[256]`` lookup: label value (bone id + 1, 0 background, forearm labels 21+) -> class index."""
     lut = np.full(256, FOREARM, dtype=np.uint8)
     lut[0] = 0
-    for b in range(N_BONES):
-        lut[b + 1] = 1 + model.finger_of_bone(b)
+    lut[1 : 1 + N_BONES] = 1 + part_of_bone(model)
     return lut
 
 
