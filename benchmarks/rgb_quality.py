@@ -8,7 +8,7 @@ Run (after set-up built artifacts/rgb/):
    the mean distance between the fit's projected keypoints and the detected keypoints (pixels, and scaled
    to a 256 px hand box: the keypoints' bounding square), the largest joint-angle excess over the anatomical
    limits, and whether every bone length lies inside the range of PIANO hands under the beta prior
-   (0.1 to 99.9 percentile of bone lengths for beta ~ N(0, 300^2) per component).
+   (0.1 to 99.9 percentile of bone lengths for beta_k ~ N(0, sigma_k^2), the fit's beta prior).
 2. Synthetic hands (:mod:`model_export.rgb.synth_keypoints`): random shapes and poses in front of a camera,
    with detector-like noise on the 2D and metric keypoints; the regressor plus refinement (the pipeline
    after detection) recovers beta, theta and the placement. Joint errors: root-aligned (the hand's pose and
@@ -34,12 +34,12 @@ import numpy as np
 from PIL import Image, ImageOps
 
 from model_export.machine import cpu_description
-from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
+from model_export.rgb.synth_keypoints import HandSampler
 from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
-from piano.keypoint_fit import fit_keypoints, reprojection_error_px
+from piano.keypoint_fit import DetectorNoise, fit_keypoints, keypoint_residual, reprojection_error_px
 from piano.keypoint_lift import lift
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
@@ -50,8 +50,8 @@ TARGET_JOINT_MM = 3.0
 TARGET_SPEED_MS = 100.0
 
 
-def bone_length_ranges(model: PianoModel, sigma: float, n: int = 5000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) per bone length of rest hands with beta ~ N(0, sigma^2): 0.1 and 99.9 percentiles."""
+def bone_length_ranges(model: PianoModel, sigma: np.ndarray, n: int = 5000, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """(low, high) per bone length of rest hands with beta_k ~ N(0, sigma_k^2): 0.1 and 99.9 percentiles."""
     layer = NumpyPiano(model, 10)
     beta = np.random.default_rng(seed).normal(0.0, sigma, size=(n, 10))
     joints = layer(np.zeros((n, 20, 3)), beta, with_vertices=False).joints
@@ -117,20 +117,24 @@ def root_aligned_error(pred: np.ndarray, true: np.ndarray) -> float:
     return float(np.linalg.norm((pred - pred[0]) - (true - true[0]), axis=1).mean())
 
 
-def synthetic(models, model, ctx, n: int, seed: int) -> dict:
-    sampler = HandSampler(model, models.keypoint_map, NoiseModel())
+def synthetic(models, model, ctx, n: int, seed: int, bound: int) -> dict:
+    """The pipeline after detection on ``n`` synthetic hands; the posterior-mean bound on the first ``bound``."""
+    kmap = models.keypoint_map
+    sampler = HandSampler(model, kmap, DetectorNoise())
     hands = sampler.sample(np.random.default_rng(seed), n, scene=True)
     camera = hands.camera
     init = lift(hands.world_noisy, hands.keypoints_px, camera, models.lift, ctx.fitter.frames)
     layer = ctx.fitter.layer
-    sigma = ctx.fitter.priors.beta_sigma
-    keys = ("root", "pa", "cam", "init_root", "px256", "limit", "data_only")
+    sigma = ctx.fitter.beta_sigma
+    keys = ("root", "pa", "cam", "init_root", "px256", "limit", "from_truth", "data_only", "bound_map", "bound")
     m: dict[str, list[float]] = {k: [] for k in keys}
     beta_err = []
+    fits = []
     t0 = time.perf_counter()
     for k in range(n):
-        fit = fit_keypoints(ctx.fitter, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
-                            init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
+        fit = fit_keypoints(ctx.fitter, kmap, camera, hands.keypoints_px[k], hands.world_noisy[k],
+                            init.theta[k], init.beta[k], ctx.noise)  # fmt: skip
+        fits.append(fit)
         true = hands.joints[k]
         m["root"].append(root_aligned_error(fit.joints, true))
         m["pa"].append(procrustes_error(fit.joints, true))
@@ -139,22 +143,28 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
         m["init_root"].append(root_aligned_error(j0, true))
         px = hands.keypoints_px[k]
         box = float((px.max(0) - px.min(0)).max())
-        m["px256"].append(float(reprojection_error_px(models.keypoint_map, camera, fit.joints, px).mean() * 256 / box))
-        err = np.abs(fit.beta - hands.beta[k]) / sigma
-        beta_err.append(err)
+        m["px256"].append(float(reprojection_error_px(kmap, camera, fit.joints, px).mean() * 256 / box))
+        beta_err.append(np.abs(fit.beta - hands.beta[k]) / sigma)
         m["limit"].append(
             float(np.degrees(limit_excess(theta_to_angles(ctx.fitter.frames, fit.theta), ctx.fitter.limits).max()))
         )
     seconds = time.perf_counter() - t0
     beta_err = np.array(beta_err)
-    # What the noisy keypoints alone pin down: the same fit started at the true hand, without the pull toward
-    # the start (so, near the truth, the maximum-likelihood hand under the fit's weights).
-    free = Fitter(model, priors=replace(ctx.fitter.priors, init_weight=0.0, init_beta_weight=0.0))
-    weights = replace(ctx.weights, max_iter=30)
+    # The same fit started at the true hand: whether the regressor's start decides where the fit ends.
+    # And what the noisy keypoints alone pin down: started at the truth, without the pose prior (joint limits and
+    # the beta prior only), so near the truth the maximum-likelihood hand.
+    free = Fitter(model, priors=replace(ctx.fitter.priors, pose_weight=0.0))
     for k in range(n):
-        fit = fit_keypoints(free, models.keypoint_map, camera, hands.keypoints_px[k], hands.world_noisy[k],
-                            hands.theta[k], hands.beta[k], weights)  # fmt: skip
-        m["data_only"].append(root_aligned_error(fit.joints, hands.joints[k]))
+        args = (kmap, camera, hands.keypoints_px[k], hands.world_noisy[k], hands.theta[k], hands.beta[k], ctx.noise)
+        true = hands.joints[k]
+        m["from_truth"].append(root_aligned_error(fit_keypoints(ctx.fitter, *args, max_iter=30).joints, true))
+        m["data_only"].append(root_aligned_error(fit_keypoints(free, *args, max_iter=30).joints, true))
+    rng = np.random.default_rng(seed + 1)
+    for k in range(min(bound, n)):
+        residual = keypoint_residual(kmap, camera, hands.keypoints_px[k], hands.world_noisy[k], ctx.noise)
+        mean = posterior_mean_joints(ctx.fitter, residual, fits[k], rng)
+        m["bound"].append(root_aligned_error(mean, hands.joints[k]))
+        m["bound_map"].append(m["root"][k])
     return {
         "n": n,
         "root_mm_mean": float(np.mean(m["root"])),
@@ -163,7 +173,11 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
         "cam_mm_mean": float(np.mean(m["cam"])),
         "cam_mm_median": float(np.median(m["cam"])),
         "init_root_mm_mean": float(np.mean(m["init_root"])),
+        "from_truth_root_mm_mean": float(np.mean(m["from_truth"])),
         "data_only_root_mm_mean": float(np.mean(m["data_only"])),
+        "bound_n": len(m["bound"]),
+        "bound_root_mm_mean": float(np.mean(m["bound"])) if m["bound"] else float("nan"),
+        "bound_fit_root_mm_mean": float(np.mean(m["bound_map"])) if m["bound"] else float("nan"),
         "px256_mean": float(np.mean(m["px256"])),
         "beta_err_sigma_mean": beta_err.mean(axis=0),
         "beta_within_sigma": float((beta_err <= 1.0).mean()),
@@ -171,6 +185,41 @@ def synthetic(models, model, ctx, n: int, seed: int) -> dict:
         "limit_deg_max": float(np.max(m["limit"])),
         "fit_ms_mean": seconds / n * 1000,
     }
+
+
+def posterior_mean_joints(fitter: Fitter, residual, fit, rng: np.random.Generator, chains: int = 64,
+                          steps: int = 400, burn: int = 150) -> np.ndarray:  # fmt: skip
+    """Posterior mean of the root-relative joints ``[25, 3]`` under the fit's own model, by Metropolis sampling.
+
+    The fit's whole residual (whitened data term and priors) is the negative log posterior; random-walk
+    Metropolis chains start at the fit (the maximum a posteriori hand) with proposals shaped by the inverse
+    Gauss-Newton Hessian there (scaled for a ~30% acceptance). The mean of the root-relative joints over the
+    samples minimises the expected squared joint error: no estimator using the same model does better on
+    average, which is what makes it a bound.
+    """
+    problem = fitter.objective(lambda th, b, t: residual(fitter.layer(th, b, t, with_vertices=False).joints, None),
+                               theta=fit.theta, beta=fit.beta, trans=fit.trans)  # fmt: skip
+    x0 = problem.x0
+    eps = 1e-6
+    batch = np.repeat(x0[None], 1 + x0.size, axis=0)
+    batch[1 + np.arange(x0.size), np.arange(x0.size)] += eps
+    r = problem.residuals(batch)
+    jac = (r[1:] - r[0]).T / eps
+    cov = np.linalg.inv(jac.T @ jac + 1e-6 * np.eye(x0.size))
+    chol = np.linalg.cholesky(cov) * (2.38 / np.sqrt(x0.size) * 0.8)
+    x = np.repeat(x0[None], chains, axis=0)
+    logp = -0.5 * (problem.residuals(x) ** 2).sum(axis=1)
+    kept = []
+    for step in range(steps):
+        proposal = x + rng.normal(size=x.shape) @ chol.T
+        logp_new = -0.5 * (problem.residuals(proposal) ** 2).sum(axis=1)
+        accept = np.log(rng.random(chains)) < logp_new - logp
+        x[accept], logp[accept] = proposal[accept], logp_new[accept]
+        if step >= burn and step % 4 == 0:
+            kept.append(x.copy())
+    theta, beta, trans, _ = problem.unpack(np.concatenate(kept))
+    joints = fitter.layer(theta, beta, trans, with_vertices=False).joints
+    return (joints - joints[:, :1]).mean(axis=0)
 
 
 def _timed(fn, repeats: int) -> tuple[list[float], list[float]]:
@@ -184,25 +233,24 @@ def _timed(fn, repeats: int) -> tuple[list[float], list[float]]:
     return sorted(wall), sorted(cpu)
 
 
-def _lift_fit_error(models, model, ctx, noise: NoiseModel, n: int, seed: int) -> float:
-    """Root-aligned mean joint error (mm) of lift + fit on ``n`` synthetic hands under ``noise``."""
+def _lift_fit_error(models, model, ctx, noise: DetectorNoise, n: int, seed: int, fit_noise: DetectorNoise) -> float:
+    """Root-aligned mean joint error (mm) of lift + fit (whitened by ``fit_noise``) on ``n`` synthetic hands
+    under ``noise``."""
     hands = HandSampler(model, models.keypoint_map, noise).sample(np.random.default_rng(seed), n, scene=True)
     init = lift(hands.world_noisy, hands.keypoints_px, hands.camera, models.lift, ctx.fitter.frames)
     err = []
     for k in range(n):
         fit = fit_keypoints(ctx.fitter, models.keypoint_map, hands.camera, hands.keypoints_px[k],
-                            hands.world_noisy[k], init.theta[k], init.beta[k], ctx.weights)  # fmt: skip
+                            hands.world_noisy[k], init.theta[k], init.beta[k], fit_noise)  # fmt: skip
         err.append(root_aligned_error(fit.joints, hands.joints[k]))
     return float(np.mean(err))
 
 
 def noise_sensitivity(models, model, ctx, n: int, seed: int, factors=(0.75, 0.5)) -> dict[float, float]:
-    """Root-aligned error with every term of the benchmark's noise scaled by each factor (same hands)."""
-    base = NoiseModel()
-    return {
-        f: _lift_fit_error(models, model, ctx, NoiseModel(**{k: v * f for k, v in vars(base).items()}), n, seed)
-        for f in factors
-    }
+    """Root-aligned error with every term of the benchmark's noise scaled by each factor (same hands), the fit
+    knowing the detector's noise."""
+    scaled = [ctx.noise.scaled(f) for f in factors]
+    return {f: _lift_fit_error(models, model, ctx, nz, n, seed, nz) for f, nz in zip(factors, scaled, strict=True)}
 
 
 # Which detector error costs what: the benchmark's noise with one kind of error removed at a time.
@@ -215,9 +263,10 @@ ABLATIONS = {
 
 
 def noise_ablation(models, model, ctx, n: int, seed: int) -> dict[str, float]:
-    """Root-aligned error with each kind of detector error of :data:`ABLATIONS` removed (same hands)."""
+    """Root-aligned error with each kind of detector error of :data:`ABLATIONS` removed (same hands); the fit
+    still assumes the benchmark's noise."""
     return {
-        name: _lift_fit_error(models, model, ctx, replace(NoiseModel(), **zeroed), n, seed)
+        name: _lift_fit_error(models, model, ctx, replace(ctx.noise, **zeroed), n, seed, ctx.noise)
         for name, zeroed in ABLATIONS.items()
     }
 
@@ -255,18 +304,19 @@ def main() -> None:
     parser.add_argument("--synthetic", type=int, default=300)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument("--bound", type=int, default=100, help="synthetic hands given the posterior-mean bound")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "rgb_quality.md")
     args = parser.parse_args()
     load = os.getloadavg()[0]
     model = PianoModel.load()
     models = rgb.load_models(args.artifacts, intra_threads=1)
     ctx = rgb.RgbContext(model)
-    ranges = bone_length_ranges(model, ctx.fitter.priors.beta_sigma)
+    ranges = bone_length_ranges(model, ctx.fitter.beta_sigma)
     photos = sorted(p for p in args.photos.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
     overlay_dir = args.artifacts / "bench_overlays"
     overlay_dir.mkdir(parents=True, exist_ok=True)
     rows = photo_rows(photos, models, model, ctx, ranges, overlay_dir)
-    syn = synthetic(models, model, ctx, args.synthetic, args.seed)
+    syn = synthetic(models, model, ctx, args.synthetic, args.seed, args.bound)
     sensitivity = noise_sensitivity(models, model, ctx, args.synthetic, args.seed)
     ablation = noise_ablation(models, model, ctx, args.synthetic, args.seed)
     sp = speed(models, model, ctx, photos[-1], args.repeats)
@@ -306,7 +356,7 @@ def main() -> None:
         ok = all(r["px256"] <= TARGET_REPROJ_PX_AT_256 and r["limit"] <= 1.0 and r["bones_ok"] for r in fitted)
         lines += ["", f"{len(fitted)} fitted hands; worst reprojection at 256 px: {worst:.2f} px; "
                       f"target met: {'yes' if ok else 'NO'}."]  # fmt: skip
-    nz = NoiseModel()
+    nz = DetectorNoise()
     b = syn["beta_err_sigma_mean"]
     lines += [
         "",
@@ -317,8 +367,12 @@ def main() -> None:
         f"(28 mm equiv.). Noise: 2D keypoints sigma {nz.sigma_2d * 100:g}% of the hand box (about "
         f"{nz.sigma_2d * 256:.1f} px at 256 px), metric keypoints sigma {nz.sigma_xy:g} mm (x, y) / "
         f"{nz.sigma_z:g} mm (depth) per keypoint and a "
-        f"per-hand scale error of {nz.sigma_scale * 100:g}%. Beta errors in units of the prior's sigma "
-        f"({ctx.fitter.priors.beta_sigma:g}).",
+        f"per-hand scale error of {nz.sigma_scale * 100:g}%. Beta errors in units of the fit's prior sigma per "
+        f"component ({', '.join(f'{v:.0f}' for v in ctx.fitter.beta_sigma)}: the spread of the uniform shapes).",
+        "",
+        "The fit (`piano.keypoint_fit`) is the maximum a posteriori hand: residuals whitened by this noise model "
+        "(the detector's scale error profiled out), the pose prior `piano.anatomy.PosePrior` and a beta prior with "
+        "the shapes' spread; the regressor's estimate is where it starts.",
         "",
         "| metric | value |",
         "|---|---:|",
@@ -328,8 +382,14 @@ def main() -> None:
         f"| joints in the camera, mean (mm) | {syn['cam_mm_mean']:.2f} |",
         f"| joints in the camera, median (mm) | {syn['cam_mm_median']:.2f} |",
         f"| regressor alone (before refinement), root-aligned, mean (mm) | {syn['init_root_mm_mean']:.2f} |",
-        f"| keypoints alone: the fit started at the true hand without the regressor's prior, root-aligned, mean "
+        f"| the fit started at the true hand instead of the regressor's estimate, root-aligned, mean (mm) "
+        f"| {syn['from_truth_root_mm_mean']:.2f} |",
+        f"| keypoints alone: the fit started at the true hand without the pose prior, root-aligned, mean "
         f"(mm) | {syn['data_only_root_mm_mean']:.2f} |",
+        f"| bound: posterior mean of the fit's model (Metropolis sampling), first {syn['bound_n']} hands, "
+        f"root-aligned, mean (mm) | {syn['bound_root_mm_mean']:.2f} |",
+        f"| the fit on the same {syn['bound_n']} hands, root-aligned, mean (mm) "
+        f"| {syn['bound_fit_root_mm_mean']:.2f} |",
         f"| reprojection at 256 px (px) | {syn['px256_mean']:.2f} |",
         f"| mean abs beta error / sigma, per component | {', '.join(f'{v:.2f}' for v in b)} |",
         f"| beta components within 1 sigma (all / beta0) | {syn['beta_within_sigma'] * 100:.0f}% / "
@@ -343,19 +403,24 @@ def main() -> None:
         f"({'met' if syn['pa_mm_mean'] <= TARGET_JOINT_MM else 'NOT met'}). Beta within the prior's spread (mean error "
         f"below one sigma in every component): {'met' if np.all(b < 1.0) else 'NOT met'}.",
         "",
-        f"For scale: the same noisy keypoints, fitted from the true hand itself without the regressor's prior, give "
-        f"{syn['data_only_root_mm_mean']:.2f} mm root-aligned. Under this noise model the keypoints alone do not pin "
-        "a hand down to 3 mm; the pipeline's better result comes from the pose and shape prior the regressor "
-        "learned from the synthetic hands.",
+        f"What the noise allows: the posterior mean of the fit's model minimises the expected squared joint error, "
+        f"so no estimator that uses these priors and this noise model does better on average; on the first "
+        f"{syn['bound_n']} hands it is {syn['bound_root_mm_mean']:.2f} mm root-aligned against the fit's "
+        f"{syn['bound_fit_root_mm_mean']:.2f} mm. (The fit's priors approximate the generator's: Gaussian shapes of "
+        "the same spread for the uniform ones, the hand's curl profiled instead of integrated, soft joint limits, no "
+        "prior on the view.) Without the pose prior the keypoints alone give "
+        f"{syn['data_only_root_mm_mean']:.2f} mm.",
         "",
-        "With less detector noise (every noise term above scaled, same seed), root-aligned mean: "
+        "With less detector noise (every noise term above scaled, same seed, the fit whitened by the scaled noise), "
+        "root-aligned mean: "
         + ", ".join([f"x1: {syn['root_mm_mean']:.2f} mm"] + [f"x{f:g}: {e:.2f} mm" for f, e in sensitivity.items()])
         + ".",
         "",
-        "One kind of detector error removed at a time (same hands, root-aligned mean): "
+        "One kind of detector error removed at a time (same hands, the fit still assuming the full noise), "
+        "root-aligned mean: "
         + ", ".join(f"{name}: {e:.2f} mm" for name, e in ablation.items())
-        + ". Without noise the remaining error is the prior's: the regressor's estimate, which the fit is pulled "
-        "towards, is made for noisy keypoints.",
+        + ". Without noise the remaining error is the priors': a fit that assumes noisy keypoints trusts them less "
+        "than it could.",
         "",
         f"## Speed (target: p50 under {TARGET_SPEED_MS:g} ms for a 1-megapixel photo with one hand)",
         "",

@@ -101,6 +101,27 @@ def limit_excess(angles: np.ndarray, limits_deg: np.ndarray) -> np.ndarray:
     return np.maximum(angles - hi, 0.0) + np.maximum(lo - angles, 0.0)
 
 
+# Shapes of the project's synthetic hands (the MRI and RGB training sets): beta_k uniform in +-SHAPE_LIMIT[k].
+# The learned estimators have seen no others; the RGB fit's beta prior has their spread.
+SHAPE_LIMIT = (500.0, 300.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0)
+
+# The pose distribution of :func:`sample_angles` (and the prior :class:`PosePrior` built on it): a hand-wide
+# curl c ~ Beta(*CURL_BETA) (0 = open hand, 1 = fist) moves every flexion to c * FIST_FLEXION of its upper
+# limit; each angle then scatters by N(0, (JITTER * half its range)^2) and is clipped to its range.
+CURL_BETA = (1.2, 1.8)
+FIST_FLEXION = 0.85
+JITTER = 0.25
+
+
+def _pose_distribution(limits_deg: np.ndarray, spread: float) -> tuple[np.ndarray, ...]:
+    """(low, high, flexion at a full fist, half range) ``[19, 3]`` each (radians), ranges scaled by ``spread``."""
+    lo, hi = np.radians(limits_deg[1:, :, 0]), np.radians(limits_deg[1:, :, 1])
+    centre, half = (lo + hi) / 2, (hi - lo) / 2 * spread
+    fist = np.zeros_like(lo)
+    fist[:, 0] = np.maximum(centre[:, 0] + half[:, 0], 0.0) * FIST_FLEXION
+    return centre - half, centre + half, fist, half
+
+
 def sample_angles(rng: np.random.Generator, n: int, limits_deg: np.ndarray, *, spread: float = 1.0) -> np.ndarray:
     """``[n, 19, 3]`` anatomical angles (radians): per hand one shared curl plus independent jitter.
 
@@ -108,16 +129,38 @@ def sample_angles(rng: np.random.Generator, n: int, limits_deg: np.ndarray, *, s
     a hand-wide curl level and per-joint noise, then clips to the limits scaled by ``spread`` about their
     centre (``spread > 1`` goes beyond the anatomical ranges, for out-of-distribution test sets).
     """
-    lo, hi = np.radians(limits_deg[1:, :, 0]), np.radians(limits_deg[1:, :, 1])
-    centre, half = (lo + hi) / 2, (hi - lo) / 2 * spread
-    lo_s, hi_s = centre - half, centre + half
-    curl = rng.beta(1.2, 1.8, size=(n, 1, 1))  # 0 = open hand, 1 = fist
-    flex_target = np.zeros_like(lo_s)
-    flex_target[:, 0] = np.maximum(hi_s[:, 0], 0.0) * 0.85
-    base = curl * flex_target[None]
-    noise = rng.normal(scale=0.25, size=(n, *lo.shape)) * half[None]
-    angles = base + noise
-    return np.clip(angles, lo_s[None], hi_s[None])
+    lo, hi, fist, half = _pose_distribution(limits_deg, spread)
+    curl = rng.beta(*CURL_BETA, size=(n, 1, 1))
+    angles = curl * fist[None] + rng.normal(scale=JITTER, size=(n, *lo.shape)) * half[None]
+    return np.clip(angles, lo[None], hi[None])
+
+
+class PosePrior:
+    """The poses of :func:`sample_angles` as a prior for least squares: a whitened residual per angle.
+
+    ``|residual(angles)|^2 / 2`` is the negative log-density of the angles given the hand's curl, up to a
+    constant, with the curl profiled out (for each pose the curl in [0, 1] that best explains its flexions,
+    flat over that interval). The clipping to the joint limits is left to the limit penalty of the fit.
+    This is the pose distribution the learned estimators are trained on, so a fit with this prior is the
+    maximum a posteriori hand under the same assumptions about hands.
+    """
+
+    def __init__(self, limits_deg: np.ndarray) -> None:
+        _, _, self.fist, half = _pose_distribution(limits_deg, 1.0)
+        self.scatter = JITTER * half
+        # least-squares curl of the flexions: sum(a f / s^2) / sum(f^2 / s^2)
+        f, sd = self.fist[:, 0], self.scatter[:, 0]
+        self._curl_weights = (f / sd**2) / np.sum(f**2 / sd**2)
+
+    def curl(self, angles: np.ndarray) -> np.ndarray:
+        """The best-fitting curl ``[...]`` in [0, 1] of anatomical angles ``[..., 19, 3]``."""
+        return np.clip(np.asarray(angles, dtype=np.float64)[..., 0] @ self._curl_weights, 0.0, 1.0)
+
+    def residual(self, angles: np.ndarray) -> np.ndarray:
+        """Whitened deviation ``[..., 57]`` of anatomical angles ``[..., 19, 3]`` (radians) from the prior."""
+        angles = np.asarray(angles, dtype=np.float64)
+        mean = self.curl(angles)[..., None, None] * self.fist
+        return ((angles - mean) / self.scatter).reshape(*angles.shape[:-2], -1)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -8,7 +8,10 @@ posed joints (and, when asked for, vertices); the priors are
   of beta moves a vertex by ~0.02 mm; see the model's SOURCE.md),
 * joint limits: a penalty on how far each anatomical angle leaves its range (per radian),
 * a weak pull of the anatomical angles toward the initial estimate (keeps poorly observed bones stable), and
-  optionally of beta toward the initial beta (when that comes from a learned estimate, as in the RGB path).
+  optionally of beta toward the initial beta (when that comes from a learned estimate),
+* optionally the pose prior of :class:`piano.anatomy.PosePrior` (the synthetic hands' pose distribution,
+  whitened): with a data term whitened by its noise (as in the RGB path) the fit is then the maximum a
+  posteriori hand.
 
 The solver is a plain Levenberg-Marquardt loop. Its Jacobian is taken by forward differences in one
 batched forward pass of the layer per iteration (the joints-only forward makes this cheap): a hand takes
@@ -25,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piano.anatomy import angles_to_theta, bone_frames, joint_limits_deg, limit_excess, theta_to_angles
+from piano.anatomy import PosePrior, angles_to_theta, bone_frames, joint_limits_deg, limit_excess, theta_to_angles
 from piano.errors import InvalidInputError
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, N_JOINTS, PianoModel
@@ -46,11 +49,12 @@ along one parameter each). For data terms whose linearisation is cheaper than ev
 class Priors:
     """Weights of the prior terms, relative to a data residual in millimetres."""
 
-    beta_sigma: float = 300.0
+    beta_sigma: float | tuple[float, ...] = 300.0  # one spread for all components, or one per component
     beta_weight: float = 1.0
     limit_weight: float = 100.0  # per radian outside the range: 10 degrees out costs like ~17 mm
     init_weight: float = 2.0  # per radian away from the initial anatomical angles
     init_beta_weight: float = 0.0  # per beta_sigma away from the initial beta
+    pose_weight: float = 0.0  # on the whitened piano.anatomy.PosePrior residual (1: that distribution as is)
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,11 @@ class Fitter:
         self.frames = bone_frames(model)
         self.limits = joint_limits_deg(model)
         self.priors = priors or Priors()
+        self.pose_prior = PosePrior(self.limits)
+        sigma = np.asarray(self.priors.beta_sigma, dtype=np.float64)
+        if sigma.ndim > 1 or sigma.size not in (1, n_shape) or not np.all(sigma > 0):
+            raise InvalidInputError(f"beta_sigma must be positive, 1 or {n_shape} values: {self.priors.beta_sigma}")
+        self.beta_sigma = np.broadcast_to(sigma, (n_shape,)).copy()  # [n_shape]
 
     def fit(
         self,
@@ -110,56 +119,13 @@ class Fitter:
         """As :meth:`fit`, for a data term computed from the parameters themselves (see :data:`ParamResidual`);
         ``derivative``: its linearisation (:data:`ParamDerivative`) for the Jacobian, instead of evaluating
         ``residual`` at every parameter step."""
-        theta0 = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64).reshape(N_BONES, 3)
-        beta0 = np.zeros(self.n_shape) if beta is None else np.asarray(beta, dtype=np.float64).reshape(self.n_shape)
-        trans0 = np.zeros(3) if trans is None else np.asarray(trans, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(theta0)) and np.all(np.isfinite(beta0)) and np.all(np.isfinite(trans0))):
-            raise InvalidInputError("initial theta, beta and trans must be finite")
-        angles0 = theta_to_angles(self.frames, theta0)
-        sigma, n_shape = self.priors.beta_sigma, self.n_shape
-        x = np.concatenate([theta0[0], angles0.ravel(), beta0 / sigma, trans0])
-        free = np.ones(x.size, dtype=bool)
-        if not fit_shape:
-            free[60 : 60 + n_shape] = False
-        n_data = 0
-
-        def unpack(xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            glob, angles = xs[:, :3], xs[:, 3:60].reshape(len(xs), N_BONES - 1, 3)
-            return (
-                angles_to_theta(self.frames, angles, glob),
-                xs[:, 60 : 60 + n_shape] * sigma,
-                xs[:, 60 + n_shape :],
-                angles,
-            )
-
-        def priors(xs: np.ndarray, angles: np.ndarray) -> np.ndarray:
-            p = self.priors
-            prior = [
-                p.beta_weight * xs[:, 60 : 60 + n_shape] * (1.0 if fit_shape else 0.0),
-                p.limit_weight * limit_excess(angles, self.limits).reshape(len(xs), -1),
-                p.init_weight * (angles - angles0).reshape(len(xs), -1),
-            ]
-            if p.init_beta_weight and fit_shape:
-                prior.append(p.init_beta_weight * (xs[:, 60 : 60 + n_shape] - beta0 / sigma))
-            return np.concatenate(prior, axis=1)
-
-        def residuals(xs: np.ndarray) -> np.ndarray:
-            nonlocal n_data
-            th, b, t, angles = unpack(xs)
-            data = np.asarray(residual(th, b, t), dtype=np.float64).reshape(len(xs), -1)
-            n_data = data.shape[1]
-            return np.concatenate([data, priors(xs, angles)], axis=1)
-
-        def differences(xs: np.ndarray) -> np.ndarray:
-            th, b, t, angles = unpack(xs)
-            data = np.asarray(derivative(th, b, t), dtype=np.float64).reshape(len(xs) - 1, -1)  # type: ignore[misc]
-            prior = priors(xs, angles)
-            return np.concatenate([data, prior[1:] - prior[0]], axis=1)
-
-        x, r, iterations = _levenberg_marquardt(residuals, x, free, max_iter, differences if derivative else None)
-        th, b, t, _ = unpack(x[None])
+        problem = self.objective(residual, theta=theta, beta=beta, trans=trans, fit_shape=fit_shape,
+                                 derivative=derivative)  # fmt: skip
+        differences = problem.differences if derivative else None
+        x, r, iterations = _levenberg_marquardt(problem.residuals, problem.x0, problem.free, max_iter, differences)
+        th, b, t, _ = problem.unpack(x[None])
         out = self.layer(th, b, t)
-        data = r[:n_data]
+        data = r[: problem.n_data]
         return FitResult(
             theta=th[0],
             beta=b[0],
@@ -169,6 +135,24 @@ class Fitter:
             data_rms=float(np.sqrt(np.mean(data**2))) if data.size else 0.0,
             iterations=iterations,
         )
+
+    def objective(
+        self,
+        residual: ParamResidual,
+        *,
+        theta: np.ndarray | None = None,
+        beta: np.ndarray | None = None,
+        trans: np.ndarray | None = None,
+        fit_shape: bool = True,
+        derivative: ParamDerivative | None = None,
+    ) -> Objective:
+        """The whole least-squares problem of :meth:`fit_parameters` (data term and priors), to solve or sample."""
+        theta0 = np.zeros((N_BONES, 3)) if theta is None else np.asarray(theta, dtype=np.float64).reshape(N_BONES, 3)
+        beta0 = np.zeros(self.n_shape) if beta is None else np.asarray(beta, dtype=np.float64).reshape(self.n_shape)
+        trans0 = np.zeros(3) if trans is None else np.asarray(trans, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(theta0)) and np.all(np.isfinite(beta0)) and np.all(np.isfinite(trans0))):
+            raise InvalidInputError("initial theta, beta and trans must be finite")
+        return Objective(self, residual, theta0, beta0, trans0, fit_shape, derivative)
 
     def fit_joints(self, target: np.ndarray, weights: np.ndarray | None = None, **kwargs: object) -> FitResult:
         """Fit to target joints ``[25, 3]`` mm; ``weights [25]`` (0 ignores a joint, e.g. one outside the FOV)."""
@@ -182,6 +166,64 @@ class Fitter:
 
         kwargs.setdefault("trans", target[0])
         return self.fit(residual, **kwargs)  # type: ignore[arg-type]
+
+
+class Objective:
+    """A fit's residual vector over packed parameters, data term first, then the priors.
+
+    ``x = (global rotation [3], anatomical angles [57], beta / beta_sigma [n_shape], translation [3])``, one
+    row per candidate. When the data term is whitened by its noise (each entry a standard normal at the
+    truth) and the priors are the hands' distribution, ``|residuals(x)|^2 / 2`` is the negative log posterior
+    up to a constant: what a sampler needs as well as the solver. Built by :meth:`Fitter.objective`.
+    """
+
+    def __init__(self, fitter: Fitter, residual: ParamResidual, theta0: np.ndarray, beta0: np.ndarray,
+                 trans0: np.ndarray, fit_shape: bool, derivative: ParamDerivative | None) -> None:  # fmt: skip
+        self.fitter, self.residual, self.derivative, self.fit_shape = fitter, residual, derivative, fit_shape
+        self.angles0 = theta_to_angles(fitter.frames, theta0)
+        self.beta0 = beta0
+        n_shape = fitter.n_shape
+        self.x0 = np.concatenate([theta0[0], self.angles0.ravel(), beta0 / fitter.beta_sigma, trans0])
+        self.free = np.ones(self.x0.size, dtype=bool)
+        if not fit_shape:
+            self.free[60 : 60 + n_shape] = False
+        self.n_data = 0  # length of the data part, known after the first evaluation
+
+    def unpack(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows ``[B, P]`` -> (theta ``[B, 20, 3]``, beta ``[B, n_shape]``, trans ``[B, 3]``, angles ``[B, 19, 3]``)."""
+        f, n_shape = self.fitter, self.fitter.n_shape
+        glob, angles = xs[:, :3], xs[:, 3:60].reshape(len(xs), N_BONES - 1, 3)
+        beta = xs[:, 60 : 60 + n_shape] * f.beta_sigma
+        return angles_to_theta(f.frames, angles, glob), beta, xs[:, 60 + n_shape :], angles
+
+    def priors(self, xs: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """The prior residuals ``[B, R_prior]`` of rows ``xs`` with anatomical angles ``angles``."""
+        f, p, n_shape = self.fitter, self.fitter.priors, self.fitter.n_shape
+        scaled_beta = xs[:, 60 : 60 + n_shape]
+        prior = [
+            p.beta_weight * scaled_beta * (1.0 if self.fit_shape else 0.0),
+            p.limit_weight * limit_excess(angles, f.limits).reshape(len(xs), -1),
+            p.init_weight * (angles - self.angles0).reshape(len(xs), -1),
+        ]
+        if p.init_beta_weight and self.fit_shape:
+            prior.append(p.init_beta_weight * (scaled_beta - self.beta0 / f.beta_sigma))
+        if p.pose_weight:
+            prior.append(p.pose_weight * f.pose_prior.residual(angles))
+        return np.concatenate(prior, axis=1)
+
+    def residuals(self, xs: np.ndarray) -> np.ndarray:
+        """The whole residual ``[B, R]`` of rows ``xs [B, P]``."""
+        th, b, t, angles = self.unpack(xs)
+        data = np.asarray(self.residual(th, b, t), dtype=np.float64).reshape(len(xs), -1)
+        self.n_data = data.shape[1]
+        return np.concatenate([data, self.priors(xs, angles)], axis=1)
+
+    def differences(self, xs: np.ndarray) -> np.ndarray:
+        """Change ``[B - 1, R]`` of the residual from row 0 to each other row, the data part from ``derivative``."""
+        th, b, t, angles = self.unpack(xs)
+        data = np.asarray(self.derivative(th, b, t), dtype=np.float64).reshape(len(xs) - 1, -1)  # type: ignore[misc]
+        prior = self.priors(xs, angles)
+        return np.concatenate([data, prior[1:] - prior[0]], axis=1)
 
 
 def _levenberg_marquardt(

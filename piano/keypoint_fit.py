@@ -1,18 +1,23 @@
 """Refine a PIANO hand in the camera against 21 detected keypoints (2D pixels + metric 3D), with priors.
 
 Unknowns and priors are those of :class:`piano.fitting.Fitter` (global rotation, anatomical angles with joint
-limits, beta with its prior, root translation in ``camera_mm``). The data residual, in millimetres, is
+limits, beta with its prior, root translation in ``camera_mm``). The data residual is whitened by the
+detector's noise (:class:`DetectorNoise`), so each entry is a standard normal at the true hand:
 
-* 2D: the reprojection error of each mapped keypoint (:mod:`piano.keypoint_map`) converted to millimetres
-  on the plane through the keypoint parallel to the image (pixels times depth over focal length), weight
-  ``w2d``; this pins the hand in the image and, through its projected size, its depth;
-* 3D: the difference between the mapped keypoints and the detector's metric keypoints, both centred on
-  their centroids (the detector's are translation-free), weight ``w3d``; this resolves what the image
-  cannot (which way a bone points in depth, the hand's size).
+* 2D: the reprojection error of each mapped keypoint (:mod:`piano.keypoint_map`) over the detector's 2D
+  noise (a fraction of the keypoints' bounding box); this pins the hand in the image and, through its
+  projected size, its depth;
+* 3D: the mapped keypoints against the detector's metric keypoints, both centred on their centroids (the
+  detector's are translation-free), over the metric noise per axis. The detector guesses the hand's size
+  from appearance, so its metric keypoints carry a scale error: the residual takes, for each candidate hand,
+  the scale that best explains them under its prior (profiled out in closed form) and adds that scale's
+  deviation from 1 over its spread. This resolves what the image cannot (which way a bone points in depth,
+  the hand's size) without trusting the detector's size more than it deserves.
 
-The 3D term has the lower weight: the detector's metric keypoints carry errors of about a centimetre, its
-2D keypoints a few pixels. The initial translation comes from :func:`piano.camera.solve_translation`; the
-problem is solved by :meth:`piano.fitting.Fitter.fit`.
+With the fitter's pose prior (:class:`piano.anatomy.PosePrior`) and beta prior set to the distribution of
+hands (as :class:`piano.rgb.RgbContext` does) the fit is the maximum a posteriori hand. The initial
+translation comes from :func:`piano.camera.solve_translation`; the problem is solved by
+:meth:`piano.fitting.Fitter.fit`.
 """
 
 from __future__ import annotations
@@ -25,15 +30,26 @@ from piano.camera import Camera, solve_translation
 from piano.fitting import FitResult, Fitter
 from piano.keypoint_map import KeypointMap
 
+MAX_ITER = 12  # the fit from the regressor's estimate settles within this (tested on synthetic hands)
+
 
 @dataclass(frozen=True)
-class KeypointFitWeights:
-    """Data-term weights (per mm) and the fitter's iteration budget."""
+class DetectorNoise:
+    """Noise of the hand detector's keypoints, modelled on MediaPipe's (see :mod:`model_export.rgb.synth_keypoints`).
 
-    w2d: float = 0.7
-    w3d: float = 0.2  # x and y (image-plane directions) of the metric keypoints
-    w3d_depth: float = 0.3  # their depth component
-    max_iter: int = 12
+    2D keypoints ``N(0, sigma_2d * box)`` (box: the keypoints' bounding-box size); metric keypoints, in camera
+    axes, ``N(0, sigma_xy)`` across and ``N(0, sigma_z)`` in depth per keypoint (mm), after a per-hand scale
+    error ``N(1, sigma_scale)``.
+    """
+
+    sigma_2d: float = 0.012
+    sigma_xy: float = 4.0
+    sigma_z: float = 4.0
+    sigma_scale: float = 0.04
+
+    def scaled(self, factor: float) -> DetectorNoise:
+        """Every term times ``factor``."""
+        return DetectorNoise(*(factor * v for v in (self.sigma_2d, self.sigma_xy, self.sigma_z, self.sigma_scale)))
 
 
 def initial_translation(fitter: Fitter, kmap: KeypointMap, theta: np.ndarray, beta: np.ndarray,
@@ -44,6 +60,35 @@ def initial_translation(fitter: Fitter, kmap: KeypointMap, theta: np.ndarray, be
     return solve_translation(local, keypoints_px, camera)
 
 
+def keypoint_residual(kmap: KeypointMap, camera: Camera, keypoints_px: np.ndarray, world_mm: np.ndarray,
+                      noise: DetectorNoise, keypoint_weights: np.ndarray | None = None):  # fmt: skip
+    """The whitened data term (see the module docstring) as a :data:`piano.fitting.Residual` of the joints."""
+    kp = np.asarray(keypoints_px, dtype=np.float64)
+    world = np.asarray(world_mm, dtype=np.float64)
+    world_c = world - world.mean(axis=0)
+    kw = np.ones(len(kp)) if keypoint_weights is None else np.asarray(keypoint_weights, dtype=np.float64)
+    sigma_px = noise.sigma_2d * float((kp.max(axis=0) - kp.min(axis=0)).max())
+    f = np.array([camera.fx, camera.fy])
+    c = np.array([camera.cx, camera.cy])
+    inv_var = 1.0 / np.array([noise.sigma_xy, noise.sigma_xy, noise.sigma_z]) ** 2
+    scale_prec = 1.0 / noise.sigma_scale**2
+    matrix = kmap.matrix
+
+    def residual(joints: np.ndarray, _vertices: np.ndarray | None) -> np.ndarray:
+        pts = np.einsum("kj,bjc->bkc", matrix, joints)  # [B, 21, 3]
+        z = np.maximum(pts[..., 2:3], 1.0)
+        r2d = (f * pts[..., :2] / z + c - kp) / sigma_px * kw[:, None]
+        local = pts - pts.mean(axis=1, keepdims=True)
+        # the detector's scale s for this hand: argmin |s local - world|^2 / var + (s - 1)^2 / sigma_scale^2
+        scale = ((local * world_c * inv_var).sum((1, 2)) + scale_prec) / ((local**2 * inv_var).sum((1, 2)) + scale_prec)
+        r3d = (scale[:, None, None] * local - world_c) * np.sqrt(inv_var) * kw[:, None]
+        r_scale = (scale - 1.0) * np.sqrt(scale_prec)
+        n = len(joints)
+        return np.concatenate([r2d.reshape(n, -1), r3d.reshape(n, -1), r_scale[:, None]], axis=1)
+
+    return residual
+
+
 def fit_keypoints(
     fitter: Fitter,
     kmap: KeypointMap,
@@ -52,30 +97,18 @@ def fit_keypoints(
     world_mm: np.ndarray,
     theta: np.ndarray,
     beta: np.ndarray,
-    weights: KeypointFitWeights | None = None,
+    noise: DetectorNoise | None = None,
     keypoint_weights: np.ndarray | None = None,
+    max_iter: int = MAX_ITER,
 ) -> FitResult:
-    """Fit a right hand to ``keypoints_px [21, 2]`` and camera-aligned ``world_mm [21, 3]`` from ``theta``/``beta``."""
-    w = weights or KeypointFitWeights()
+    """Fit a right hand to ``keypoints_px [21, 2]`` and camera-aligned ``world_mm [21, 3]`` from ``theta``/``beta``.
+
+    ``keypoint_weights [21]`` scale each keypoint's residuals (0 ignores one).
+    """
     kp = np.asarray(keypoints_px, dtype=np.float64)
-    world = np.asarray(world_mm, dtype=np.float64)
-    world_c = world - world.mean(axis=0)
-    kw = np.ones(len(kp)) if keypoint_weights is None else np.asarray(keypoint_weights, dtype=np.float64)
-    f = np.array([camera.fx, camera.fy])
-    c = np.array([camera.cx, camera.cy])
-    matrix = kmap.matrix
-    w3 = np.array([w.w3d, w.w3d, w.w3d_depth])
-
-    def residual(joints: np.ndarray, _vertices: np.ndarray | None) -> np.ndarray:
-        pts = np.einsum("kj,bjc->bkc", matrix, joints)  # [B, 21, 3]
-        z = np.maximum(pts[..., 2:3], 1.0)
-        proj = f * pts[..., :2] / z + c
-        r2d = (proj - kp) * (z / f) * (w.w2d * kw[:, None])
-        r3d = (pts - pts.mean(axis=1, keepdims=True) - world_c) * (w3 * kw[:, None])
-        return np.concatenate([r2d.reshape(len(joints), -1), r3d.reshape(len(joints), -1)], axis=1)
-
+    residual = keypoint_residual(kmap, camera, kp, world_mm, noise or DetectorNoise(), keypoint_weights)
     trans = initial_translation(fitter, kmap, theta, beta, kp, camera)
-    return fitter.fit(residual, theta=theta, beta=beta, trans=trans, max_iter=w.max_iter)
+    return fitter.fit(residual, theta=theta, beta=beta, trans=trans, max_iter=max_iter)
 
 
 def reprojection_error_px(

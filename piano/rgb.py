@@ -30,12 +30,12 @@ from typing import Any
 
 import numpy as np
 
-from piano.anatomy import limit_excess, theta_to_angles
+from piano.anatomy import SHAPE_LIMIT, limit_excess, theta_to_angles
 from piano.camera import Camera, camera_for_image, exif_tags
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter, Priors
 from piano.hand_detect import HandKeypoints, detect_hands
-from piano.keypoint_fit import KeypointFitWeights, fit_keypoints, reprojection_error_px
+from piano.keypoint_fit import DetectorNoise, fit_keypoints, reprojection_error_px
 from piano.keypoint_lift import lift
 from piano.keypoint_map import KeypointMap
 from piano.model import PianoModel
@@ -48,11 +48,13 @@ DEFAULT_DETECTOR_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "rgb"
 PALM_FILE, LANDMARK_FILE = "palm_detection_full.onnx", "hand_landmark_full.onnx"
 LIFT_FILE, KEYPOINT_MAP_FILE = "keypoint_lift.onnx", "keypoint_map.json"
 REFERENCE_BOX_PX = 256.0  # reprojection errors are also reported scaled to a hand box of this size
-# Pulls toward the regressor's estimate: per radian of anatomical angle, per prior sigma of beta. The regressor
-# has seen the 2D and the metric keypoints, so the fit mostly makes the hand project exactly onto the photo;
-# weights chosen on synthetic validation hands (seed 777, not the benchmark's), see rgb_quality.md.
-INIT_WEIGHT = 10.0
-INIT_BETA_WEIGHT = 4.0
+# The fit is the maximum a posteriori hand: the data term whitened by the detector's noise (keypoint_fit), the
+# priors those of the synthetic hands the regressor learned from: the pose distribution (anatomy.PosePrior)
+# and beta with the spread of the uniform shapes (limit / sqrt(3) per component). The regressor's estimate is
+# where the fit starts; started at the true hand, the fit ends at the same place (rgb_quality.md).
+FIT_PRIORS = Priors(
+    beta_sigma=tuple(b / np.sqrt(3.0) for b in SHAPE_LIMIT), pose_weight=1.0, init_weight=0.0, init_beta_weight=0.0
+)
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
 _FLIP = np.array([-1.0, 1.0, 1.0])
 
@@ -95,12 +97,10 @@ def load_models(
 class RgbContext:
     """Per-model precomputations reused across photos (fitter, face labels); build once per process."""
 
-    def __init__(self, model: PianoModel, n_shape: int = 10, weights: KeypointFitWeights | None = None) -> None:
+    def __init__(self, model: PianoModel, n_shape: int = 10, noise: DetectorNoise | None = None) -> None:
         self.model = model
-        # The regressor's estimate is a good prior (angles about 6 degrees off on synthetic hands): pull toward
-        # it more firmly than the fitter's default, which is meant for well-observed 3D joints.
-        self.fitter = Fitter(model, n_shape, Priors(init_weight=INIT_WEIGHT, init_beta_weight=INIT_BETA_WEIGHT))
-        self.weights = weights or KeypointFitWeights()
+        self.fitter = Fitter(model, n_shape, FIT_PRIORS)
+        self.noise = noise or DetectorNoise()
         self.face_values = (model.vertex_bone[model.faces[:, 0]] + 1).astype(np.uint8)
         self.bone_edges = [(int(model.parents[j]), j) for j in range(1, len(model.parents))]
 
@@ -201,7 +201,7 @@ def predict(
     results = []
     kmap = models.keypoint_map
     for k, (hand, hand_side, (kp, world)) in enumerate(zip(hands, sides, prepared, strict=True)):
-        fit = fit_keypoints(ctx.fitter, kmap, camera, kp, world, init.theta[k], init.beta[k], ctx.weights)
+        fit = fit_keypoints(ctx.fitter, kmap, camera, kp, world, init.theta[k], init.beta[k], ctx.noise)
         flip = _FLIP if hand_side == "left" else np.ones(3)
         joints = fit.joints * flip
         vertices = fit.vertices * flip
@@ -229,7 +229,7 @@ def predict(
             },
             "anatomy": {
                 "joint_limit_excess_deg_max": float(np.degrees(excess.max())),
-                "beta_over_sigma_max": float(np.abs(fit.beta).max() / ctx.fitter.priors.beta_sigma),
+                "beta_over_sigma_max": float(np.max(np.abs(fit.beta) / ctx.fitter.beta_sigma)),
             },
             "fit_iterations": fit.iterations,
         }

@@ -2,18 +2,19 @@
 
 Used to train the keypoint -> PIANO regressor and by the RGB quality benchmark. One sample:
 
-* shape: beta uniform in +-(500, 300, 200, ...) (the project's training ranges, ``model_export.synth``);
+* shape: beta uniform in +-:data:`piano.anatomy.SHAPE_LIMIT` (the project's training ranges);
 * pose: :func:`piano.anatomy.sample_angles` inside the joint limits; global rotation uniform, or (for
   camera scenes) a hand facing the camera within ``max_tilt_deg``;
 * keypoints: PIANO joints through the calibrated keypoint map (:mod:`piano.keypoint_map`);
 * camera scene (optional): the hand 250-650 mm in front of a pinhole camera of a 1000x750 photo, its centre
   anywhere in the middle 70% of the frame; 2D keypoints projected;
-* detector noise, modelled on MediaPipe's: 2D keypoints ``N(0, sigma_2d * hand box size)``; metric keypoints
-  (camera-aligned axes) ``N(0, sigma_xy)`` in x/y and ``N(0, sigma_z)`` in depth per keypoint, and a
-  per-hand scale error ``N(1, sigma_scale)`` (the detector guesses the hand's size from appearance).
-  Defaults: 1.2% of the box in 2D (the detector's keypoints move by 1-1.5% of the box between a photo and
-  its mirror image); 4 mm per axis in 3D (fits to the sample photos leave 2.2-4.2 mm RMS per axis on the
-  metric keypoints, no more in depth than across); 4% scale.
+* detector noise, modelled on MediaPipe's (:class:`piano.keypoint_fit.DetectorNoise`, which the fit is
+  whitened by): 2D keypoints ``N(0, sigma_2d * hand box size)``; metric keypoints (camera-aligned axes)
+  ``N(0, sigma_xy)`` in x/y and ``N(0, sigma_z)`` in depth per keypoint, and a per-hand scale error
+  ``N(1, sigma_scale)`` (the detector guesses the hand's size from appearance). Defaults: 1.2% of the box in
+  2D (the detector's keypoints move by 1-1.5% of the box between a photo and its mirror image); 4 mm per
+  axis in 3D (fits to the sample photos leave 2.2-4.2 mm RMS per axis on the metric keypoints, no more in
+  depth than across); 4% scale.
 """
 
 from __future__ import annotations
@@ -22,24 +23,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piano.anatomy import angles_to_theta, bone_frames, joint_limits_deg, sample_angles
+from piano.anatomy import SHAPE_LIMIT, angles_to_theta, bone_frames, joint_limits_deg, sample_angles
 from piano.camera import Camera, camera_for_image
+from piano.keypoint_fit import DetectorNoise
 from piano.keypoint_map import KeypointMap
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
 from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-
-BETA_LIMIT = (500.0, 300.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0)
-
-
-@dataclass(frozen=True)
-class NoiseModel:
-    """Detector-like noise (see the module docstring)."""
-
-    sigma_2d: float = 0.012  # fraction of the keypoints' bounding-box size
-    sigma_xy: float = 4.0  # mm
-    sigma_z: float = 4.0  # mm
-    sigma_scale: float = 0.04
 
 
 @dataclass
@@ -96,10 +86,10 @@ def facing_rotations(rng: np.random.Generator, n: int, model: PianoModel, max_ti
 class HandSampler:
     """Draws :class:`SyntheticHands` for one model and keypoint map."""
 
-    def __init__(self, model: PianoModel, kmap: KeypointMap, noise: NoiseModel | None = None) -> None:
+    def __init__(self, model: PianoModel, kmap: KeypointMap, noise: DetectorNoise | None = None) -> None:
         self.model = model
         self.kmap = kmap
-        self.noise = noise or NoiseModel()
+        self.noise = noise or DetectorNoise()
         self.layer = NumpyPiano(model, 10)
         self.frames = bone_frames(model)
         self.limits = joint_limits_deg(model)
@@ -112,11 +102,11 @@ class HandSampler:
         scene: bool = False,
         spread: float = 1.0,
         max_tilt_deg: float = 60.0,
-        noise: NoiseModel | None = None,
+        noise: DetectorNoise | None = None,
     ) -> SyntheticHands:
         """``n`` hands; ``scene`` places them in front of a camera (palm or back towards it, tilted up to
         ``max_tilt_deg``) and adds noisy 2D keypoints. ``noise`` overrides the sampler's noise model."""
-        beta = rng.uniform(-1.0, 1.0, size=(n, 10)) * np.array(BETA_LIMIT)
+        beta = rng.uniform(-1.0, 1.0, size=(n, 10)) * np.array(SHAPE_LIMIT)
         angles = sample_angles(rng, n, self.limits, spread=spread)
         rot = facing_rotations(rng, n, self.model, max_tilt_deg) if scene else random_rotations(rng, n)
         theta = angles_to_theta(self.frames, angles, matrix_to_axis_angle(rot))
@@ -135,7 +125,7 @@ class HandSampler:
             self._place(rng, hands, nz)
         return hands
 
-    def _place(self, rng: np.random.Generator, hands: SyntheticHands, noise: NoiseModel) -> None:
+    def _place(self, rng: np.random.Generator, hands: SyntheticHands, noise: DetectorNoise) -> None:
         camera = camera_for_image(1000, 750)
         n = len(hands.beta)
         depth = rng.uniform(250.0, 650.0, size=n)

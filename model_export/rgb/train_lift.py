@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model_export.rgb.synth_keypoints import HandSampler, NoiseModel
+from model_export.rgb.synth_keypoints import HandSampler
 from piano.anatomy import bone_frames
+from piano.keypoint_fit import DetectorNoise
 from piano.keypoint_lift import LIFT_ANGLES, LIFT_BETA, LIFT_INPUT, LIFT_ROT6D, N_FEATURES, lift_features
 from piano.keypoint_map import KeypointMap
 from piano.lbs import build_lbs_arrays, float_tables, piano_forward
@@ -42,15 +43,15 @@ MANIFEST_NAME = "manifest.json"
 VERSION = "2.0"
 BETA_SCALE = 300.0
 INPUT_SCALE = 100.0  # mm
-# Ranges of the per-batch detector noise (the benchmark's model, NoiseModel(), is 1.2% / 4 mm / 4 mm / 4%).
+# Ranges of the per-batch detector noise (the benchmark's model, DetectorNoise(), is 1.2% / 4 mm / 4 mm / 4%).
 NOISE_RANGES = {"sigma_2d": (0.006, 0.02), "sigma_xy": (2.5, 7.0), "sigma_z": (2.5, 8.0), "sigma_scale": (0.02, 0.06)}
 # Hands in photos are seen from any side; the benchmark's scenes tilt up to 60 degrees, training up to 80.
 TRAIN_TILT_DEG = 80.0
 
 
-def train_noise(rng: np.random.Generator) -> NoiseModel:
+def train_noise(rng: np.random.Generator) -> DetectorNoise:
     """A noise model drawn uniformly from :data:`NOISE_RANGES`."""
-    return NoiseModel(**{k: float(rng.uniform(lo, hi)) for k, (lo, hi) in NOISE_RANGES.items()})
+    return DetectorNoise(**{k: float(rng.uniform(lo, hi)) for k, (lo, hi) in NOISE_RANGES.items()})
 
 
 class LiftNet(torch.nn.Module):
@@ -84,7 +85,7 @@ class Batches:
     ``noise=None`` draws a noise model per batch (:func:`train_noise`); else every batch uses ``noise``.
     """
 
-    def __init__(self, sampler: HandSampler, seed: int, noise: NoiseModel | None = None,
+    def __init__(self, sampler: HandSampler, seed: int, noise: DetectorNoise | None = None,
                  max_tilt_deg: float = TRAIN_TILT_DEG) -> None:  # fmt: skip
         self.sampler = sampler
         self.rng = np.random.default_rng(seed)
@@ -159,7 +160,7 @@ def train(
     torch.manual_seed(seed)
     sampler = HandSampler(model, kmap)
     batches = Batches(sampler, seed)
-    held_out = Batches(sampler, seed + 1000, noise=NoiseModel(), max_tilt_deg=60.0)
+    held_out = Batches(sampler, seed + 1000, noise=DetectorNoise(), max_tilt_deg=60.0)
     layer = JointsLayer(model)
     net = LiftNet(hidden, depth)
     if init is not None:

@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
+from piano.anatomy import SHAPE_LIMIT
+
 # Bump when the generated distribution changes (recorded in every dataset manifest and sample JSON).
 GENERATOR_VERSION = "1.2.0"
 
@@ -47,7 +49,7 @@ TRAINING = Ranges(
     contrasts=("t1",),
     random_contrast_prob=0.15,
     pose_spread=1.0,
-    beta_limit=(500.0, 300.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0, 200.0),
+    beta_limit=SHAPE_LIMIT,
     beta0_min=0.0,
 )
 

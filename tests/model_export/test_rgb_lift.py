@@ -8,8 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from model_export.rgb.synth_keypoints import HandSampler, NoiseModel, facing_rotations, random_rotations
+from model_export.rgb.synth_keypoints import HandSampler, facing_rotations, random_rotations
 from piano.anatomy import bone_frames
+from piano.keypoint_fit import DetectorNoise
 from piano.keypoint_lift import N_FEATURES, lift
 from piano.keypoint_map import KeypointMap
 from piano.rgb import DEFAULT_MODELS_DIR
@@ -38,7 +39,7 @@ def test_facing_rotations_show_palm_or_back_within_the_tilt(model):
 
 
 def test_sampler_scene_and_noise(model, kmap):
-    noise = NoiseModel()
+    noise = DetectorNoise()
     hands = HandSampler(model, kmap, noise).sample(np.random.default_rng(1), 200, scene=True)
     assert hands.keypoints_px.shape == (200, 21, 2) and hands.world_noisy.shape == (200, 21, 3)
     cam = hands.camera

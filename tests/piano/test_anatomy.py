@@ -1,6 +1,14 @@
 import numpy as np
 
-from piano.anatomy import angles_to_theta, bone_frames, joint_limits_deg, limit_excess, sample_angles, theta_to_angles
+from piano.anatomy import (
+    PosePrior,
+    angles_to_theta,
+    bone_frames,
+    joint_limits_deg,
+    limit_excess,
+    sample_angles,
+    theta_to_angles,
+)
 from piano.lbs import NumpyPiano
 
 
@@ -48,3 +56,19 @@ def test_sampled_poses_respect_limits_and_vary(model):
     assert np.degrees(angles[:, :, 0].std(axis=0)).min() > 3.0  # every flexion varies
     wide = sample_angles(np.random.default_rng(0), 500, limits, spread=1.5)
     assert limit_excess(wide, limits).max() > 0.0
+
+
+def test_pose_prior_is_whitened_on_sampled_poses_and_finds_the_curl(model):
+    limits = joint_limits_deg(model)
+    prior = PosePrior(limits)
+    angles = sample_angles(np.random.default_rng(1), 2000, limits)
+    r = prior.residual(angles)
+    assert r.shape == (2000, 57)
+    # standard normal per entry, up to clipping at the limits and the profiled curl
+    assert 0.85 < np.mean(r**2) < 1.05 and abs(np.mean(r)) < 0.1
+    fist = np.zeros((19, 3))
+    fist[:, 0] = np.radians(limits[1:, 0, 1]) * 0.85
+    assert np.allclose(prior.curl(np.stack([0.3 * fist, fist, -fist])), [0.3, 1.0, 0.0])
+    # a pose far from every curl costs more than sampled ones
+    odd = np.radians(limits[1:, :, 1])[None]
+    assert np.mean(prior.residual(odd) ** 2) > 4 * np.mean(r**2)

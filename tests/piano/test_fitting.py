@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from piano.anatomy import theta_to_angles
 from piano.errors import InvalidInputError
 from piano.fitting import Fitter, Priors
 from piano.lbs import NumpyPiano
@@ -104,3 +105,43 @@ def test_a_data_term_with_its_own_linearisation_fits_as_by_differences(model, de
     assert calls and all(n == 1 + 73 for n in calls)  # 3 + 57 angles + 10 beta + 3 translation
     np.testing.assert_allclose(linearised.joints, by_differences.joints, atol=1e-6)
     assert np.linalg.norm(linearised.joints - joints, axis=1).mean() < 2.0  # 1 mm noise per coordinate
+
+
+def test_beta_prior_spread_per_component(model):
+    """A per-component ``beta_sigma`` scales each component's prior: with data pulling every component to the
+    same value, the tighter components give way more."""
+    sigma = (400.0, 200.0, 100.0, 100.0, 100.0, 100.0, 100.0, 100.0, 100.0, 100.0)
+    fitter = Fitter(model, priors=Priors(beta_sigma=sigma))
+    np.testing.assert_allclose(fitter.beta_sigma, sigma)
+
+    def pull_to_300(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return (b - 300.0) / 100.0  # each component: data sigma 100 around 300
+
+    fit = fitter.fit_parameters(pull_to_300, max_iter=20)
+    expected = 300.0 * np.array(sigma) ** 2 / (np.array(sigma) ** 2 + 100.0**2)  # Gaussian posterior mean
+    np.testing.assert_allclose(fit.beta, expected, rtol=1e-3)
+    with pytest.raises(InvalidInputError):
+        Fitter(model, priors=Priors(beta_sigma=(300.0, 200.0)))
+    with pytest.raises(InvalidInputError):
+        Fitter(model, priors=Priors(beta_sigma=0.0))
+
+
+def test_pose_prior_pulls_unobserved_angles_to_the_hands_distribution(model):
+    """With no data the pose prior takes any start to a pose of the curl family (zero residual), and the
+    objective's residual is the fit's: data first, then the priors."""
+    fitter = Fitter(model, priors=Priors(pose_weight=1.0, init_weight=0.0))
+    start = np.random.default_rng(3).normal(scale=0.3, size=(20, 3))
+
+    def no_data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.zeros((len(th), 2))
+
+    fit = fitter.fit_parameters(no_data, theta=start, max_iter=30)
+    angles = theta_to_angles(fitter.frames, fit.theta)
+    assert np.abs(fitter.pose_prior.residual(angles)).max() < 1e-3
+    problem = fitter.objective(no_data, theta=fit.theta, beta=fit.beta, trans=fit.trans)
+    r = problem.residuals(problem.x0[None])[0]
+    assert problem.n_data == 2 and r.shape == (2 + 10 + 57 + 57 + 57,)
+    theta, beta, trans, _ = problem.unpack(problem.x0[None])
+    np.testing.assert_allclose(trans[0], fit.trans, atol=1e-9)
+    np.testing.assert_allclose(theta[0], fit.theta, atol=1e-9)
+    np.testing.assert_allclose(beta[0], fit.beta, atol=1e-9)

@@ -5,7 +5,7 @@ from piano.anatomy import angles_to_theta, sample_angles, theta_to_angles
 from piano.camera import camera_for_image
 from piano.errors import InvalidInputError
 from piano.fitting import Fitter
-from piano.keypoint_fit import fit_keypoints, reprojection_error_px
+from piano.keypoint_fit import DetectorNoise, fit_keypoints, keypoint_residual, reprojection_error_px
 from piano.keypoint_lift import N_FEATURES, canonicalize, fuse_rays, lift_features, palm_frame
 from piano.keypoint_map import KeypointMap
 from piano.rgb import DEFAULT_MODELS_DIR, ray_rotation
@@ -49,6 +49,31 @@ def test_fit_recovers_a_hand_from_exact_keypoints(fitter, kmap):
         again = fitter.layer(fit.theta[None], fit.beta[None], fit.trans[None]).joints[0]
         assert np.allclose(again, fit.joints)
     assert np.mean(errors) < 2.0, errors
+
+
+def test_keypoint_residual_is_whitened_by_the_detector_noise(fitter, kmap):
+    """At the true hand, keypoints drawn with the detector's noise give standard-normal residuals, and the
+    detector's scale error is taken out (its own residual is the scale's deviation over its spread)."""
+    cam = camera_for_image(1000, 750)
+    noise = DetectorNoise()
+    rng = np.random.default_rng(5)
+    squares, scales = [], []
+    for seed in range(40):
+        _, _, joints = _scene(fitter, kmap, seed)
+        kp3 = kmap(joints)
+        px = cam.project(kp3)
+        box = (px.max(0) - px.min(0)).max()
+        px_noisy = px + rng.normal(scale=noise.sigma_2d * box, size=px.shape)
+        scale = rng.normal(1.0, noise.sigma_scale)
+        world = (kp3 - kp3.mean(0)) * scale + rng.normal(size=(21, 3)) * [noise.sigma_xy, noise.sigma_xy, noise.sigma_z]
+        r = keypoint_residual(kmap, cam, px_noisy, world, noise)(joints[None], None)[0]
+        assert r.shape == (21 * 2 + 21 * 3 + 1,)
+        squares.append(r[:-1] ** 2)
+        scales.append((r[-1] * noise.sigma_scale + 1.0, scale))
+    assert 0.85 < np.mean(squares) < 1.15
+    est, true = np.array(scales).T
+    assert np.corrcoef(est, true)[0, 1] > 0.7  # the profiled scale follows the detector's scale error
+    assert np.allclose(DetectorNoise().scaled(0.5).sigma_xy, 2.0)
 
 
 def test_canonical_frame_is_rotation_invariant():
