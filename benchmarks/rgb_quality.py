@@ -39,7 +39,13 @@ from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
-from piano.keypoint_fit import DetectorNoise, fit_keypoints, keypoint_residual, reprojection_error_px
+from piano.keypoint_fit import (
+    DetectorNoise,
+    fit_keypoints,
+    joint_sigma_mm,
+    keypoint_residual,
+    reprojection_error_px,
+)
 from piano.keypoint_lift import lift
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
@@ -129,13 +135,17 @@ def synthetic(models, model, ctx, n: int, seed: int, bound: int) -> dict:
     keys = ("root", "pa", "cam", "init_root", "px256", "limit", "from_truth", "data_only", "bound_map", "bound")
     m: dict[str, list[float]] = {k: [] for k in keys}
     beta_err = []
-    fits = []
+    fits, z, sigmas = [], [], []
     t0 = time.perf_counter()
     for k in range(n):
         fit = fit_keypoints(ctx.fitter, kmap, camera, hands.keypoints_px[k], hands.world_noisy[k],
                             init.theta[k], init.beta[k], ctx.noise)  # fmt: skip
         fits.append(fit)
         true = hands.joints[k]
+        joint_sigma = joint_sigma_mm(ctx.fitter, kmap, camera, hands.keypoints_px[k], hands.world_noisy[k], fit,
+                                     ctx.noise)  # fmt: skip
+        z.append((fit.joints - true) / joint_sigma)
+        sigmas.append(joint_sigma)
         m["root"].append(root_aligned_error(fit.joints, true))
         m["pa"].append(procrustes_error(fit.joints, true))
         m["cam"].append(float(np.linalg.norm(fit.joints - true, axis=1).mean()))
@@ -150,6 +160,7 @@ def synthetic(models, model, ctx, n: int, seed: int, bound: int) -> dict:
         )
     seconds = time.perf_counter() - t0
     beta_err = np.array(beta_err)
+    z = np.abs(np.array(z))  # [n, 25, 3] errors over the fit's sigma
     # The same fit started at the true hand: whether the regressor's start decides where the fit ends.
     # And what the noisy keypoints alone pin down: started at the truth, without the pose prior (joint limits and
     # the beta prior only), so near the truth the maximum-likelihood hand.
@@ -183,6 +194,9 @@ def synthetic(models, model, ctx, n: int, seed: int, bound: int) -> dict:
         "beta_within_sigma": float((beta_err <= 1.0).mean()),
         "beta0_within_sigma": float((beta_err[:, 0] <= 1.0).mean()),
         "limit_deg_max": float(np.max(m["limit"])),
+        "z_rms": np.sqrt(np.mean(z**2, axis=(0, 1))),
+        "within_95": np.mean(z <= 1.96, axis=(0, 1)),
+        "sigma_median": np.median(np.concatenate(sigmas), axis=0),
         "fit_ms_mean": seconds / n * 1000,
     }
 
@@ -395,7 +409,13 @@ def main() -> None:
         f"| beta components within 1 sigma (all / beta0) | {syn['beta_within_sigma'] * 100:.0f}% / "
         f"{syn['beta0_within_sigma'] * 100:.0f}% |",
         f"| largest joint-limit excess (deg) | {syn['limit_deg_max']:.2f} |",
-        f"| lift + fit time per hand (ms) | {syn['fit_ms_mean']:.1f} |",
+        f"| joint sigma (`joint_sigma_mm`), median, camera x / y / depth (mm) | "
+        f"{' / '.join(f'{v:.1f}' for v in syn['sigma_median'])} |",
+        f"| errors over sigma, root mean square, x / y / depth (1 = calibrated) | "
+        f"{' / '.join(f'{v:.2f}' for v in syn['z_rms'])} |",
+        f"| errors within 1.96 sigma, x / y / depth (95% = calibrated) | "
+        f"{' / '.join(f'{v * 100:.1f}%' for v in syn['within_95'])} |",
+        f"| lift + fit + sigma time per hand (ms) | {syn['fit_ms_mean']:.1f} |",
         "",
         f"Joints within {TARGET_JOINT_MM:g} mm: root-aligned {syn['root_mm_mean']:.2f} mm "
         f"({'met' if syn['root_mm_mean'] <= TARGET_JOINT_MM else 'NOT met'}), "

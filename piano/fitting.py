@@ -98,12 +98,43 @@ class Fitter:
         max_iter: int = 30,
     ) -> FitResult:
         """Minimise ``residual`` plus the priors, starting from ``theta``/``beta``/``trans`` (default: rest pose)."""
+        data = self._posed(residual, needs_vertices)
+        return self.fit_parameters(data, theta=theta, beta=beta, trans=trans, fit_shape=fit_shape, max_iter=max_iter)
+
+    def _posed(self, residual: Residual, needs_vertices: bool) -> ParamResidual:
+        """``residual`` of the posed joints (and vertices) as a residual of the parameters."""
 
         def data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
             out = self.layer(th, b, t, with_vertices=needs_vertices)
             return np.asarray(residual(out.joints, out.vertices), dtype=np.float64)
 
-        return self.fit_parameters(data, theta=theta, beta=beta, trans=trans, fit_shape=fit_shape, max_iter=max_iter)
+        return data
+
+    def joint_covariance(self, residual: Residual, fit: FitResult, needs_vertices: bool = False) -> np.ndarray:
+        """Posterior covariance ``[25, 3, 3]`` (mm^2) of each joint at the solution ``fit`` of ``residual``.
+
+        The Laplace approximation: the inverse Gauss-Newton Hessian of the whole residual (data and priors)
+        at ``fit``, carried to the joints through their Jacobian. It is the joints' uncertainty when the data
+        residual is whitened (each entry a standard normal at the truth, as :mod:`piano.keypoint_fit`'s is)
+        and the priors are the hands' distribution; otherwise only its shape means something.
+        """
+        # the problem at the solution, for its packing of the parameters and its priors
+        problem = self.objective(self._posed(residual, needs_vertices), theta=fit.theta, beta=fit.beta,
+                                 trans=fit.trans)  # fmt: skip
+        step = 1e-6
+        batch = np.repeat(problem.x0[None], 1 + problem.x0.size, axis=0)
+        batch[1 + np.arange(problem.x0.size), np.arange(problem.x0.size)] += step
+        th, b, t, angles = problem.unpack(batch)
+        out = self.layer(th, b, t, with_vertices=needs_vertices)  # one pass for the residual and the joints
+        data = np.asarray(residual(out.joints, out.vertices), dtype=np.float64).reshape(len(batch), -1)
+        r = np.concatenate([data, problem.priors(batch, angles)], axis=1)
+        joints = out.joints.reshape(len(batch), -1)
+        jac_r = (r[1:] - r[0]).T / step  # [R, P]
+        jac_j = (joints[1:] - joints[0]).T / step  # [75, P]
+        hessian = jac_r.T @ jac_r + 1e-9 * np.eye(problem.x0.size)
+        cov = jac_j @ np.linalg.solve(hessian, jac_j.T)  # [75, 75]
+        idx = np.arange(N_JOINTS * 3).reshape(N_JOINTS, 3)
+        return cov[idx[:, :, None], idx[:, None, :]]
 
     def fit_parameters(
         self,

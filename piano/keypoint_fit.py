@@ -111,6 +111,15 @@ def fit_keypoints(
     return fitter.fit(residual, theta=theta, beta=beta, trans=trans, max_iter=max_iter)
 
 
+def joint_sigma_mm(fitter: Fitter, kmap: KeypointMap, camera: Camera, keypoints_px: np.ndarray,
+                   world_mm: np.ndarray, fit: FitResult, noise: DetectorNoise | None = None) -> np.ndarray:  # fmt: skip
+    """Standard deviation ``[25, 3]`` (mm, camera axes) of each fitted joint under the detector's noise and
+    the fitter's priors (:meth:`piano.fitting.Fitter.joint_covariance` of :func:`fit_keypoints`' problem)."""
+    residual = keypoint_residual(kmap, camera, keypoints_px, world_mm, noise or DetectorNoise())
+    cov = fitter.joint_covariance(residual, fit)
+    return np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+
+
 def reprojection_error_px(
     kmap: KeypointMap, camera: Camera, joints: np.ndarray, keypoints_px: np.ndarray
 ) -> np.ndarray:

@@ -35,7 +35,7 @@ from piano.camera import Camera, camera_for_image, exif_tags
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter, Priors
 from piano.hand_detect import HandKeypoints, detect_hands
-from piano.keypoint_fit import DetectorNoise, fit_keypoints, reprojection_error_px
+from piano.keypoint_fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.keypoint_lift import lift
 from piano.keypoint_map import KeypointMap
 from piano.model import PianoModel
@@ -169,7 +169,9 @@ def predict(
         One :class:`HandResult` per hand, ``frame="camera_mm"``, best palm score first. ``extras``:
         ``keypoints_2d_px [21, 2]`` (detector, MediaPipe order), ``fitted_keypoints_2d_px [21, 2]`` (the fit's
         keypoints projected), ``joints_2d_px [25, 2]`` (PIANO joints projected), ``world_keypoints_mm
-        [21, 3]`` (detector's metric keypoints, camera axes, centred), ``reprojection_error_px`` (mean),
+        [21, 3]`` (detector's metric keypoints, camera axes, centred), ``joint_sigma_mm [25, 3]`` (each
+        joint's standard deviation along the camera axes under the detector noise model and the priors:
+        :func:`piano.keypoint_fit.joint_sigma_mm`; depth dominates), ``reprojection_error_px`` (mean),
         ``reprojection_error_px_at_256`` (scaled to a 256 px hand box), ``hand_box_px``, ``right_score``,
         ``palm_score``, ``camera`` (fx, fy, cx, cy, width, height, focal_source), ``anatomy``
         (largest joint-limit excess in degrees, largest ``|beta| / beta_sigma``), ``fit_iterations`` and, with
@@ -202,6 +204,7 @@ def predict(
     kmap = models.keypoint_map
     for k, (hand, hand_side, (kp, world)) in enumerate(zip(hands, sides, prepared, strict=True)):
         fit = fit_keypoints(ctx.fitter, kmap, camera, kp, world, init.theta[k], init.beta[k], ctx.noise)
+        sigma = joint_sigma_mm(ctx.fitter, kmap, camera, kp, world, fit, ctx.noise)  # mirroring keeps it
         flip = _FLIP if hand_side == "left" else np.ones(3)
         joints = fit.joints * flip
         vertices = fit.vertices * flip
@@ -213,6 +216,7 @@ def predict(
             "fitted_keypoints_2d_px": camera.project(kmap(joints)),
             "joints_2d_px": camera.project(joints),
             "world_keypoints_mm": world * flip - (world * flip).mean(axis=0),
+            "joint_sigma_mm": sigma,
             "reprojection_error_px": float(errors.mean()),
             "reprojection_error_px_at_256": float(errors.mean() * REFERENCE_BOX_PX / box),
             "hand_box_px": box,
@@ -294,7 +298,8 @@ def draw_overlay(
 
 # what a photo result's JSON carries besides result_record's fields (see predict for their meaning)
 JSON_EXTRAS = (
-    "keypoints_2d_px", "fitted_keypoints_2d_px", "joints_2d_px", "world_keypoints_mm", "reprojection_error_px",
+    "keypoints_2d_px", "fitted_keypoints_2d_px", "joints_2d_px", "world_keypoints_mm", "joint_sigma_mm",
+    "reprojection_error_px",
     "reprojection_error_px_at_256", "hand_box_px", "camera", "anatomy",
 )  # fmt: skip
 

@@ -4,8 +4,8 @@ import pytest
 from piano.anatomy import angles_to_theta, sample_angles, theta_to_angles
 from piano.camera import camera_for_image
 from piano.errors import InvalidInputError
-from piano.fitting import Fitter
-from piano.keypoint_fit import DetectorNoise, fit_keypoints, keypoint_residual, reprojection_error_px
+from piano.fitting import Fitter, Priors
+from piano.keypoint_fit import DetectorNoise, fit_keypoints, joint_sigma_mm, keypoint_residual, reprojection_error_px
 from piano.keypoint_lift import N_FEATURES, canonicalize, fuse_rays, lift_features, palm_frame
 from piano.keypoint_map import KeypointMap
 from piano.rgb import DEFAULT_MODELS_DIR, ray_rotation
@@ -74,6 +74,33 @@ def test_keypoint_residual_is_whitened_by_the_detector_noise(fitter, kmap):
     est, true = np.array(scales).T
     assert np.corrcoef(est, true)[0, 1] > 0.7  # the profiled scale follows the detector's scale error
     assert np.allclose(DetectorNoise().scaled(0.5).sigma_xy, 2.0)
+
+
+def test_joint_sigma_is_calibrated_on_hands_drawn_with_the_detector_noise(model, kmap):
+    """The fit's per-joint standard deviations match its actual errors: with keypoints drawn with the
+    detector's noise, the errors over sigma have a root mean square near 1, and depth is the least certain."""
+    noise = DetectorNoise()
+    fitter = Fitter(model, priors=Priors(pose_weight=1.0, init_weight=0.0))
+    cam = camera_for_image(1000, 750)
+    rng = np.random.default_rng(11)
+    z, sigmas = [], []
+    for seed in range(12):
+        theta, _, joints = _scene(fitter, kmap, 20 + seed)
+        kp3 = kmap(joints)
+        px = cam.project(kp3)
+        box = (px.max(0) - px.min(0)).max()
+        px_noisy = px + rng.normal(scale=noise.sigma_2d * box, size=px.shape)
+        jitter = rng.normal(size=(21, 3)) * [noise.sigma_xy, noise.sigma_xy, noise.sigma_z]
+        world = (kp3 - kp3.mean(0)) * rng.normal(1.0, noise.sigma_scale) + jitter
+        fit = fit_keypoints(fitter, kmap, cam, px_noisy, world, theta, np.zeros(10), noise, max_iter=30)
+        sigma = joint_sigma_mm(fitter, kmap, cam, px_noisy, world, fit, noise)
+        assert sigma.shape == (25, 3) and np.all(sigma > 0)
+        z.append((fit.joints - joints) / sigma)
+        sigmas.append(sigma)
+    rms = np.sqrt(np.mean(np.square(z)))
+    assert 0.6 < rms < 1.5, rms
+    med = np.median(np.concatenate(sigmas), axis=0)
+    assert med[2] > 2 * max(med[0], med[1])  # a photo pins the hand across the image, not in depth
 
 
 def test_canonical_frame_is_rotation_invariant():

@@ -60,6 +60,7 @@ def _check_hand(hand, image: np.ndarray, model) -> None:
     assert e["anatomy"]["joint_limit_excess_deg_max"] < 1.0
     assert e["anatomy"]["beta_over_sigma_max"] < 3.0
     assert e["keypoints_2d_px"].shape == (21, 2) and e["joints_2d_px"].shape == (25, 2)
+    assert e["joint_sigma_mm"].shape == (25, 3) and np.all(e["joint_sigma_mm"] > 0)
     assert hand.joints.shape == (25, 3) and hand.vertices.shape == (3345, 3)
     assert np.all(hand.joints[:, 2] > 100.0)  # in front of the camera, at a plausible distance
     labels = e["label_image"]

@@ -91,3 +91,6 @@ def test_rgb_upload(http, readiness, model):
         overlay = Image.open(io.BytesIO(http.get(hand["overlay_url"]).content))
         assert list(overlay.size) == doc["input"]["size_px"]
         assert "keypoints_2d_px" in hand["extras"]
+        sigma = np.array(hand["extras"]["joint_sigma_mm"])  # per joint, camera x / y / depth
+        assert sigma.shape == (25, 3) and np.all(sigma > 0)
+        assert np.median(sigma[:, 2]) > np.median(sigma[:, :2])  # one photo: depth is the least certain
