@@ -39,6 +39,7 @@ from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
+from piano.hand_detect import detect_hands
 from piano.keypoint_fit import (
     DetectorNoise,
     fit_keypoints,
@@ -107,6 +108,52 @@ def photo_rows(photos: list[Path], models, model, ctx, ranges, out_dir: Path) ->
                     }
                 )
     return rows
+
+
+def detector_consistency(photos: list[Path], models) -> list[dict]:
+    """How far the detector's keypoints move between a photo and its mirror image, per hand found in both.
+
+    The mirror image shows the network another input of the same hand (a left hand instead of a right one),
+    so half the squared difference estimates the noise of one detection, less whatever error the two share:
+    a lower bound on the detector's noise, to set against :class:`DetectorNoise`. Per hand: RMS of the 2D
+    difference over the hand box (pixels mapped back), of the 3D difference per camera axis after the best
+    scale (mm, x mirrored back), and the ratio of the two estimates' sizes.
+    """
+    rows = []
+    for path in photos:
+        image = ImageOps.exif_transpose(Image.open(path)).convert("RGB")
+        width = image.size[0]
+        plain = detect_hands(np.asarray(image), models.palm, models.landmarks, refine_roi=False)  # as rgb.predict
+        mirror = detect_hands(np.asarray(ImageOps.mirror(image)), models.palm, models.landmarks, refine_roi=False)
+        for hand in plain:
+            px, world = hand.keypoints_px, hand.world_m * 1000.0
+            box = float((px.max(0) - px.min(0)).max())
+            back = [(np.c_[width - 1 - m.keypoints_px[:, 0], m.keypoints_px[:, 1]], m.world_m * 1000.0) for m in mirror]
+            matches = [(q, w * np.array([-1.0, 1.0, 1.0])) for q, w in back
+                       if np.linalg.norm(q.mean(0) - px.mean(0)) < 0.3 * box]  # fmt: skip
+            if not matches:
+                continue
+            px2, world2 = matches[0]
+            a, b = world - world.mean(0), world2 - world2.mean(0)
+            scale = float(np.linalg.norm(b) / np.linalg.norm(a))
+            rows.append({
+                "photo": path.stem, "box": box, "d2": float(np.sqrt(np.mean((px2 - px) ** 2)) / box),
+                "d3": np.sqrt(np.mean((b - a * scale) ** 2, axis=0)), "scale": scale,
+            })  # fmt: skip
+    return rows
+
+
+def measured_noise(consistency: list[dict]) -> DetectorNoise | None:
+    """The :func:`detector_consistency` lower bounds as a noise model (x and y pooled across the image)."""
+    if not consistency:
+        return None
+    d3 = np.sqrt(np.mean([r["d3"] ** 2 for r in consistency], axis=0) / 2)
+    return DetectorNoise(
+        sigma_2d=float(np.sqrt(np.mean([r["d2"] ** 2 for r in consistency]) / 2)),
+        sigma_xy=float(np.sqrt(np.mean(d3[:2] ** 2))),
+        sigma_z=float(d3[2]),
+        sigma_scale=float(np.sqrt(np.mean([np.log(r["scale"]) ** 2 for r in consistency]) / 2)),
+    )
 
 
 def procrustes_error(pred: np.ndarray, true: np.ndarray) -> float:
@@ -330,9 +377,14 @@ def main() -> None:
     overlay_dir = args.artifacts / "bench_overlays"
     overlay_dir.mkdir(parents=True, exist_ok=True)
     rows = photo_rows(photos, models, model, ctx, ranges, overlay_dir)
+    consistency = detector_consistency(photos, models)
     syn = synthetic(models, model, ctx, args.synthetic, args.seed, args.bound)
     sensitivity = noise_sensitivity(models, model, ctx, args.synthetic, args.seed)
     ablation = noise_ablation(models, model, ctx, args.synthetic, args.seed)
+    measured = measured_noise(consistency)
+    measured_err = None
+    if measured:  # the synthetic hands again, with the noise the photos show at least
+        measured_err = _lift_fit_error(models, model, ctx, measured, args.synthetic, args.seed, measured)
     sp = speed(models, model, ctx, photos[-1], args.repeats)
 
     fitted = [r for r in rows if "px" in r]
@@ -371,6 +423,29 @@ def main() -> None:
         lines += ["", f"{len(fitted)} fitted hands; worst reprojection at 256 px: {worst:.2f} px; "
                       f"target met: {'yes' if ok else 'NO'}."]  # fmt: skip
     nz = DetectorNoise()
+    lines += [
+        "",
+        "## The detector's noise on the sample photos (a lower bound)",
+        "",
+        "Each hand found in a photo and in its mirror image: how far the two detections differ (2D: RMS over the "
+        "hand box, pixels mapped back; 3D: RMS per camera axis after the best scale, x mirrored back; the ratio of "
+        "their sizes). Half the squared difference estimates one detection's noise, without the errors both "
+        "share, so these are lower bounds for the noise model below.",
+        "",
+        "| photo | hand box px | 2D difference, % of box | 3D difference x / y / depth mm | size ratio |",
+        "|---|---:|---:|---:|---:|",
+        *[f"| {r['photo']} | {r['box']:.0f} | {r['d2'] * 100:.2f} | {' / '.join(f'{v:.1f}' for v in r['d3'])} | "
+          f"{r['scale']:.3f} |" for r in consistency],
+    ]  # fmt: skip
+    if measured:
+        lines += [
+            "",
+            f"One detection's noise, at least: 2D {measured.sigma_2d * 100:.2f}% of the box, 3D "
+            f"{measured.sigma_xy:.1f} mm across (x and y pooled) / {measured.sigma_z:.1f} mm in depth, size "
+            f"{measured.sigma_scale * 100:.1f}%; the noise model: {nz.sigma_2d * 100:g}%, {nz.sigma_xy:g} / "
+            f"{nz.sigma_z:g} mm, {nz.sigma_scale * 100:g}%. The synthetic hands below with this measured noise "
+            f"instead (the fit whitened by it): {measured_err:.2f} mm root-aligned.",
+        ]  # fmt: skip
     b = syn["beta_err_sigma_mean"]
     lines += [
         "",
