@@ -258,14 +258,9 @@ def posterior_mean_joints(fitter: Fitter, residual, fit, rng: np.random.Generato
     samples minimises the expected squared joint error: no estimator using the same model does better on
     average, which is what makes it a bound.
     """
-    problem = fitter.objective(lambda th, b, t: residual(fitter.layer(th, b, t, with_vertices=False).joints, None),
-                               theta=fit.theta, beta=fit.beta, trans=fit.trans)  # fmt: skip
+    problem = fitter.objective(fitter.posed(residual), theta=fit.theta, beta=fit.beta, trans=fit.trans)
     x0 = problem.x0
-    eps = 1e-6
-    batch = np.repeat(x0[None], 1 + x0.size, axis=0)
-    batch[1 + np.arange(x0.size), np.arange(x0.size)] += eps
-    r = problem.residuals(batch)
-    jac = (r[1:] - r[0]).T / eps
+    jac = problem.jacobian()
     cov = np.linalg.inv(jac.T @ jac + 1e-6 * np.eye(x0.size))
     chol = np.linalg.cholesky(cov) * (2.38 / np.sqrt(x0.size) * 0.8)
     x = np.repeat(x0[None], chains, axis=0)

@@ -33,6 +33,8 @@ from piano.errors import InvalidInputError
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, N_JOINTS, PianoModel
 
+JACOBIAN_STEP = 1e-6  # forward-difference step of the packed parameters (radians, beta sigmas, mm)
+
 Residual = Callable[[np.ndarray, np.ndarray | None], np.ndarray]
 """``residual(joints [B,25,3], vertices [B,3345,3] or None) -> [B, R]`` in mm (or any consistent unit)."""
 
@@ -98,14 +100,17 @@ class Fitter:
         max_iter: int = 30,
     ) -> FitResult:
         """Minimise ``residual`` plus the priors, starting from ``theta``/``beta``/``trans`` (default: rest pose)."""
-        data = self._posed(residual, needs_vertices)
+        data = self.posed(residual, needs_vertices)
         return self.fit_parameters(data, theta=theta, beta=beta, trans=trans, fit_shape=fit_shape, max_iter=max_iter)
 
-    def _posed(self, residual: Residual, needs_vertices: bool) -> ParamResidual:
-        """``residual`` of the posed joints (and vertices) as a residual of the parameters."""
+    def posed(self, residual: Residual, needs_vertices: bool = False, keep: list | None = None) -> ParamResidual:
+        """``residual`` of the posed joints (and vertices) as a residual of the parameters; ``keep`` collects
+        each pass's joints ``[B, 25, 3]``."""
 
         def data(th: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
             out = self.layer(th, b, t, with_vertices=needs_vertices)
+            if keep is not None:
+                keep.append(out.joints)
             return np.asarray(residual(out.joints, out.vertices), dtype=np.float64)
 
         return data
@@ -118,19 +123,12 @@ class Fitter:
         residual is whitened (each entry a standard normal at the truth, as :mod:`piano.keypoint_fit`'s is)
         and the priors are the hands' distribution; otherwise only its shape means something.
         """
-        # the problem at the solution, for its packing of the parameters and its priors
-        problem = self.objective(self._posed(residual, needs_vertices), theta=fit.theta, beta=fit.beta,
+        joints: list[np.ndarray] = []  # the Jacobian's pass poses the joints too: take their differences from it
+        problem = self.objective(self.posed(residual, needs_vertices, keep=joints), theta=fit.theta, beta=fit.beta,
                                  trans=fit.trans)  # fmt: skip
-        step = 1e-6
-        batch = np.repeat(problem.x0[None], 1 + problem.x0.size, axis=0)
-        batch[1 + np.arange(problem.x0.size), np.arange(problem.x0.size)] += step
-        th, b, t, angles = problem.unpack(batch)
-        out = self.layer(th, b, t, with_vertices=needs_vertices)  # one pass for the residual and the joints
-        data = np.asarray(residual(out.joints, out.vertices), dtype=np.float64).reshape(len(batch), -1)
-        r = np.concatenate([data, problem.priors(batch, angles)], axis=1)
-        joints = out.joints.reshape(len(batch), -1)
-        jac_r = (r[1:] - r[0]).T / step  # [R, P]
-        jac_j = (joints[1:] - joints[0]).T / step  # [75, P]
+        jac_r = problem.jacobian()  # [R, P]
+        posed = joints[-1].reshape(len(joints[-1]), -1)
+        jac_j = (posed[1:] - posed[0]).T / JACOBIAN_STEP  # [75, P]
         hessian = jac_r.T @ jac_r + 1e-9 * np.eye(problem.x0.size)
         cov = jac_j @ np.linalg.solve(hessian, jac_j.T)  # [75, 75]
         idx = np.arange(N_JOINTS * 3).reshape(N_JOINTS, 3)
@@ -242,6 +240,13 @@ class Objective:
             prior.append(p.pose_weight * f.pose_prior.residual(angles))
         return np.concatenate(prior, axis=1)
 
+    def jacobian(self) -> np.ndarray:
+        """The forward-difference Jacobian ``[R, P]`` of :meth:`residuals` at :attr:`x0`, in one batched pass."""
+        batch = np.repeat(self.x0[None], 1 + self.x0.size, axis=0)
+        batch[1 + np.arange(self.x0.size), np.arange(self.x0.size)] += JACOBIAN_STEP
+        r = self.residuals(batch)
+        return (r[1:] - r[0]).T / JACOBIAN_STEP
+
     def residuals(self, xs: np.ndarray) -> np.ndarray:
         """The whole residual ``[B, R]`` of rows ``xs [B, P]``."""
         th, b, t, angles = self.unpack(xs)
@@ -264,7 +269,7 @@ def _levenberg_marquardt(
     max_iter: int,
     differences: Callable[[np.ndarray], np.ndarray] | None = None,
     rel_tol: float = 1e-5,
-    step: float = 1e-6,
+    step: float = JACOBIAN_STEP,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Minimise ``|residuals(x[None])[0]|^2`` over the ``free`` entries of ``x``; batched forward differences
     (``differences(batch) -> [P, R]``, if given, yields them instead of ``residuals(batch)``)."""

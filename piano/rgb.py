@@ -52,9 +52,7 @@ REFERENCE_BOX_PX = 256.0  # reprojection errors are also reported scaled to a ha
 # priors those of the synthetic hands the regressor learned from: the pose distribution (anatomy.PosePrior)
 # and beta with the spread of the uniform shapes (limit / sqrt(3) per component). The regressor's estimate is
 # where the fit starts; started at the true hand, the fit ends at the same place (rgb_quality.md).
-FIT_PRIORS = Priors(
-    beta_sigma=tuple(b / np.sqrt(3.0) for b in SHAPE_LIMIT), pose_weight=1.0, init_weight=0.0, init_beta_weight=0.0
-)
+FIT_PRIORS = Priors(beta_sigma=tuple(b / np.sqrt(3.0) for b in SHAPE_LIMIT), pose_weight=1.0, init_weight=0.0)
 MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
 _FLIP = np.array([-1.0, 1.0, 1.0])
 
