@@ -38,6 +38,8 @@ N_BONES = 20
 N_VERTICES = 3345
 N_SHAPE_MAX = 33
 ROOT_JOINT = 0
+# Fingers 1..5 of :meth:`PianoModel.finger_of_bone` (0 is the carpus).
+FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
 
 _MISSING_HELP = (
     "The official PIANO model file {name} was not found (looked at: {looked}).\n"
@@ -258,8 +260,13 @@ class PianoModel:
         return self.faces[mask]
 
     def finger_of_bone(self, bone: int) -> int:
-        """0 for the carpal bone, 1 (thumb) .. 5 (little finger) otherwise."""
+        """0 for the carpal bone, 1 (thumb) .. 5 (little finger) otherwise (:data:`FINGER_NAMES` ``[f - 1]``)."""
         return 0 if bone == 0 else int(self.bone_names[bone][-1])
+
+    def finger_of_joint(self, joint: int) -> int:
+        """As :meth:`finger_of_bone` for a joint (a fingertip, ``dis1_end`` .. ``dis5_end``, is its finger's)."""
+        name = self.joint_names[joint].removesuffix("_end")
+        return 0 if joint == ROOT_JOINT else int(name[-1])
 
 
 def load_demo_poses(path: str | os.PathLike[str] | None = None) -> np.ndarray:

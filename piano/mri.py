@@ -43,8 +43,8 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano, PianoOutput
-from piano.model import N_BONES, PianoModel
-from piano.mri_bones import MARGIN_MM, N_PARTS, BoneFit, BoneMap, layer_sign, map_grid, prior_channels
+from piano.model import FINGER_NAMES, N_BONES, PianoModel
+from piano.mri_bones import MARGIN_MM, N_PARTS, BoneFit, BoneFitResult, BoneMap, layer_sign, map_grid, prior_channels
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.result import HandResult, result_record
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
@@ -414,7 +414,8 @@ def predict(
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
-        ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit.
+        ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit,
+        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -531,8 +532,10 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri_bones`); the fit replaces it only if
     trusted (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
     fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
+    trusted = fitted.surface_mm <= BONE_SURFACE_MAX_MM
     quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
-    if fitted.surface_mm > BONE_SURFACE_MAX_MM:
+    quality |= finger_quality(fitted, trusted)
+    if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
     theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
     out = layer(theta[None], beta[None], trans[None])
@@ -547,6 +550,26 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
 # stores it in bonenet.json: for the committed bone net 2.27 mm (35 of 48 fits trusted; mean joint error
 # 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.7 mm at the limit).
 BONE_SURFACE_MAX_MM = 2.27
+# A finger of a trusted bone fit whose visible bones lie farther than this (mean mm) from the bone net's
+# boundaries is reported uncertain (``fingers_uncertain``). `python -m model_export.mri.evaluate
+# --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
+# the others, Youden's J) and stores it in bonenet.json.
+FINGER_SURFACE_TRUST_MM = 1.64
+
+
+def finger_quality(fitted: BoneFitResult, trusted: bool) -> dict:
+    """``finger_surface_mm`` (finger name -> mean mm of its visible bones from the mask's boundaries, ``None``
+    outside the field of view) and ``fingers_uncertain``: the fingers a reader should not rely on. Those
+    outside the field of view, those above :data:`FINGER_SURFACE_TRUST_MM`, and all five when the fit as a
+    whole is not ``trusted`` (the result is then the encoder's estimate)."""
+    surface = {
+        name: None if np.isnan(mm) else float(mm)
+        for name, mm in zip(FINGER_NAMES, fitted.finger_surface_mm, strict=True)
+    }
+    uncertain = [n for n, mm in surface.items() if not trusted or mm is None or mm > FINGER_SURFACE_TRUST_MM]
+    return {"finger_surface_mm": surface, "fingers_uncertain": uncertain}
+
+
 # With side="auto", a bone fit farther than this (mean mm) from the mask's boundaries is checked against the
 # other side's (see predict). On 102 tuning scans (seeds 8000000-79 and shifted 8500000-39, both sides fitted
 # on each) the encoder's side was wrong for 12; any value from 1.5 to 2.1 mm gives the same sides: 8 of those
@@ -709,9 +732,11 @@ def result_to_json(result: HandResult, model: PianoModel) -> dict:
 
     Besides :func:`piano.result.result_record`'s fields: how the estimate was made, ``refinement`` ("bones":
     fitted to the bone net's mask, or "joints": the encoder's), the side's source (``side_source``: encoder /
-    bone_fit / request) and how far the fitted bones lie from the mask (``bone_surface_mm``, when fitted).
+    bone_fit / request) and how far the fitted bones lie from the mask (``bone_surface_mm``, when fitted), per
+    finger too, with the fingers not to rely on (``finger_surface_mm``, ``fingers_uncertain``: :func:`finger_quality`).
     """
-    return result_record(result, model, ("refinement", "side_source", "bone_surface_mm"))
+    extras = ("refinement", "side_source", "bone_surface_mm", "finger_surface_mm", "fingers_uncertain")
+    return result_record(result, model, extras)
 
 
 def process_file(

@@ -370,12 +370,14 @@ class PosedPoints:
 @dataclass(frozen=True)
 class BoneFitResult:
     """A :class:`FitResult` in the layer frame plus how well the bones sit on the mask: ``surface_mm`` (mean
-    absolute signed distance of the visible vertices) and ``coverage`` (share of the mask's boundary voxels
-    near the hand within 2 voxels of a vertex)."""
+    absolute signed distance of the visible vertices), ``finger_surface_mm [5]`` (the same per finger, thumb
+    to little, each with its metacarpal; NaN for a finger outside the field of view) and ``coverage`` (share
+    of the mask's boundary voxels near the hand within 2 voxels of a vertex)."""
 
     fit: FitResult
     surface_mm: float
     coverage: float
+    finger_surface_mm: np.ndarray
 
 
 class BoneFit:
@@ -392,6 +394,7 @@ class BoneFit:
             for b in range(N_BONES)
         ]
         self.bone_part = part_of_bone(model)
+        self.vertex_finger = self.bone_part[vertex_bone]
 
     def point_parts(self, bones: BoneMap) -> np.ndarray:
         """The part (index into :class:`MaskFields`) of each of :attr:`points`: its finger with the finger net's
@@ -458,12 +461,14 @@ class BoneFit:
         visible = bones.sample(bones.fov.astype(np.float32), world) > 0.5
         sdf = np.abs(bones.sample(fields.sdf, world, parts))
         surface = float(sdf[visible].mean()) if visible.any() else float("inf")
+        fingers = [visible & (self.vertex_finger == f) for f in range(1, 6)]
+        by_finger = np.array([sdf[f].mean() if f.any() else np.nan for f in fingers])
         coverage = 0.0
         _, _, dist = _correspondences(world, np.broadcast_to(parts, len(world)), fields.edges)
         near = dist <= COVERAGE_RADIUS_MM[0]
         if near.any():
             coverage = float(np.mean(dist[near] <= 2 * SPACING_MM))
-        return BoneFitResult(fit, surface, coverage)
+        return BoneFitResult(fit, surface, coverage, by_finger)
 
     def search_fingers(
         self, bones: BoneMap, mask: np.ndarray, fields: MaskFields, theta: np.ndarray, beta: np.ndarray,

@@ -19,7 +19,9 @@ the main process trains on one thread. Logs ``DIR/log.jsonl`` (loss) and ``DIR/v
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
+import functools
 import hashlib
 import json
 import sys
@@ -62,6 +64,41 @@ class BoneNet(nn.Module):
         self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
         self.dec0 = _conv(2 * w, w)
         self.head = nn.Conv3d(w, 1, 1)
+        self.frozen_norm = False
+
+    def train(self, mode: bool = True) -> BoneNet:
+        """As :meth:`nn.Module.train`, but a net started from an exported one (:meth:`init_from_onnx`) keeps
+        its batch norms in eval mode: their statistics are folded into the convolutions and cannot be
+        re-estimated from the 2-patch batches."""
+        super().train(mode)
+        if self.frozen_norm:
+            for m in self.modules():
+                if isinstance(m, nn.BatchNorm3d):
+                    m.eval()
+        return self
+
+    def init_from_onnx(self, path: str | Path) -> None:
+        """Start from an exported bone net (its ONNX file, batch norms folded into the convolutions): each
+        convolution takes the folded weights, its batch norm becomes the identity plus the folded bias, kept
+        in eval mode (:meth:`train`), so the net starts as exactly the exported function."""
+        import onnx
+        from onnx import numpy_helper
+
+        weights = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+        fused = [v for k, v in weights.items() if k.startswith("onnx::Conv")]
+        pairs = [(m[0], m[1]) for m in self.modules() if isinstance(m, nn.Sequential) and isinstance(m[0], nn.Conv3d)]
+        with torch.no_grad():
+            for (conv, norm), w, b in zip(pairs, fused[0::2], fused[1::2], strict=True):
+                conv.weight.copy_(torch.from_numpy(np.array(w)))
+                norm.running_mean.zero_()
+                norm.running_var.fill_(1.0 - norm.eps)
+                norm.weight.fill_(1.0)
+                norm.bias.copy_(torch.from_numpy(b))
+            for name in ("up2", "up1", "head"):
+                getattr(self, name).weight.copy_(torch.from_numpy(weights[f"{name}.weight"]))
+                getattr(self, name).bias.copy_(torch.from_numpy(weights[f"{name}.bias"]))
+        self.frozen_norm = True
+        self.train(self.training)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         x0 = self.enc0(volume)
@@ -72,19 +109,27 @@ class BoneNet(nn.Module):
         return self.head(y0)
 
 
-def make_sample(seed: int) -> tuple[np.ndarray, np.ndarray]:
+def make_sample(seed: int, random_contrast_prob: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(normalised image, bone mask) ``[PATCH]^3`` of synthetic scan ``seed``: a 2 mm grid whose centre lies
     up to ~3 cm from the hand's (so patches show every part of the hand, and its edges).
+
+    ``random_contrast_prob`` overrides the training ranges' share of SynthSeg-style free tissue intensities
+    (:attr:`model_export.synth.config.Ranges.random_contrast_prob`; ``None``: the generator's own).
 
     The mask holds the distal radius and ulna too: they look like bone, and telling them from the carpus is
     the fit's job (it only looks near the estimated hand), not a voxel classifier's."""
     from model_export.synth import SynthConfig, generate_sample
+    from model_export.synth.config import TRAINING
     from model_export.synth.forearm import rasterize_capsules
     from model_export.synth.scanner import Grid
 
+    ranges = None
+    if random_contrast_prob is not None:
+        ranges = dataclasses.replace(TRAINING, random_contrast_prob=random_contrast_prob)
     cfg = SynthConfig(
-        grid="training", train_spacing_mm=SPACING_MM, train_shape=(PATCH,) * 3, train_center_jitter_mm=20.0
-    )
+        grid="training", train_spacing_mm=SPACING_MM, train_shape=(PATCH,) * 3, train_center_jitter_mm=20.0,
+        ranges_override=ranges,
+    )  # fmt: skip
     s = generate_sample(seed, cfg)
     labels = s.labels.copy()
     rasterize_capsules(labels, Grid(labels.shape, s.volume.affine), list(s.forearm_bones))
@@ -107,9 +152,9 @@ class _Stream(torch.utils.data.IterableDataset):
             seed += 1
 
 
-def sample_tensors(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_tensors(seed: int, random_contrast_prob: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`make_sample` as training tensors: (image ``[1, P, P, P]``, mask ``[1, P, P, P]``)."""
-    image, mask = make_sample(seed)
+    image, mask = make_sample(seed, random_contrast_prob)
     return torch.from_numpy(image[None]), torch.from_numpy(mask[None])
 
 
@@ -135,10 +180,15 @@ def validate(net: BoneNet, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[str
 
 
 def train(args: argparse.Namespace) -> Path:
-    return train_patches(
-        BoneNet(args.width), args, sample_tensors, loss_fn, validate,
-        [make_sample(VAL_SEED + i) for i in range(args.val_samples)], SEED_BASE, "bonenet",
-    )  # fmt: skip
+    """Train from scratch, or fine-tune an exported net (``args.init``); validation is always on the
+    generator's own training ranges, so runs with other contrast mixes compare on one footing."""
+    net = BoneNet(args.width)
+    if args.init:
+        net.init_from_onnx(args.init)
+    tensors = functools.partial(sample_tensors, random_contrast_prob=args.random_contrast_prob)
+    val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
+    return train_patches(net, args, tensors, loss_fn, validate, val, SEED_BASE, "bonenet",
+                         validate_at_start=bool(args.init))  # fmt: skip
 
 
 def train_patches(
@@ -258,6 +308,13 @@ def validation_log(checkpoint: Path) -> list[dict]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model_export.mri.bonenet", description=__doc__.split("\n")[0])
     add_training_arguments(p, out="artifacts/mri/bonenet", steps=3000, lr=2e-3, val_samples=N_VAL)
+    p.add_argument("--init", default=None, help="an exported bone net (ONNX) to fine-tune instead of starting afresh")
+    p.add_argument(
+        "--random-contrast-prob",
+        type=float,
+        default=None,
+        help="share of samples with free (SynthSeg-style) tissue intensities; default: the generator's",
+    )
     p.add_argument("--export", default=None, help="folder to write bonenet.onnx and bonenet.json into")
     return p
 

@@ -35,11 +35,9 @@ import numpy as np
 
 from model_export.metrics import per_joint_error
 from piano.labels import rasterize_bones
-from piano.model import N_BONES, PianoModel
+from piano.model import FINGER_NAMES, N_BONES, PianoModel
 from piano.mri_bones import BoneMap
 from piano.volume import Volume
-
-FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
 
 
 def finger_bones(model: PianoModel) -> dict[str, tuple[int, ...]]:

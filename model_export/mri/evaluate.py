@@ -29,7 +29,7 @@ from piano import mri
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
-from piano.model import PianoModel
+from piano.model import FINGER_NAMES, N_JOINTS, PianoModel
 from piano.mri_bones import BoneFit
 
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True)}
@@ -112,6 +112,7 @@ def evaluate_set(
                 "side_source": str(hand.extras.get("side_source", "encoder")),
                 "bone_surface_mm": hand.extras.get("bone_surface_mm"),
                 "side_checked": mri.side_was_checked(hand),
+                "joint_uncertain": joint_uncertain(model, hand),
             }
         )  # fmt: skip
         if len(shown) < examples:
@@ -160,6 +161,7 @@ def calibrate(encoder_path: Path, val_cache: Path) -> dict:
 
 
 TUNING_SEEDS = {False: 8_000_000, True: 8_500_000}  # scans the presence refit also uses; never evaluated
+FINGER_OFF_MM = 10.0  # a finger whose joints are farther than this on average is "off" (as in diagnose)
 
 
 def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None) -> dict:
@@ -172,6 +174,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
     bone_fit = BoneFit(model, fitter)
+    joint_finger = np.array([model.finger_of_joint(j) for j in range(N_JOINTS)])
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
     # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
     saved = mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM
@@ -190,10 +193,13 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
             (fitted,) = mri.predict(
                 volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
             )
+            err = metrics.per_joint_error(fitted.joints, s["joints"])
             rows.append(
                 {"seed": seed, "surface_mm": fitted.extras["bone_surface_mm"],
                  "encoder_mm": float(metrics.per_joint_error(plain.joints, s["joints"]).mean()),
-                 "bones_mm": float(metrics.per_joint_error(fitted.joints, s["joints"]).mean())}
+                 "bones_mm": float(err.mean()),
+                 "finger_surface_mm": list(fitted.extras["finger_surface_mm"].values()),
+                 "finger_mm": [float(err[joint_finger == f].mean()) for f in range(1, 6)]}
             )  # fmt: skip
     finally:
         mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM = saved
@@ -203,6 +209,19 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
 
     candidates = [0.0, *sorted(r["surface_mm"] for r in rows)]
     best = min(candidates, key=mean_error)
+    # The fingers of the fits trusted at that limit: which surface limit tells those off by more than
+    # FINGER_OFF_MM from the rest (a finger outside the field of view is uncertain anyway).
+    fingers = [(mm, off) for r in rows if r["surface_mm"] <= best
+               for mm, off in zip(r["finger_surface_mm"], np.array(r["finger_mm"]) > FINGER_OFF_MM, strict=True)
+               if mm is not None]  # fmt: skip
+    surface = np.array([mm for mm, _ in fingers])
+    off = np.array([o for _, o in fingers], dtype=bool)
+
+    def youden(limit: float) -> float:
+        flagged = surface > limit
+        return float(flagged[off].mean() - flagged[~off].mean()) if off.any() and (~off).any() else 0.0
+
+    finger_limit = max(sorted(set(surface.tolist())), key=youden) if len(surface) else float("nan")
     return {
         "scans": len(rows),
         "encoder_joint_mm": mean_error(0.0),
@@ -210,6 +229,11 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
         "bone_surface_max_mm": round(best, 2),
         "joint_mm_at_that_limit": mean_error(best),
         "trusted_at_that_limit": sum(r["surface_mm"] <= best for r in rows),
+        "finger_surface_trust_mm": round(finger_limit, 2),
+        "fingers_of_trusted_fits": len(surface),
+        "fingers_off": int(off.sum()),
+        "fingers_off_flagged": int((surface[off] > finger_limit).sum()),
+        "fingers_ok_flagged": int((surface[~off] > finger_limit).sum()),
         "cases": rows,
     }
 
@@ -240,6 +264,16 @@ def no_hand_check(encoder_path: Path, bonenet_path: Path | None = None) -> dict[
     return out
 
 
+def joint_uncertain(model: PianoModel, hand) -> list[bool] | None:
+    """Per joint, whether it is on a finger the result marks uncertain (``fingers_uncertain``; the carpal joint
+    when all five are); ``None`` without a bone net's assessment."""
+    uncertain = hand.extras.get("fingers_uncertain")
+    if uncertain is None:
+        return None
+    fingers = [model.finger_of_joint(j) for j in range(N_JOINTS)]
+    return [FINGER_NAMES[f - 1] in uncertain if f else len(uncertain) == len(FINGER_NAMES) for f in fingers]
+
+
 def summarise(rows: list[dict]) -> dict:
     found = [r for r in rows if r["found"]]
     errors = np.concatenate([r["joint_errors"] for r in found]) if found else np.zeros(0)
@@ -260,6 +294,21 @@ def summarise(rows: list[dict]) -> dict:
         "refined_by_bones": sum(r.get("refinement") == "bones" for r in found),
         "side_from_bone_fit": sum(r.get("side_source") == "bone_fit" for r in found),
         "side_checked": sum(bool(r.get("side_checked")) for r in found),
+        **_trust_summary(found),
+    }
+
+
+def _trust_summary(found: list[dict]) -> dict:
+    """How the joints of fingers not marked uncertain compare with the rest (scans the bone net assessed)."""
+    assessed = [r for r in found if r.get("joint_uncertain") is not None]
+    if not assessed:
+        return {}
+    errors = np.concatenate([r["joint_errors"] for r in assessed])
+    uncertain = np.concatenate([r["joint_uncertain"] for r in assessed]).astype(bool)
+    return {
+        "trusted_joint_share": float(np.mean(~uncertain)),
+        "trusted_joint_mm": float(errors[~uncertain].mean()) if (~uncertain).any() else float("nan"),
+        "uncertain_joint_mm": float(errors[uncertain].mean()) if uncertain.any() else float("nan"),
     }
 
 
@@ -403,13 +452,28 @@ def write_report(
         " 4.02 (Table 2) | |",
         f"| HD95, mean over bones (mm) | {_fmt(ho['hd95_mm'])} | {_fmt(sh['hd95_mm'])} | | <= 2.5 / |",
         f"| side (left/right) accuracy | {_fmt(ho['side_accuracy'], 3)} | {_fmt(sh['side_accuracy'], 3)} | | |",
+        *(
+            [
+                f"| joints on fingers not marked uncertain: share | {_fmt(ho['trusted_joint_share'], 3)} |"
+                f" {_fmt(sh['trusted_joint_share'], 3)} | | |",
+                f"| ... their mean joint error (mm) | {_fmt(ho['trusted_joint_mm'])} | {_fmt(sh['trusted_joint_mm'])} |"
+                " | |",
+                f"| joints on uncertain fingers: mean error (mm) | {_fmt(ho['uncertain_joint_mm'])} |"
+                f" {_fmt(sh['uncertain_joint_mm'])} | | |",
+            ]
+            if "trusted_joint_share" in ho and "trusted_joint_share" in sh
+            else []
+        ),
         f"| pipeline time per scan, p50 (s) | {_fmt(ho['seconds_p50'])} | {_fmt(sh['seconds_p50'])} | | |",
         "",
         "Definitions: joint error = Euclidean distance of the 25 PIANO joints in world mm (including joints outside "
         "a cut FOV); PCK AUC = area under the fraction-of-joints-within-t curve for t in 0..50 mm, divided by 50; "
         "Dice, Hausdorff and HD95 per bone between the predicted bones rasterised in the scan's own grid and the "
         "generator's labels (surface voxels, mm; `model_export/metrics.py`), averaged over bones, then scans. "
-        "The paper's Table 1 reports its metric as 'MSE' in mm; we compare it with our mean joint error.",
+        "The paper's Table 1 reports its metric as 'MSE' in mm; we compare it with our mean joint error. "
+        "Uncertain fingers are those a result lists in `fingers_uncertain` (`piano.mri.finger_quality`: outside the "
+        "field of view, farther than `piano.mri.FINGER_SURFACE_TRUST_MM` from the bone net's boundaries, or all "
+        "five when the bone fit was not trusted); the carpal joint counts as uncertain when all five are.",
         "",
         f"Machine: {cpu_description()}. The scans are generated afresh from their seeds (as on a new clone). A fit "
         "that can end in one of several local minima may end in another on a CPU with other vector extensions "

@@ -63,9 +63,14 @@ def calibration_differences(export: Path) -> list[str]:
             out.append(f"piano.mri.FIT_RMS_PLAUSIBLE_MM = {tuple(fit_rms)} (now {mri.FIT_RMS_PLAUSIBLE_MM})")
     bonenet = export / "bonenet.json"
     if bonenet.is_file():
-        limit = json.loads(bonenet.read_text()).get("surface_calibration", {}).get("bone_surface_max_mm")
-        if limit is not None and limit != mri.BONE_SURFACE_MAX_MM:
-            out.append(f"piano.mri.BONE_SURFACE_MAX_MM = {limit} (now {mri.BONE_SURFACE_MAX_MM})")
+        calibration = json.loads(bonenet.read_text()).get("surface_calibration", {})
+        for key, name in (
+            ("bone_surface_max_mm", "BONE_SURFACE_MAX_MM"),
+            ("finger_surface_trust_mm", "FINGER_SURFACE_TRUST_MM"),
+        ):
+            limit, now = calibration.get(key), getattr(mri, name)
+            if limit is not None and limit != now:
+                out.append(f"piano.mri.{name} = {limit} (now {now})")
     return out
 
 

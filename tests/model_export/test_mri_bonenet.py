@@ -67,3 +67,38 @@ def test_smoke_training_exports_a_net_the_pipeline_loads(tmp_path) -> None:
     (tmp_path / "export" / "bonenet.json").write_text(json.dumps(manifest | {"sha256": "0" * 64}))
     with pytest.raises(ModelRuntimeError, match="sha256"):
         mri.load_bonenet(onnx_path)
+
+
+def test_fine_tuning_starts_from_the_exported_net_and_keeps_its_norms(tmp_path) -> None:
+    run = tmp_path / "run"
+    common = ["--batch", "1", "--width", "4", "--workers", "0", "--log-every", "1", "--val-samples", "1"]
+    first = bonenet.train(bonenet.parser().parse_args(["--out", str(run), "--steps", "2", "--val-every", "2", *common]))
+    onnx_path = bonenet.export(first, tmp_path / "export")
+    net = bonenet.BoneNet(4)
+    net.init_from_onnx(onnx_path)
+    net.train()  # batch norms stay in eval mode: the function is the exported one, batch statistics or not
+    assert not any(m.training for m in net.modules() if isinstance(m, torch.nn.BatchNorm3d))
+    x = np.random.default_rng(1).random((2, 1, 32, 32, 32), dtype=np.float32)
+    with torch.no_grad():
+        got = net(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(got, mri.load_bonenet(onnx_path)({"volume": x})["logits"], atol=1e-4)
+    # A fine-tuning run validates the exported net first, then trains on SynthSeg-style contrasts.
+    tuned = tmp_path / "tuned"
+    args = bonenet.parser().parse_args(
+        ["--out", str(tuned), "--steps", "2", "--val-every", "2", "--init", str(onnx_path),
+         "--random-contrast-prob", "1.0", *common]
+    )  # fmt: skip
+    bonenet.train(args)
+    val = [json.loads(line) for line in (tuned / "val.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in val] == [0, 2]
+    assert val[0]["dice"] == pytest.approx(bonenet.validation_log(first)[-1]["dice"], abs=1e-3)
+
+
+def test_free_contrast_samples_are_deterministic_and_differ_from_the_generators_mix() -> None:
+    seed = bonenet.SEED_BASE + 3
+    image, _ = bonenet.make_sample(seed)
+    free, mask = bonenet.make_sample(seed, random_contrast_prob=1.0)
+    again, mask2 = bonenet.make_sample(seed, random_contrast_prob=1.0)
+    np.testing.assert_array_equal(free, again)
+    np.testing.assert_array_equal(mask, mask2)
+    assert mask.sum() > 0 and not np.allclose(image, free)

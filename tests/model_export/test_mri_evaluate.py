@@ -29,3 +29,19 @@ def test_committed_table_reproduces():
         assert row["joint_mm"] == pytest.approx(want["joint_mm"], abs=0.05), row["seed"]
         assert row["mean_dice"] == pytest.approx(want["mean_dice"], abs=0.01), row["seed"]
         assert np.allclose(row["joint_errors"], want["joint_errors"], atol=0.2)
+        assert row["joint_uncertain"] == want["joint_uncertain"], row["seed"]
+
+
+def test_summary_compares_joints_on_trusted_and_uncertain_fingers() -> None:
+    base = {"found": True, "side_true": "left", "side_pred": "left", "mean_dice": 0.5, "dice": [0.5] * 20,
+            "hd_mm": 3.0, "hd95_mm": 2.0, "seconds": 1.0}  # fmt: skip
+    rows = [
+        base | {"joint_errors": [1.0] * 20 + [9.0] * 5, "joint_uncertain": [False] * 20 + [True] * 5},
+        base | {"joint_errors": [3.0] * 25, "joint_uncertain": [False] * 25},
+        base | {"joint_errors": [50.0] * 25, "joint_uncertain": None},  # no bone net: not assessed
+    ]
+    summary = evaluate.summarise(rows)
+    assert summary["trusted_joint_share"] == pytest.approx(45 / 50)
+    assert summary["trusted_joint_mm"] == pytest.approx((20 * 1.0 + 25 * 3.0) / 45)
+    assert summary["uncertain_joint_mm"] == pytest.approx(9.0)
+    assert "trusted_joint_share" not in evaluate.summarise([rows[2]])

@@ -42,9 +42,15 @@ def test_a_stopped_run_goes_on_from_the_failed_stage(tmp_path, monkeypatch, caps
 
 
 def test_calibration_differences_name_the_constants_to_update(tmp_path) -> None:
-    (tmp_path / "bonenet.json").write_text(json.dumps({"surface_calibration": {"bone_surface_max_mm": 1.5}}))
+    calibration = {"bone_surface_max_mm": 1.5, "finger_surface_trust_mm": mri.FINGER_SURFACE_TRUST_MM}
+    (tmp_path / "bonenet.json").write_text(json.dumps({"surface_calibration": calibration}))
     lo, hi = mri.FIT_RMS_PLAUSIBLE_MM
     (tmp_path / "manifest.json").write_text(json.dumps({"no_hand_calibration": {"fit_rms_plausible_mm": [lo, hi]}}))
     assert pipeline.calibration_differences(tmp_path) == [
         f"piano.mri.BONE_SURFACE_MAX_MM = 1.5 (now {mri.BONE_SURFACE_MAX_MM})"
     ]
+    calibration["finger_surface_trust_mm"] = 3.0
+    (tmp_path / "bonenet.json").write_text(json.dumps({"surface_calibration": calibration}))
+    assert pipeline.calibration_differences(tmp_path)[1] == (
+        f"piano.mri.FINGER_SURFACE_TRUST_MM = 3.0 (now {mri.FINGER_SURFACE_TRUST_MM})"
+    )

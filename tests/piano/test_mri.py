@@ -374,5 +374,11 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert err_before.max() > 20.0  # the index fingertip
     assert err.mean() < 1.5 and err.max() < 4.0
     assert result.extras["bone_surface_mm"] < 1.5
+    # Every finger sits on its bones: none is reported uncertain; the JSON says so per finger.
+    assert result.extras["fingers_uncertain"] == []
+    record = mri.result_to_json(result, model)
+    assert list(record["finger_surface_mm"]) == ["thumb", "index", "middle", "ring", "little"]
+    assert max(record["finger_surface_mm"].values()) < mri.FINGER_SURFACE_TRUST_MM
+    assert record["fingers_uncertain"] == []
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)

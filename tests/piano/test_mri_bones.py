@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from piano.anatomy import angles_to_theta, theta_to_angles
 from piano.fitting import Fitter
@@ -214,3 +215,33 @@ def test_parts_keep_a_finger_off_its_neighbours_bones(model, demo_poses, bone_fi
     err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
     assert err.mean() < 1.0 and err.max() < 3.0
     assert result.surface_mm < 1.2 and result.coverage > 0.95
+
+
+def test_fingers_the_mask_does_not_show_are_reported_uncertain(model, demo_poses, bone_fit) -> None:
+    """A finger with no bone under it in the mask (the bone net missed it) sits far from the mask's
+    boundaries and is reported uncertain; a finger outside the field of view has no surface distance and is
+    uncertain too; the fingers the mask shows are not."""
+    from piano.model import FINGER_NAMES
+    from piano.mri import FINGER_SURFACE_TRUST_MM, finger_quality
+
+    theta, beta, trans = demo_poses[3].copy(), np.zeros(10), np.zeros(3)
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    verts = out.vertices[0]
+    shape, affine = map_grid(verts)
+    labels = rasterize_bones(model, verts, shape, affine)
+    finger = np.array([0] + [model.finger_of_bone(b) for b in range(N_BONES)])[labels]
+    # The field of view leaves out every voxel within 5 mm of the thumb's bones.
+    vertex_finger = np.array([model.finger_of_bone(int(b)) for b in model.vertex_bone])
+    centres = np.stack(np.meshgrid(*(np.arange(n) for n in shape), indexing="ij"), -1).reshape(-1, 3)
+    dist, _ = cKDTree(verts[vertex_finger == 1]).query(centres * SPACING_MM + affine[:3, 3])
+    fov = (dist > 5.0).reshape(shape)
+    mask = (labels > 0) & (finger != 4) & fov  # the ring finger's bones missing from the mask
+    result = bone_fit.fit(BoneMap(mask.astype(np.float32), affine, fov), theta, beta, trans, False)
+    surface = dict(zip(FINGER_NAMES, result.finger_surface_mm, strict=True))
+    assert np.isnan(surface["thumb"])
+    assert max(surface["index"], surface["middle"], surface["little"]) < 1.0
+    assert surface["ring"] > FINGER_SURFACE_TRUST_MM
+    quality = finger_quality(result, trusted=True)
+    assert quality["fingers_uncertain"] == ["thumb", "ring"]
+    assert quality["finger_surface_mm"]["thumb"] is None and quality["finger_surface_mm"]["index"] < 1.0
+    assert finger_quality(result, trusted=False)["fingers_uncertain"] == list(FINGER_NAMES)

@@ -54,6 +54,11 @@ def test_mri_upload(http, readiness, model, hand_volume):
     assert np.abs(joints - layer_joints(model, hand)).max() < 1e-3
     # Joints in the input's world, where the hand is (the encoder's accuracy is the MRI pipeline's own test).
     assert np.linalg.norm(joints.mean(axis=0) - sample.joints_world.mean(axis=0)) < 50.0
+    # Which fingers not to rely on, with each finger's distance from the bone net's boundaries.
+    fingers = ["thumb", "index", "middle", "ring", "little"]
+    if readiness.get("models", {}).get("mri_bonenet", {}).get("sha256") or "bone_surface_mm" in hand["extras"]:
+        assert list(hand["extras"]["finger_surface_mm"]) == fingers
+        assert set(hand["extras"]["fingers_uncertain"]) <= set(fingers)
     labels = http.get(hand["labels_url"])
     assert labels.status_code == 200
     img = nib.Nifti1Image.from_bytes(gzip.decompress(labels.content))
