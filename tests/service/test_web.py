@@ -141,9 +141,18 @@ def test_mri_upload_shows_bones_slices_and_downloads(server, readiness, page, mr
     assert _bone_pixels(_canvas_pixels(page, "#canvas3d")) > 2000
     labelled = [_bone_pixels(_canvas_pixels(page, f"#slice-{a}")) for a in range(3)]
     assert min(labelled) > 20, labelled  # every slice through the cursor shows label colours
-    _, lab = _check_downloads(page, server.url, ".nii.gz")
+    result, lab = _check_downloads(page, server.url, ".nii.gz")
     labels = nib.Nifti1Image.from_bytes(gzip.decompress(lab))
     assert labels.shape == nib.load(mri_file).shape
+    # The fingers the result says not to rely on are named in the summary and marked in the bone toggles.
+    uncertain = result["hands"][0]["extras"]["fingers_uncertain"]
+    shown = page.evaluate(
+        "[...document.querySelectorAll('#hand-info dt')].filter(e => e.textContent === 'uncertain fingers')"
+        ".map(e => e.nextElementSibling.textContent)"
+    )
+    assert shown == [", ".join(uncertain) or "none"]
+    marked = page.eval_on_selector_all(".finger.uncertain", "els => els.map(e => e.textContent.trim().split(' ')[0])")
+    assert sorted(marked) == sorted(uncertain)
     assert set(np.unique(np.asarray(labels.dataobj))) <= set(range(21))
     # toggling a finger hides its bones
     before = _bone_pixels(_canvas_pixels(page, "#canvas3d"))

@@ -36,7 +36,14 @@ $("show-joints").addEventListener("change", (e) => view.setJointsVisible(e.targe
 $("show-names").addEventListener("change", (e) => view.setNamesVisible(e.target.checked));
 $("opacity").addEventListener("input", (e) => slices.setOpacity(Number(e.target.value) / 100));
 
-function buildToggles(bones) {
+// MRI results list the fingers not to rely on (extras.fingers_uncertain: outside the field of view, or not
+// sitting on the bone net's bones); the page says so beside the finger and in the summary.
+function uncertainFingers(hand) {
+  const list = hand.extras?.fingers_uncertain;
+  return Array.isArray(list) ? list : null;
+}
+
+function buildToggles(bones, uncertain) {
   const box = $("bone-toggles");
   box.replaceChildren(Object.assign(document.createElement("legend"), { textContent: "Show bones" }));
   const byFinger = new Map();
@@ -51,6 +58,11 @@ function buildToggles(bones) {
     const all = Object.assign(document.createElement("input"), { type: "checkbox", checked: true });
     all.dataset.finger = String(finger);
     head.append(all, ` ${FINGERS[finger]}`);
+    if (uncertain?.includes(FINGERS[finger])) {
+      head.classList.add("uncertain");
+      head.title = "the fit of this finger is uncertain: do not rely on it";
+      head.append(" (uncertain)");
+    }
     box.append(head);
     const boxes = list.map((bone) => {
       const label = document.createElement("label");
@@ -81,6 +93,8 @@ function showInfo(doc, hand) {
     ["frame", hand.frame],
     ["total time", `${Math.round(Object.values(doc.timings_ms || {}).reduce((a, b) => Math.max(a, b), 0))} ms`],
   ];
+  const uncertain = uncertainFingers(hand);
+  if (uncertain) rows.push(["uncertain fingers", uncertain.length ? uncertain.join(", ") : "none"]);
   for (const [k, v] of rows) info.append(Object.assign(document.createElement("dt"), { textContent: k }),
     Object.assign(document.createElement("dd"), { textContent: v }));
 }
@@ -137,7 +151,7 @@ async function handle(file) {
     const hand = doc.hands[0];
     setProgress(1, `Loading the bones …`);
     const bones = await view.load(await fetchBytes(hand.mesh_url, apiKey), hand.frame);
-    buildToggles(bones);
+    buildToggles(bones, uncertainFingers(hand));
     showInfo(doc, hand);
     setDownloads(doc, hand);
     $("slices-empty").hidden = true;
