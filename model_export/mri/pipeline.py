@@ -40,7 +40,7 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("no-hand-calibration", "model_export.mri.evaluate", "--calibrate"),
     ("bonenet", "model_export.mri.bonenet", f"--out {BONENET_RUN} --steps 3000 --width 8 --export {EXPORT}"),
     ("bone-calibration", "model_export.mri.evaluate", "--calibrate-bones 32"),
-    ("evaluation", "model_export.mri.evaluate", f"--n 24 --run-dir {RUN}"),
+    ("evaluation", "model_export.mri.evaluate", f"--n 64 --run-dir {RUN}"),
 )  # fmt: skip
 
 
