@@ -81,14 +81,10 @@ class BoneNet(nn.Module):
         """Start from an exported bone net (its ONNX file, batch norms folded into the convolutions): each
         convolution takes the folded weights, its batch norm becomes the identity plus the folded bias, kept
         in eval mode (:meth:`train`), so the net starts as exactly the exported function."""
-        import onnx
-        from onnx import numpy_helper
-
-        weights = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
-        fused = [v for k, v in weights.items() if k.startswith("onnx::Conv")]
+        weights, fused = exported_weights(path)
         pairs = [(m[0], m[1]) for m in self.modules() if isinstance(m, nn.Sequential) and isinstance(m[0], nn.Conv3d)]
         with torch.no_grad():
-            for (conv, norm), w, b in zip(pairs, fused[0::2], fused[1::2], strict=True):
+            for (conv, norm), (w, b) in zip(pairs, fused, strict=True):
                 conv.weight.copy_(torch.from_numpy(np.array(w)))
                 norm.running_mean.zero_()
                 norm.running_var.fill_(1.0 - norm.eps)
@@ -107,6 +103,17 @@ class BoneNet(nn.Module):
         y1 = self.dec1(torch.cat([torch.relu(self.up2(x2)), x1], dim=1))
         y0 = self.dec0(torch.cat([torch.relu(self.up1(y1)), x0], dim=1))
         return self.head(y0)
+
+
+def exported_weights(path: str | Path) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """The initializers of an exported bone net (ONNX) by name, and its 3x3x3 convolutions' (weight, bias)
+    with their batch norms folded in, in graph order (the order of :class:`BoneNet`'s convolutions)."""
+    import onnx
+    from onnx import numpy_helper
+
+    weights = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+    fused = [v for k, v in weights.items() if k.startswith("onnx::Conv")]
+    return weights, list(zip(fused[0::2], fused[1::2], strict=True))
 
 
 def make_sample(seed: int, random_contrast_prob: float | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -174,7 +174,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
     bone_fit = BoneFit(model, fitter)
-    joint_finger = np.array([model.finger_of_joint(j) for j in range(N_JOINTS)])
+    joint_finger = _joint_fingers(model)
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
     # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
     saved = mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM
@@ -270,8 +270,13 @@ def joint_uncertain(model: PianoModel, hand) -> list[bool] | None:
     uncertain = hand.extras.get("fingers_uncertain")
     if uncertain is None:
         return None
-    fingers = [model.finger_of_joint(j) for j in range(N_JOINTS)]
-    return [FINGER_NAMES[f - 1] in uncertain if f else len(uncertain) == len(FINGER_NAMES) for f in fingers]
+    all_five = len(uncertain) == len(FINGER_NAMES)
+    return [bool(FINGER_NAMES[f - 1] in uncertain if f else all_five) for f in _joint_fingers(model)]
+
+
+def _joint_fingers(model: PianoModel) -> np.ndarray:
+    """``[25]`` :meth:`PianoModel.finger_of_joint` of each joint."""
+    return np.array([model.finger_of_joint(j) for j in range(N_JOINTS)])
 
 
 def summarise(rows: list[dict]) -> dict:

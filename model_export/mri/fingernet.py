@@ -150,13 +150,9 @@ class FingerNet(nn.Module):
         """Start from the bone net's weights (its ONNX file): same image filters, the prior's input weights
         zero, hand bone at the bone net's logit and forearm :data:`FOREARM_START` below it (the forearm is the
         rarer class, and the pipeline reads the hand alone), the parts from the blurred prior alone."""
-        import onnx
-        from onnx import numpy_helper
-
-        weights = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
-        fused = [v for k, v in weights.items() if k.startswith("onnx::Conv")]
+        weights, fused = bonenet.exported_weights(path)
         with torch.no_grad():
-            for conv, w, b in zip(self.convs(), fused[0::2], fused[1::2], strict=True):
+            for conv, (w, b) in zip(self.convs(), fused, strict=True):
                 conv.weight.zero_()
                 conv.weight[:, : w.shape[1]] = torch.from_numpy(w)
                 conv.bias.copy_(torch.from_numpy(b))
