@@ -1,19 +1,17 @@
-"""Refinement of an MRI estimate on the image: PIANO fitted to the bone net's bone mask on a 2 mm grid.
+"""PIANO fitted to a bone map on a 2 mm grid: each bone's surface on the boundary of its labelled bones.
 
-The encoder (:mod:`piano.mri`) places the hand to about a centimetre, a finger to a few; bones are narrower
-than that. The bone net (``models/mri/bonenet.onnx``, :mod:`model_export.mri.bonenet`) answers a local
-question on a grid fine enough for finger bones: which voxels are bone. The finger net
-(``models/mri/fingernet.onnx``, :mod:`model_export.mri.fingernet`) also says which part (carpus, thumb ..
-little finger) each bone voxel belongs to; with its :attr:`BoneMap.parts` every term below is taken per part
-(a finger's vertices against its own part's boundary only), which keeps a finger off its neighbour's bones,
-and the search includes the metacarpals. This module moves PIANO so its bone surfaces lie on the mask:
+The bone net (``models/mri/bonenet.onnx``, :mod:`model_export.mri.bonenet`) answers a local question on a
+grid fine enough for finger bones: which voxels are bone. The bone identity net (:mod:`piano.mri_geometry`)
+says which bone each of them is; with a map's :attr:`BoneMap.parts` every term below is taken per part (a
+bone's vertices against its own part's boundary only), which keeps a finger off its neighbour's bones, and
+the search includes the metacarpals. This module moves PIANO so its bone surfaces lie on the map:
 
 * **surface term**: every (sampled) PIANO vertex should sit on the mask's boundary, i.e. at signed distance 0
   (a distance field, so no correspondences and a smooth objective; clipped at :data:`SDF_CLIP_MM` so a
   finger the mask does not show pulls no harder than a little);
 * **coverage term**: every mask boundary voxel near the hand should have a PIANO vertex on it (nearest-vertex
   correspondences, refreshed each round); without it the surface term is content with two fingers on one;
-* **finger search**: a finger the encoder bent the wrong way is beyond any local fit's reach, so before the
+* **finger search**: a finger the start bent the wrong way is beyond any local fit's reach, so before the
   rounds in :data:`SEARCH_ROUNDS` each finger's bones are searched on a grid of flexion/abduction angles,
   proximal bone first (a beam of :data:`BEAM`); on a mask without parts, bone that the other bones already
   explain counts as a miss.
@@ -23,7 +21,7 @@ the start). The solver's Jacobian of the data term is its linearisation (exact d
 points, times the trilinear distance field's own gradient), not differences of distance samples: that
 skips 70-odd resamplings of the field per iteration. Voxels outside the scan's field of view carry no
 evidence: there the fit's distance field is 0 and the FOV's edge is no bone surface, so cut-off bones keep
-the encoder's estimate.
+their start.
 
 Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
 result (the world, or the world with x negated for a left hand, as in :mod:`piano.mri`).
@@ -72,7 +70,7 @@ SEARCH_GAIN = 0.8
 PENALTY_DILATION = 3
 # Fingers by bone id (thumb: met1, pro1, dis1; fingers: pro, int, dis; the metacarpals move with the palm).
 FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
-N_PARTS = 6  # the finger net's hand parts: the carpus and five fingers (metacarpals with their finger)
+N_PARTS = 6  # parts by finger: the carpus and five fingers (metacarpals with their finger)
 PRIOR_BLUR, PRIOR_BOX = 3, 5
 
 
@@ -153,7 +151,7 @@ def _boundary_distance(mask: np.ndarray, fov: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MaskFields:
-    """What a fit needs of a mask, per part (the whole mask as one part, or the finger net's parts): ``sdf
+    """What a fit needs of a mask, per part (the whole mask as one part, or the map's parts): ``sdf
     [P, X, Y, Z]`` (:meth:`BoneMap.signed_distance`), ``search [P, X, Y, Z]`` (:meth:`BoneMap.boundary_distance`)
     and ``edges`` (per part, the world positions of its boundary voxels, :meth:`BoneMap.edge`)."""
 
@@ -166,13 +164,21 @@ class MaskFields:
 class BoneMap:
     """The bone net's answer on a world-aligned grid: ``prob`` (hand bone probability), ``affine`` (voxel ->
     world mm, axes world-aligned, spacing :data:`SPACING_MM`), ``fov`` (voxel inside the scan) and, from the
-    finger net, ``parts`` (per voxel the likeliest hand part: 0 carpus, 1 thumb .. 5 little finger, as
-    :meth:`PianoModel.finger_of_bone`; ``None`` from the bone net, which does not tell the bones apart)."""
+    bone identity net, ``parts`` (per voxel its part: by default 0 carpus, 1 thumb .. 5 little finger, as
+    :meth:`PianoModel.finger_of_bone`, or any grouping ``part_of_bone`` names; ``None`` from the bone net
+    alone, which does not tell the bones apart)."""
 
     prob: np.ndarray
     affine: np.ndarray
     fov: np.ndarray
     parts: np.ndarray | None = None
+    part_of_bone: np.ndarray | None = None  # [20] each bone's part in ``parts`` (default: its finger)
+
+    def bone_parts(self, model: PianoModel) -> np.ndarray:
+        """``[20]`` each bone's index into :meth:`fields` (all 0 without :attr:`parts`)."""
+        if self.parts is None:
+            return np.zeros(N_BONES, int)
+        return part_of_bone(model) if self.part_of_bone is None else np.asarray(self.part_of_bone, int)
 
     @classmethod
     def fov_of(cls, volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
@@ -225,7 +231,7 @@ class BoneMap:
         if self.parts is None:
             edge = np.argwhere(self.edge(mask)) * SPACING_MM + self.origin
             return MaskFields(self.signed_distance(mask)[None], self.boundary_distance(mask)[None], [edge])
-        n = N_PARTS
+        n = N_PARTS if self.part_of_bone is None else int(np.max(self.part_of_bone)) + 1
         sdf = np.full((n, *mask.shape), SDF_CLIP_MM, np.float32)
         search = np.full((n, *mask.shape), SDF_CLIP_MM, np.float32)
         sdf[:, ~self.fov] = 0.0
@@ -299,9 +305,14 @@ class PosedPoints:
     joint, turned by the bone's world rotation and carried to the bone's posed joint (from a joints-only
     pass of the layer, which also applies ``trans``)."""
 
-    def __init__(self, model: PianoModel, fitter: Fitter, index: np.ndarray, like: PosedPoints | None = None) -> None:
+    def __init__(
+        self, model: PianoModel, fitter: Fitter, index: np.ndarray, like: PosedPoints | None = None,
+        rest: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:  # fmt: skip
         """``like``: another instance for the same model to take the joint tables from (they do not depend on
-        ``index``)."""
+        ``index``). ``rest``: other points to pose instead of the vertices ``index`` names, each moving with the
+        bone of its vertex: rest positions ``[S, 3]`` and shape displacements ``[n_shape, S, 3]``, in the order
+        of ``index`` sorted by bone."""
         n = fitter.n_shape
         self.layer = fitter.layer
         bone_of = np.asarray(model.vertex_bone)
@@ -313,6 +324,8 @@ class PosedPoints:
         self.bone_joint = np.asarray(model.bone_joint)
         self.rest = model.template[self.index].ravel()  # [S * 3]
         self.rest_shape = model.shape_basis[:n, self.index].reshape(n, -1)  # [n, S * 3]
+        if rest is not None:
+            self.rest, self.rest_shape = np.ravel(rest[0]), np.reshape(rest[1][:n], (n, -1))
         self.bone = bones  # [S] bone of each point
         if like is not None:
             self.joint_rest, self.joint_shape = like.joint_rest, like.joint_shape
@@ -397,9 +410,9 @@ class BoneFit:
         self.vertex_finger = self.bone_part[vertex_bone]
 
     def point_parts(self, bones: BoneMap) -> np.ndarray:
-        """The part (index into :class:`MaskFields`) of each of :attr:`points`: its finger with the finger net's
+        """The part (index into :class:`MaskFields`) of each of :attr:`points`: its part with the map's
         parts, 0 (the whole mask) otherwise."""
-        return self.bone_part[self.points.bone] if bones.parts is not None else np.zeros(len(self.points.bone), int)
+        return bones.bone_parts(self.model)[self.points.bone]
 
     def fit(
         self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool
@@ -457,7 +470,7 @@ class BoneFit:
 
     def _quality(self, bones: BoneMap, fields: MaskFields, fit: FitResult, sign: np.ndarray) -> BoneFitResult:
         world = fit.vertices * sign
-        parts = self.bone_part[np.asarray(self.model.vertex_bone)] if bones.parts is not None else 0
+        parts = bones.bone_parts(self.model)[np.asarray(self.model.vertex_bone)]
         visible = bones.sample(bones.fov.astype(np.float32), world) > 0.5
         sdf = np.abs(bones.sample(fields.sdf, world, parts))
         surface = float(sdf[visible].mean()) if visible.any() else float("inf")
@@ -476,15 +489,15 @@ class BoneFit:
     ) -> np.ndarray:  # fmt: skip
         """Theta with each finger replaced by the best of a beam search over its bones' angles (or kept).
 
-        With the finger net's parts each finger is scored on its own part's boundary distance; on the bone
+        With the map's parts each bone is scored on its own part's boundary distance; on the bone
         net's single mask, bone that the other (current) bones explain costs as much as a miss."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
         labels = None
+        bone_parts = bones.bone_parts(self.model)
         for finger in FINGERS:
-            if bones.parts is not None:
-                free = fields.search[self.bone_part[finger[0]]]
-            else:
+            free = None  # with parts, each bone is scored on its own part's field
+            if bones.parts is None:
                 if labels is None:  # the current bones (again after a finger changed)
                     world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
                     labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
@@ -500,14 +513,16 @@ class BoneFit:
                         a = a0.copy()
                         a[bone - 1, :2] = f, b
                         candidates.append((cost, a))
+                field = fields.search[bone_parts[bone]] if free is None else free
                 costs = np.array([c for c, _ in candidates]) + self._bone_cost(
-                    bones, free, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
+                    bones, field, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
                 )
                 beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
             current = sum(
-                float(self._bone_cost(bones, free, angles[None], theta[0], beta, trans, sign, b)[0])
+                float(self._bone_cost(bones, fields.search[bone_parts[b]] if free is None else free, angles[None],
+                                      theta[0], beta, trans, sign, b)[0])
                 for b, _, _ in levels
-            )
+            )  # fmt: skip
             if beam[0][0] < SEARCH_GAIN * current:
                 angles, labels = beam[0][1], None
         return angles_to_theta(frames, angles, theta[0])

@@ -116,26 +116,31 @@ def exported_weights(path: str | Path) -> tuple[dict[str, np.ndarray], list[tupl
     return weights, list(zip(fused[0::2], fused[1::2], strict=True))
 
 
-def make_sample(seed: int, random_contrast_prob: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def make_sample(
+    seed: int, random_contrast_prob: float | None = None, ranges: str = "training"
+) -> tuple[np.ndarray, np.ndarray]:
     """(normalised image, bone mask) ``[PATCH]^3`` of synthetic scan ``seed``: a 2 mm grid whose centre lies
     up to ~3 cm from the hand's (so patches show every part of the hand, and its edges).
 
-    ``random_contrast_prob`` overrides the training ranges' share of SynthSeg-style free tissue intensities
-    (:attr:`model_export.synth.config.Ranges.random_contrast_prob`; ``None``: the generator's own).
+    ``ranges``: ``"training"`` (the generator's training ranges) or ``"full"``
+    (:data:`model_export.synth.config.FULL_CONTRASTS`: every contrast family, free intensities in most
+    samples, thin to very thick envelopes); ``random_contrast_prob`` overrides their share of SynthSeg-style
+    free tissue intensities (:attr:`model_export.synth.config.Ranges.random_contrast_prob`; ``None``: theirs).
 
     The mask holds the distal radius and ulna too: they look like bone, and telling them from the carpus is
     the fit's job (it only looks near the estimated hand), not a voxel classifier's."""
     from model_export.synth import SynthConfig, generate_sample
-    from model_export.synth.config import TRAINING
+    from model_export.synth.config import FULL_CONTRASTS, TRAINING
     from model_export.synth.forearm import rasterize_capsules
     from model_export.synth.scanner import Grid
 
-    ranges = None
+    family = {"training": TRAINING, "full": FULL_CONTRASTS}[ranges]
+    chosen = None if family is TRAINING else family
     if random_contrast_prob is not None:
-        ranges = dataclasses.replace(TRAINING, random_contrast_prob=random_contrast_prob)
+        chosen = dataclasses.replace(family, random_contrast_prob=random_contrast_prob)
     cfg = SynthConfig(
         grid="training", train_spacing_mm=SPACING_MM, train_shape=(PATCH,) * 3, train_center_jitter_mm=20.0,
-        ranges_override=ranges,
+        ranges_override=chosen,
     )  # fmt: skip
     s = generate_sample(seed, cfg)
     labels = s.labels.copy()
@@ -159,9 +164,11 @@ class _Stream(torch.utils.data.IterableDataset):
             seed += 1
 
 
-def sample_tensors(seed: int, random_contrast_prob: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_tensors(
+    seed: int, random_contrast_prob: float | None = None, ranges: str = "training"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`make_sample` as training tensors: (image ``[1, P, P, P]``, mask ``[1, P, P, P]``)."""
-    image, mask = make_sample(seed, random_contrast_prob)
+    image, mask = make_sample(seed, random_contrast_prob, ranges)
     return torch.from_numpy(image[None]), torch.from_numpy(mask[None])
 
 
@@ -192,7 +199,7 @@ def train(args: argparse.Namespace) -> Path:
     net = BoneNet(args.width)
     if args.init:
         net.init_from_onnx(args.init)
-    tensors = functools.partial(sample_tensors, random_contrast_prob=args.random_contrast_prob)
+    tensors = functools.partial(sample_tensors, random_contrast_prob=args.random_contrast_prob, ranges=args.ranges)
     val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
     return train_patches(net, args, tensors, loss_fn, validate, val, SEED_BASE, "bonenet",
                          validate_at_start=bool(args.init))  # fmt: skip
@@ -322,6 +329,10 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="share of samples with free (SynthSeg-style) tissue intensities; default: the generator's",
     )
+    p.add_argument(
+        "--ranges", choices=("training", "full"), default="training",
+        help="the generator's training ranges, or every contrast family and envelope (FULL_CONTRASTS)",
+    )  # fmt: skip
     p.add_argument("--export", default=None, help="folder to write bonenet.onnx and bonenet.json into")
     return p
 

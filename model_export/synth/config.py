@@ -13,6 +13,7 @@ corresponding training range, so a model trained on the first family is tested o
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
@@ -35,6 +36,7 @@ class Ranges:
     bias: tuple[float, float]  # amplitude of the log bias field
     contrasts: tuple[str, ...]  # contrast families drawn from (see tissue.CONTRASTS)
     random_contrast_prob: float  # SynthSeg-style: tissue intensities drawn freely in [0, 1]
+    envelope_scale: tuple[float, float]  # soft-tissue envelope radius factor (thin to very thick hands)
     pose_spread: float  # joint-limit boxes scaled about their centres by this factor
     beta_limit: tuple[float, ...]  # |beta_k| bound per component (uniform in [-b, b])
     beta0_min: float  # |beta0| lower bound (0 in training; > training bound in the shifted set)
@@ -48,9 +50,21 @@ TRAINING = Ranges(
     bias=(0.0, 0.35),
     contrasts=("t1",),
     random_contrast_prob=0.15,
+    envelope_scale=(0.8, 1.25),
     pose_spread=1.0,
     beta_limit=SHAPE_LIMIT,
     beta0_min=0.0,
+)
+
+# Every contrast family (T1, PD-like, T2-like, fat-suppressed, low-contrast T1) and SynthSeg-style free
+# intensities in most samples, with soft-tissue envelopes from thin to very thick (about 2-15 mm around the
+# bones): a hospital sends T1, PD and T2 hands alike. The bone net is trained on these for contrast-agnostic
+# evidence (``python -m model_export.mri.bonenet --ranges full``); the encoder's training ranges stay T1.
+FULL_CONTRASTS = dataclasses.replace(
+    TRAINING,
+    contrasts=("t1", "pd", "t2", "fatsat", "t1_low"),
+    random_contrast_prob=0.6,
+    envelope_scale=(0.45, 1.8),
 )
 
 SHIFTED = Ranges(
@@ -61,6 +75,7 @@ SHIFTED = Ranges(
     bias=(0.35, 0.6),
     contrasts=("fatsat", "pd", "t1_low"),
     random_contrast_prob=0.0,
+    envelope_scale=(0.8, 1.25),
     pose_spread=1.3,
     beta_limit=(700.0, 420.0, 280.0, 280.0, 280.0, 280.0, 280.0, 280.0, 280.0, 280.0),
     beta0_min=500.0,

@@ -252,9 +252,11 @@ def generate_sample(seed: int, cfg: SynthConfig | None = None, model_path: str |
     # The image is (soft image) + (bone image - inner soft level) on bone voxels; both are linear in what
     # the scanner does next, so each grid is resampled to the output on its own.
     psf_margin = 3.0 * float(acq.psf_fwhm_mm.max()) / 2.3548
-    soft = _render_grid(acq, bounds, extent, coarse, scanner.ENVELOPE_MARGIN_MM + psf_margin + 2 * coarse)
-    hard = _render_grid(acq, bounds, extent, fine, psf_margin + 3 * fine)
     params = tissue.sample_tissue(r_tissue, ranges)
+    # Thick envelopes need room (up to 1.25x the margin covers itself, as generator 1.2.0 had it).
+    envelope_mm = scanner.ENVELOPE_MARGIN_MM * max(1.0, params.radius_scale / 1.25)
+    soft = _render_grid(acq, bounds, extent, coarse, envelope_mm + psf_margin + 2 * coarse)
+    hard = _render_grid(acq, bounds, extent, fine, psf_margin + 3 * fine)
     palm_ext = np.concatenate([palm_world, palm_world[[0, 0]]])
     labels_soft = rasterize_bones(ctx.model, verts_world, soft.shape, soft.affine)
     forearm.rasterize_capsules(labels_soft, soft, capsules)

@@ -12,7 +12,7 @@ over the whole hand (soft tissue needs less detail and a distance transform ther
   Inside it: tendons (a thin dark band palmar and dorsal of metacarpals and phalanges), muscle/tendon
   (inner part), subcutaneous fat (outer part), skin (the outermost mm). Outside: air/background.
 
-Intensities: one mean per class from a contrast family (T1 in training: cortex and tendon dark, marrow and
+Intensities: one mean per class from a contrast family (T1: cortex and tendon dark, marrow and
 fat bright) or, SynthSeg-style, drawn freely; a smooth multiplicative texture per class.
 """
 
@@ -35,7 +35,7 @@ CONTRASTS: dict[str, dict[str, tuple[float, float]]] = {
         "background": (0.0, 0.04), "cortex": (0.02, 0.15), "marrow": (0.6, 0.95), "tendon": (0.02, 0.15),
         "muscle": (0.2, 0.45), "fat": (0.7, 1.0), "skin": (0.3, 0.6), "support": (0.05, 0.5),
     },
-    # Shifted-only families.
+    # Other weightings: the shifted set draws from fatsat, pd and t1_low; config.FULL_CONTRASTS from all.
     "fatsat": {
         "background": (0.0, 0.04), "cortex": (0.02, 0.1), "marrow": (0.1, 0.25), "tendon": (0.02, 0.1),
         "muscle": (0.3, 0.45), "fat": (0.08, 0.2), "skin": (0.35, 0.6), "support": (0.05, 0.4),
@@ -43,6 +43,10 @@ CONTRASTS: dict[str, dict[str, tuple[float, float]]] = {
     "pd": {
         "background": (0.0, 0.04), "cortex": (0.02, 0.12), "marrow": (0.7, 0.9), "tendon": (0.05, 0.15),
         "muscle": (0.45, 0.6), "fat": (0.75, 1.0), "skin": (0.5, 0.7), "support": (0.05, 0.5),
+    },
+    "t2": {  # fast spin echo T2: fat stays fairly bright, muscle dark, fluid-rich tendon sheaths brighter
+        "background": (0.0, 0.04), "cortex": (0.02, 0.1), "marrow": (0.45, 0.75), "tendon": (0.05, 0.2),
+        "muscle": (0.12, 0.3), "fat": (0.55, 0.85), "skin": (0.3, 0.55), "support": (0.05, 0.5),
     },
     "t1_low": {
         "background": (0.0, 0.04), "cortex": (0.15, 0.3), "marrow": (0.45, 0.6), "tendon": (0.1, 0.2),
@@ -107,7 +111,7 @@ def sample_tissue(rng: np.random.Generator, ranges: Ranges) -> TissueParams:
         tendon_mm=float(rng.uniform(1.2, 2.5)),
         skin_mm=float(rng.uniform(0.7, 1.5)),
         muscle_fraction=float(rng.uniform(0.3, 0.65)),
-        radius_scale=float(rng.uniform(0.8, 1.25)),
+        radius_scale=float(rng.uniform(*ranges.envelope_scale)),
         palmar=float(rng.uniform(0.3, 0.9)),
         dorsal=float(rng.uniform(0.1, 0.35)),
     )

@@ -1,0 +1,68 @@
+"""The bone identity net (seconds): its synthesised bone maps, a smoke training, the ONNX export and how the
+evidence pipeline loads it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_export.mri import boneid, bonenet  # noqa: E402
+from piano import mri_evidence  # noqa: E402
+from piano.mri_geometry import FOREARM_CLASS, N_CLASSES, VIEW_VOXELS  # noqa: E402
+
+
+def test_synthesised_maps_are_deterministic_views_with_every_kind_of_bone() -> None:
+    x, y = boneid.synthesize(boneid.SEED_BASE + 1)
+    x2, y2 = boneid.synthesize(boneid.SEED_BASE + 1)
+    np.testing.assert_array_equal(x, x2)
+    np.testing.assert_array_equal(y, y2)
+    n = VIEW_VOXELS // 2
+    assert x.shape == (2, n, n, n) and x.dtype == np.float32 and y.shape == (n, n, n)
+    assert x.min() >= 0.0 and x.max() <= 1.0 and np.all(x[1] >= x[0])  # mean and maximum of each block
+    seen = set()
+    for seed in range(boneid.SEED_BASE, boneid.SEED_BASE + 4):
+        _, y = boneid.synthesize(seed)
+        seen |= set(np.unique(y).tolist())
+        assert len(set(np.unique(y).tolist()) & set(range(1, 21))) >= 15  # most bones in every view
+    assert FOREARM_CLASS in seen and seen <= set(range(N_CLASSES))
+
+
+def test_block_labels_take_the_most_frequent_bone() -> None:
+    labels = np.zeros((4, 4, 2), np.uint8)
+    labels[0, 0, 0] = 5
+    labels[0:2, 1, :] = 7  # 4 of block (0, 0, 0)'s voxels: 7 wins over 5
+    labels[2, 2, 0] = FOREARM_CLASS
+    out = boneid.block_labels(labels)
+    assert out.shape == (2, 2, 1)
+    assert out[0, 0, 0] == 7 and out[1, 1, 0] == FOREARM_CLASS and out[0, 1, 0] == 0
+
+
+def test_smoke_training_exports_a_net_the_pipeline_loads(tmp_path) -> None:
+    run = tmp_path / "run"
+    args = boneid.parser().parse_args(
+        ["--out", str(run), "--steps", "2", "--batch", "1", "--width", "4", "--workers", "0", "--log-every", "1",
+         "--val-every", "2", "--val-samples", "1"]
+    )  # fmt: skip
+    net = boneid.BoneIdNet(args.width)
+    val = [boneid.synthesize(boneid.VAL_SEED)]
+    checkpoint = bonenet.train_patches(net, args, boneid.sample_tensors, boneid.loss_fn, boneid.validate, val,
+                                       boneid.SEED_BASE, "boneid")  # fmt: skip
+    record = json.loads((run / "val.jsonl").read_text().splitlines()[-1])
+    assert 0.0 <= record["bone_accuracy"] <= record["finger_accuracy"] <= 1.0
+    onnx_path = boneid.export(checkpoint, tmp_path / "export", command="smoke")
+    manifest = json.loads((tmp_path / "export" / "boneid.json").read_text())
+    assert manifest["spacing_mm"] == 4.0 and manifest["steps"] == 2 and len(manifest["sha256"]) == 64
+    onnx_net = mri_evidence.load_network(onnx_path)
+    x = np.random.default_rng(0).random((1, 2, 16, 32, 16), dtype=np.float32)  # any size divisible by 8
+    got = onnx_net({"bones": x})["logits"]
+    assert got.shape == (1, N_CLASSES, 16, 32, 16)
+    state = torch.load(checkpoint, weights_only=False)
+    torch_net = boneid.BoneIdNet(state["width"])
+    torch_net.load_state_dict(state["net"])
+    torch_net.eval()
+    with torch.no_grad():
+        np.testing.assert_allclose(got, torch_net(torch.from_numpy(x)).numpy(), atol=1e-4)
