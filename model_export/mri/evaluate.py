@@ -1,9 +1,11 @@
 """Evaluate the committed MRI pipeline on held-out synthetic scans: ``python -m model_export.mri.evaluate``.
 
-Two sets, both from seeds never used in training (training items use seeds ``0 .. items-1``, validation
+Three sets, all from seeds never used in training (training items use seeds ``0 .. items-1``, validation
 ``1_000_003 + i``): *held-out* (training ranges, scanner grids: oblique, anisotropic, int16) from seed
-5_000_000 and *shifted* (contrasts, noise, resolutions, poses and shapes outside the training ranges,
-:data:`model_export.synth.SHIFTED`) from seed 6_000_000. Every scan goes through the whole pipeline,
+5_000_000, *shifted* (contrasts, noise, resolutions, poses and shapes outside the training ranges,
+:data:`model_export.synth.SHIFTED`) from seed 6_000_000, and *independent*: scans of a second generator
+written for evaluation only (:mod:`model_export.evalsynth`; no training or tuning run uses it) from seed
+9_000_000. Every scan goes through the whole pipeline,
 :func:`piano.mri.predict` (hand finding, crop, encoder via onnxruntime, decoding), and the predicted bones are
 rasterised in the scan's own grid (:func:`piano.mri.label_volume`).
 
@@ -32,16 +34,20 @@ from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, N_JOINTS, PianoModel
 from piano.mri_bones import BoneFit
 
-SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True)}
+# (first seed, shifted ranges of model_export.synth); None: the evaluation-only generator, model_export.evalsynth
+SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True), "independent": (9_000_000, None)}
 PAPER = {"joint_mm": 4.607, "pck_auc": 0.907, "dice": 0.717, "hausdorff_mm": 4.02}
 TARGETS = {
     "held-out": {"joint_mm": 2.5, "dice": 0.85, "hd95_mm": 2.5},
     "shifted": {"joint_mm": 4.0, "dice": 0.75},
+    "independent": {"joint_mm": 4.0, "dice": 0.70},
 }
 
 
-def _sample(seed: int, shifted: bool, cache: Path | None) -> dict:
+def _sample(seed: int, shifted: bool | None, cache: Path | None) -> dict:
     """The ground truth and scan of one evaluation sample (cached as .npz: generation takes seconds)."""
+    if shifted is None:
+        return _independent_sample(seed, cache)
     path = cache / f"{seed}.npz" if cache else None
     if path is not None and path.exists():
         with np.load(path) as z:
@@ -58,6 +64,24 @@ def _sample(seed: int, shifted: bool, cache: Path | None) -> dict:
         "side": np.array(s.side),
         "contrast": np.array(str(s.meta.get("contrast", ""))),
     }
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **item)
+    return item
+
+
+def _independent_sample(seed: int, cache: Path | None) -> dict:
+    """:func:`_sample` from the evaluation-only generator (never used in training; cached per its version)."""
+    from model_export.evalsynth import VERSION, generate_scan
+
+    path = cache / f"evalsynth-{VERSION}-{seed}.npz" if cache else None
+    if path is not None and path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    s = generate_scan(seed)
+    item = {"generator_version": np.array(s.meta["generator"]), "data": s.volume.data, "affine": s.volume.affine,
+            "labels": s.labels, "joints": s.joints_world, "side": np.array(s.side),
+            "contrast": np.array(s.meta["contrast"])}  # fmt: skip
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, **item)
@@ -344,7 +368,8 @@ def _figures(out: Path, results: dict, examples: list[dict], run_dir: Path | Non
     fig, ax = plt.subplots(figsize=(9, 3.5))
     x = np.arange(20)
     for k, (name, (summary, _)) in enumerate(results.items()):
-        ax.bar(x + (k - 0.5) * 0.4, summary["dice_per_bone"], width=0.4, label=name)
+        width = 0.8 / len(results)
+        ax.bar(x + (k - (len(results) - 1) / 2) * width, summary["dice_per_bone"], width=width, label=name)
     ax.set_xticks(x, model.bone_names, rotation=60)
     ax.set_ylabel("Dice")
     ax.set_ylim(0, 1)
@@ -471,6 +496,7 @@ def write_report(
         ),
         f"| pipeline time per scan, p50 (s) | {_fmt(ho['seconds_p50'])} | {_fmt(sh['seconds_p50'])} | | |",
         "",
+        *independent_section(results),
         "Definitions: joint error = Euclidean distance of the 25 PIANO joints in world mm (including joints outside "
         "a cut FOV); PCK AUC = area under the fraction-of-joints-within-t curve for t in 0..50 mm, divided by 50; "
         "Dice, Hausdorff and HD95 per bone between the predicted bones rasterised in the scan's own grid and the "
@@ -501,6 +527,7 @@ def write_report(
         + ", ".join(
             f"{set_name} {k} {'yes' if _meets(results[set_name][0], k, v) else 'no'}"
             for set_name, t in TARGETS.items()
+            if set_name in results
             for k, v in t.items()
         ),
         "",
@@ -510,6 +537,53 @@ def write_report(
     path = out / "mri_eval.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def independent_section(results: dict) -> list[str]:
+    """Markdown lines for the evaluation-only generator's set (``independent``), if it was evaluated."""
+    if "independent" not in results:
+        return []
+    s, rows = results["independent"]
+    found = [r for r in rows if r["found"]]
+    target = TARGETS["independent"]
+    contrasts = sorted({r["contrast"] for r in found})
+    by_contrast = ", ".join(
+        f"{c} {_fmt(np.mean([r['joint_mm'] for r in found if r['contrast'] == c]))} mm /"
+        f" {_fmt(np.nanmean([r['mean_dice'] for r in found if r['contrast'] == c]), 3)}"
+        f" ({sum(r['contrast'] == c for r in found)})"
+        for c in contrasts
+    )
+    trust = (
+        [f"| joints on fingers not marked uncertain: share / their mean error (mm) |"
+         f" {_fmt(s['trusted_joint_share'], 3)} / {_fmt(s['trusted_joint_mm'])} | |"]
+        if "trusted_joint_share" in s
+        else []
+    )  # fmt: skip
+    return [
+        f"Evaluation-only generator (`independent`, {', '.join(s['generator_versions'])}, first seed"
+        f" {SETS['independent'][0]}): `model_export/evalsynth`, written apart from the training generator and"
+        " **never used to train or tune any model**. Its own pose rule, a soft-tissue envelope defined by the distance"
+        " from the bones (2-15 mm), its own tissue classes and T1, PD, T2 and fat-suppressed intensity rules,"
+        " with or without forearm, oblique grids of 0.3-0.8 mm in-plane and 0.8-3 mm slices, partial fields of view,"
+        " coil sensitivity, Rician noise, both sides.",
+        "",
+        "| metric | independent | target |",
+        "|---|---|---|",
+        f"| scans (hand found) | {s['n']} ({s['found']}) | |",
+        f"| mean per-joint error (mm) | {_fmt(s['joint_mm'])} | <= {target['joint_mm']:g} |",
+        f"| median joint error (mm) | {_fmt(s['joint_median_mm'])} | |",
+        f"| scans with mean joint error above 10 mm | {sum(r['joint_mm'] > 10.0 for r in found)} | |",
+        f"| PCK AUC 0-50 mm | {_fmt(s['pck_auc'], 3)} | |",
+        f"| mean Dice (20 bones) | {_fmt(s['dice'], 3)} | >= {target['dice']:g} |",
+        f"| Hausdorff max, mean over bones (mm) | {_fmt(s['hausdorff_mm'])} | |",
+        f"| HD95, mean over bones (mm) | {_fmt(s['hd95_mm'])} | |",
+        f"| side (left/right) accuracy | {_fmt(s['side_accuracy'], 3)} | |",
+        *trust,
+        f"| pipeline time per scan, p50 (s) | {_fmt(s['seconds_p50'])} | |",
+        "",
+        f"By contrast (mean joint error / mean Dice (scans)): {by_contrast}.",
+        "",
+    ]
 
 
 def _add_to_manifest(path: Path, key: str, value: object) -> None:
@@ -539,6 +613,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--run-dir", type=Path, default=Path("artifacts/mri/run1"), help="training logs to plot")
     parser.add_argument("--examples", type=int, default=3)
+    parser.add_argument(
+        "--sets", nargs="+", choices=list(SETS), default=list(SETS),
+        help="evaluate only these sets: prints their summaries (and the independent set's table), writes nothing",
+    )  # fmt: skip
     parser.add_argument("--no-manifest", action="store_true", help="do not write metrics into the manifest")
     parser.add_argument("--prepare", action="store_true", help="only generate the cached scans, then exit")
     parser.add_argument(
@@ -574,13 +652,16 @@ def main(argv: list[str] | None = None) -> None:
                 _sample(seed, shifted, cache)
         return
     results, examples = {}, []
-    for name in SETS:
+    for name in args.sets:
         summary, rows, shown = evaluate_set(
             name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path
         )
         results[name] = (summary, rows)
         examples += shown
         print(name, json.dumps({k: v for k, v in summary.items() if k != "dice_per_bone"}))
+    if set(args.sets) != set(SETS):
+        print("\n".join(independent_section(results)))
+        return
     figures = _figures(args.out, results, examples, args.run_dir if args.run_dir.exists() else None)
     manifest_path = args.encoder.with_name("manifest.json")
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
