@@ -38,9 +38,15 @@ def draw_levels(rng: np.random.Generator, family: str) -> np.ndarray:
     return np.clip(levels, 0.0, 1.2).astype(np.float32)
 
 
-def render(rng: np.random.Generator, classes: np.ndarray, fine: Grid) -> tuple[np.ndarray, dict]:
-    """Noise-free image (float32, bright tissue near 1) of the tissue ``classes`` on ``fine``, and a record."""
-    family = FAMILIES[int(rng.choice(len(FAMILIES), p=_FAMILY_P))]
+def render(
+    rng: np.random.Generator, classes: np.ndarray, fine: Grid, family: str | None = None
+) -> tuple[np.ndarray, dict]:
+    """Noise-free image (float32, bright tissue near 1) of the tissue ``classes`` on ``fine``, and a record.
+
+    ``family``: one of :data:`FAMILIES` (default: drawn, T1 30%, PD 25%, T2 20%, fat-suppressed 25%).
+    """
+    drawn = FAMILIES[int(rng.choice(len(FAMILIES), p=_FAMILY_P))]
+    family = family or drawn
     levels = draw_levels(rng, family)
     image = levels[classes]
     fine_tex = g.smooth_field(rng, fine, 1.6)

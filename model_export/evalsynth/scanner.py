@@ -54,6 +54,9 @@ def _snap(axes: np.ndarray) -> np.ndarray:
 def plan(rng: np.random.Generator, long: np.ndarray, palmar: np.ndarray, points: np.ndarray) -> Acquisition:
     """Plan a scan of the hand whose fingers point along ``long`` and palm faces ``palmar`` (world unit vectors)
     covering ``points`` (world mm: bone vertices and a few cm of forearm)."""
+    long = long / np.linalg.norm(long)
+    palmar = palmar - long * (palmar @ long)  # the palm's normal is not quite square to the fingers
+    palmar = palmar / np.linalg.norm(palmar)
     lateral = np.cross(long, palmar)
     plane = PLANES[int(rng.choice(3, p=_PLANE_P))]
     normal, first, second = {"coronal": (palmar, long, lateral), "axial": (long, palmar, lateral),

@@ -45,3 +45,43 @@ def test_summary_compares_joints_on_trusted_and_uncertain_fingers() -> None:
     assert summary["trusted_joint_mm"] == pytest.approx((20 * 1.0 + 25 * 3.0) / 45)
     assert summary["uncertain_joint_mm"] == pytest.approx(9.0)
     assert "trusted_joint_share" not in evaluate.summarise([rows[2]])
+
+
+def test_independent_set_comes_from_the_evaluation_only_generator(tmp_path):
+    if not mri.default_encoder_path().is_file() or not mri.default_bonenet_path().is_file():
+        pytest.skip("no committed MRI models")
+    from model_export.evalsynth import VERSION, generate_scan
+
+    first, kind = evaluate.SETS["independent"]
+    assert kind is None and first not in {f for f, _ in (evaluate.SETS["held-out"], evaluate.SETS["shifted"])}
+    seed = 9_000_002
+    summary, rows, _ = evaluate.evaluate_set(
+        "independent", 0, mri.default_encoder_path(), tmp_path, bonenet_path=mri.default_bonenet_path(), seeds=[seed]
+    )
+    (row,) = rows
+    assert row["found"] and summary["n"] == summary["found"] == 1
+    assert row["generator_version"] == f"evalsynth {VERSION}" and row["contrast"] in ("t1", "pd", "t2", "fs")
+    assert row["side_true"] == generate_scan(seed).side
+    cached = evaluate._sample(seed, None, tmp_path)  # the cache holds the generator's scan under its version
+    assert (tmp_path / f"evalsynth-{VERSION}-{seed}.npz").is_file()
+    assert np.array_equal(cached["data"], generate_scan(seed).volume.data)
+
+
+def test_report_adds_the_independent_rows_and_its_targets(tmp_path):
+    base = {"found": True, "side_true": "left", "side_pred": "left", "dice": [0.5] * 20, "hd_mm": 3.0,
+            "hd95_mm": 2.0, "seconds": 1.0, "generator_version": "g"}  # fmt: skip
+    rows = [
+        base | {"joint_errors": [2.0] * 25, "joint_mm": 2.0, "mean_dice": 0.8, "contrast": "t1"},
+        base | {"joint_errors": [12.0] * 25, "joint_mm": 12.0, "mean_dice": 0.6, "contrast": "fs"},
+    ]
+    results = {name: (evaluate.summarise(rows), rows) for name in evaluate.SETS}
+    text = evaluate.write_report(tmp_path, results, [], {}, "cmd").read_text()
+    assert "| metric | independent | target |" in text
+    assert "| mean per-joint error (mm) | 7.00 | <= 4 |" in text
+    assert "| scans with mean joint error above 10 mm | 1 | |" in text
+    assert "fs 12.00 mm / 0.600 (1), t1 2.00 mm / 0.800 (1)" in text
+    assert "never used to train or tune any model" in text
+    assert "independent joint_mm no, independent dice yes" in text
+    del results["independent"]
+    text = evaluate.write_report(tmp_path, results, [], {}, "cmd").read_text()
+    assert "independent" not in text
