@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         from service.http_protocol import BoundedHttpToolsProtocol
 
         http: object = BoundedHttpToolsProtocol.with_limits(
-            settings.max_request_head_bytes, settings.max_request_headers
+            settings.max_request_head_bytes, settings.max_request_headers, settings.request_head_timeout_s
         )
     except ImportError:  # no httptools: h11, whose own limit is set below
         http = "h11"
