@@ -52,6 +52,21 @@ REGION_DIGIT = {
 }
 LATERALITY = {"right": codes.SCT.Right, "left": codes.SCT.Left}
 
+# Type 2 attributes (required, may be empty) of the Patient and General Study modules that highdicom copies from
+# the source images. Anonymised exports often drop them; the SEG then carries them empty, as the standard asks
+# for an unknown value, instead of failing.
+SOURCE_TYPE2_ATTRIBUTES = (
+    "PatientName",
+    "PatientID",
+    "PatientBirthDate",
+    "PatientSex",
+    "StudyDate",
+    "StudyTime",
+    "StudyID",
+    "AccessionNumber",
+    "ReferringPhysicianName",
+)
+
 _DIGIT_NAMES = {1: "thumb", 2: "index finger", 3: "middle finger", 4: "ring finger", 5: "little finger"}
 _PART_NAMES = {"pro": "proximal phalanx", "int": "middle phalanx", "dis": "distal phalanx"}
 _ORDINALS = {1: "first", 2: "second", 3: "third", 4: "fourth", 5: "fifth"}
@@ -116,6 +131,21 @@ def segment_descriptions(side: str | None = None) -> list[hd.seg.SegmentDescript
     return out
 
 
+def _with_type2(ds: Dataset) -> Dataset:
+    """``ds``, or a copy of it with the missing :data:`SOURCE_TYPE2_ATTRIBUTES` present and empty (``ds`` is left
+    as it is)."""
+    missing = [name for name in SOURCE_TYPE2_ATTRIBUTES if name not in ds]
+    if not missing:
+        return ds
+    filled = Dataset()
+    filled.update(ds)
+    if hasattr(ds, "file_meta"):
+        filled.file_meta = ds.file_meta
+    for name in missing:
+        setattr(filled, name, "")
+    return filled
+
+
 def _label_array(source: DicomSource, labels: Volume | np.ndarray) -> np.ndarray:
     """``uint8 [I, J, K]`` labels checked against the source grid."""
     if isinstance(labels, Volume):
@@ -169,7 +199,7 @@ def build_seg(
     else:
         pixel = np.ascontiguousarray(np.transpose(array, (2, 1, 0)))
     seg = hd.seg.Segmentation(
-        source_images=list(source.datasets),
+        source_images=[_with_type2(ds) for ds in source.datasets],
         pixel_array=pixel,
         segmentation_type=hd.seg.SegmentationTypeValues.BINARY,
         segment_descriptions=segment_descriptions(side),

@@ -116,6 +116,28 @@ def series_datasets(
     return out
 
 
+# Type 2 attributes (present, may be empty) that anonymised exports often leave out altogether.
+ANONYMISED_AWAY = (
+    "PatientName",
+    "PatientID",
+    "PatientBirthDate",
+    "PatientSex",
+    "StudyDate",
+    "StudyTime",
+    "StudyID",
+    "AccessionNumber",
+    "ReferringPhysicianName",
+)
+
+
+def anonymised(datasets: list[FileDataset]) -> list[FileDataset]:
+    """The datasets with :data:`ANONYMISED_AWAY` deleted (in place), as an anonymiser may export them."""
+    for ds in datasets:
+        for name in ANONYMISED_AWAY:
+            del ds[name]
+    return datasets
+
+
 def encode(ds: Dataset) -> bytes:
     """A dataset as the bytes of a DICOM Part 10 file."""
     buffer = io.BytesIO()
@@ -131,8 +153,9 @@ def write_zip(path: Path, files: Sequence[tuple[str, bytes]]) -> Path:
     return path
 
 
-def series_zip(path: Path, datasets: Sequence[Dataset], *, shuffle_seed: int | None = 0, folder: str = "DICOM/S1"
-               ) -> Path:
+def series_zip(
+    path: Path, datasets: Sequence[Dataset], *, shuffle_seed: int | None = 0, folder: str = "DICOM/S1"
+) -> Path:
     """The datasets as a zip of Part 10 files, in shuffled order inside a folder (as exported by PACS tools)."""
     order = list(range(len(datasets)))
     if shuffle_seed is not None:

@@ -8,6 +8,7 @@ tests/service/dicom_series.py as MR Image Storage objects with oblique geometry.
 from __future__ import annotations
 
 import copy
+import io
 import zipfile
 from pathlib import Path
 
@@ -37,10 +38,16 @@ from service.dicom_io import (
     read_series_zip,
     volume_from_datasets,
 )
-from tests.service.dicom_series import encode, series_datasets, series_zip, write_zip
+from tests.service.dicom_series import anonymised, encode, series_datasets, series_zip, write_zip
 
-MR_SMALL = ["MR_small.dcm", "MR_small_RLE.dcm", "MR_small_jp2klossless.dcm", "MR_small_jpeg_ls_lossless.dcm",
-            "MR_small_bigendian.dcm", "MR_small_implicit.dcm"]
+MR_SMALL = [
+    "MR_small.dcm",
+    "MR_small_RLE.dcm",
+    "MR_small_jp2klossless.dcm",
+    "MR_small_jpeg_ls_lossless.dcm",
+    "MR_small_bigendian.dcm",
+    "MR_small_implicit.dcm",
+]
 EMRI = ["emri_small.dcm", "emri_small_RLE.dcm", "emri_small_jpeg_2k_lossless.dcm", "emri_small_jpeg_ls_lossless.dcm"]
 
 
@@ -295,8 +302,10 @@ def test_duplicated_slice(tmp_path, volume):
 
 def test_non_uniform_spacing(tmp_path, volume):
     datasets = series_datasets(volume)
-    normal = np.cross(np.asarray(datasets[0].ImageOrientationPatient[:3], float),
-                      np.asarray(datasets[0].ImageOrientationPatient[3:], float))
+    normal = np.cross(
+        np.asarray(datasets[0].ImageOrientationPatient[:3], float),
+        np.asarray(datasets[0].ImageOrientationPatient[3:], float),
+    )
     ds = datasets[5]
     ds.ImagePositionPatient = list(np.asarray(ds.ImagePositionPatient, float) + 0.3 * normal)
     assert _refused(tmp_path, datasets) == "nonuniform_spacing"
@@ -342,7 +351,7 @@ def test_zip_path_tricks(tmp_path, volume, name):
 
 def test_zip_symlink_and_encryption(tmp_path):
     link = zipfile.ZipInfo("link.dcm")
-    link.external_attr = (0o120777 << 16)
+    link.external_attr = 0o120777 << 16
     path = tmp_path / "l.zip"
     with zipfile.ZipFile(path, "w") as zf:
         zf.writestr(link, "/etc/passwd")
@@ -447,6 +456,20 @@ def test_service_answers_dicom_like_its_nifti_twin(server, readiness, tmp_path):
         # net's mask on a 2 mm grid, and a voxel that crosses 0.5 moves the fit by a fraction of a millimetre.
         np.testing.assert_allclose(joints_a, joints_b, atol=0.5)
         assert a.get("seg_url") and not b.get("seg_url")
+
+
+def test_service_answers_an_anonymised_series(server, readiness, tmp_path):
+    """A series without Type 2 patient/study attributes (an anonymised export): 200 with its SEG, not a 500."""
+    if "mri" in readiness["models"]["unavailable"]:
+        pytest.skip("the service has no MRI model")
+    path = series_zip(tmp_path / "anon.zip", anonymised(series_datasets(_right_handed_sample())))
+    with httpx.Client(base_url=server.url, timeout=300.0) as client:
+        answer = client.post("/v1/mri", files={"file": ("anon.zip", path.read_bytes(), "application/zip")})
+        assert answer.status_code == 200, answer.text[:300]
+        seg = client.get(answer.json()["hands"][0]["seg_url"])
+    assert seg.status_code == 200
+    stored = pydicom.dcmread(io.BytesIO(seg.content))
+    assert stored.PatientID == "" and stored.PatientBirthDate == ""
 
 
 def test_service_refuses_a_zip_of_several_series(server, volume, tmp_path):

@@ -24,8 +24,15 @@ from piano.lbs import NumpyPiano
 from piano.rotations import axis_angle_to_matrix
 from piano.volume import Volume
 from service.dicom_io import read_dicom_file, read_dicom_zip
-from service.dicom_seg import BONE_CODINGS, build_seg, labels_from_seg, read_seg, seg_bytes
-from tests.service.dicom_series import encode, series_datasets, series_zip
+from service.dicom_seg import (
+    BONE_CODINGS,
+    SOURCE_TYPE2_ATTRIBUTES,
+    build_seg,
+    labels_from_seg,
+    read_seg,
+    seg_bytes,
+)
+from tests.service.dicom_series import ANONYMISED_AWAY, anonymised, encode, series_datasets, series_zip
 
 
 @pytest.fixture(scope="module")
@@ -131,6 +138,18 @@ def test_dciodvfy_accepts_the_seg(seg_file, tmp_path):
     assert report and report[0].strip() == "Segmentation", report
     problems = [line for line in report if line.startswith(("Error", "Warning"))]
     assert not problems, "\n".join(problems)
+
+
+def test_source_without_type2_attributes(hand_grid, tmp_path):
+    labels, image = hand_grid
+    _, source = read_dicom_zip(series_zip(tmp_path / "anon.zip", anonymised(series_datasets(image))))
+    seg = read_seg(seg_bytes(build_seg(source, labels, side="right")))
+    assert set(ANONYMISED_AWAY) <= set(SOURCE_TYPE2_ATTRIBUTES)
+    for name in ANONYMISED_AWAY:
+        assert name in seg and seg.get(name) in ("", None), name  # present and empty (Type 2)
+        assert name not in source.datasets[0]  # the source headers are left as they came
+    assert seg.StudyInstanceUID == source.datasets[0].StudyInstanceUID
+    np.testing.assert_array_equal(labels_from_seg(seg, source.shape, source.affine), labels)
 
 
 def test_multiframe_source(model, hand_grid, tmp_path):
