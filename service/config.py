@@ -82,6 +82,12 @@ class Settings(BaseSettings):
     max_field_bytes: int = Field(1024, ge=1, description="bytes of a non-file form field")
     upload_idle_timeout_s: float = Field(15.0, gt=0, description="longest wait for the next chunk of a request body")
     upload_timeout_s: float = Field(300.0, gt=0, description="longest time to receive a whole request body")
+    memory_budget_bytes: int = Field(
+        2048 * MiB,
+        ge=64 * MiB,
+        description="estimated peak bytes that MRI jobs in progress may hold together (service.memory); a volume "
+        "needing more answers 413, one not fitting beside the running jobs 503 + Retry-After",
+    )
     max_layer_batch: int = Field(64, ge=1, le=64, description="hands per POST /v1/layer request")
 
     # Result store

@@ -15,6 +15,7 @@ import re
 import struct
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
@@ -25,6 +26,10 @@ from piano.errors import PianoError
 from piano.volume import Volume
 from service.config import Settings
 from service.errors import ServiceError, bad_request, too_large, unprocessable
+from service.memory import dicom_job_bytes, volume_job_bytes
+
+# Reserves an estimated number of bytes for the job before the volume is decompressed (service.memory).
+Reserve = Callable[[int], None]
 
 GZIP_MAGIC = b"\x1f\x8b"
 ZIP_MAGIC = b"PK\x03\x04"
@@ -55,6 +60,8 @@ _NIFTI_DTYPE_BYTES = {
     2304: 4,
 }
 _CHUNK = 1 << 20
+# Below this many decompressed bytes the compression ratio is not judged: tiny or empty volumes compress a lot.
+_RATIO_FLOOR = 1 << 20
 
 
 def sniff(head: bytes) -> str:
@@ -89,6 +96,12 @@ class NiftiHeaderInfo:
     dims: tuple[int, ...]
     data_bytes: int  # vox_offset + voxel data
     voxels: int
+    bytes_per_voxel: int = 2
+
+    @property
+    def job_bytes(self) -> int:
+        """The estimated peak memory of an MRI job on this volume (service.memory)."""
+        return volume_job_bytes(self.voxels, self.bytes_per_voxel)
 
 
 def check_nifti_header(head: bytes, settings: Settings) -> NiftiHeaderInfo:
@@ -143,32 +156,48 @@ def check_nifti_header(head: bytes, settings: Settings) -> NiftiHeaderInfo:
     data_bytes = int(vox_offset) + voxels * bytes_per_voxel
     if data_bytes > settings.max_decompressed_bytes:
         raise too_large("decompressed_too_large", f"the volume needs {data_bytes} bytes, over the limit")
-    return NiftiHeaderInfo(dims=dims, data_bytes=data_bytes, voxels=voxels)
+    return NiftiHeaderInfo(dims=dims, data_bytes=data_bytes, voxels=voxels, bytes_per_voxel=bytes_per_voxel)
 
 
-def _read_gzip_bounded(path: Path, limit: int, settings: Settings) -> bytes:
+def _bomb_ratio(out_bytes: int, in_bytes: int, settings: Settings) -> bool:
+    return out_bytes > _RATIO_FLOOR and out_bytes > settings.max_compression_ratio * max(in_bytes, 1)
+
+
+def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Reserve | None = None) -> bytes:
     """Decompress a gzip'd NIfTI, never producing more bytes than its header announces (nor than ``limit``).
 
-    The header is checked as soon as its bytes are out, so a bomb stops after a few KiB of output.
+    The header is checked as soon as its bytes are out (and the job's memory reserved), so a bomb stops after a
+    few KiB of output; so does a stream inflating more than ``max_compression_ratio`` times its input.
     """
     decomp = isal_zlib.decompressobj(wbits=31)
     out = bytearray()
     expected: int | None = None
     pending = b""
+    read = 0
     with path.open("rb") as fh:
         while True:
             if not pending:
                 pending = fh.read(_CHUNK)
                 if not pending:
                     break
+                read += len(pending)
             want = (expected if expected is not None else _NIFTI2_HEADER) - len(out)
             try:
-                out += decomp.decompress(pending, max(want, 1))
+                # At most a few MiB per call, so that the ratio is judged before a bomb's output piles up.
+                out += decomp.decompress(pending, max(min(want, 4 * _CHUNK), 1))
             except isal_zlib.error as exc:
                 raise bad_request("truncated_input", f"corrupt gzip data: {exc}") from None
             pending = decomp.unconsumed_tail
             if expected is None and len(out) >= _NIFTI2_HEADER:
-                expected = check_nifti_header(bytes(out[:_NIFTI2_HEADER]), settings).data_bytes
+                info = check_nifti_header(bytes(out[:_NIFTI2_HEADER]), settings)
+                if reserve is not None:
+                    reserve(info.job_bytes)
+                expected = info.data_bytes
+            if _bomb_ratio(len(out), read - len(pending), settings):
+                raise too_large(
+                    "decompressed_too_large",
+                    f"the gzip stream inflates more than {settings.max_compression_ratio:g} times, as gzip bombs do",
+                )
             if (expected is not None and len(out) >= expected) or decomp.eof:
                 break
     if expected is None:
@@ -176,7 +205,10 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings) -> bytes:
             raise bad_request("truncated_input", "the gzip stream is empty or truncated")
         if sniff(bytes(out)) != "nifti1":
             raise ServiceError(415, "unsupported_format", "the gzip file does not hold a NIfTI volume")
-        expected = check_nifti_header(bytes(out), settings).data_bytes
+        info = check_nifti_header(bytes(out), settings)
+        if reserve is not None:
+            reserve(info.job_bytes)
+        expected = info.data_bytes
     if len(out) < expected:
         raise bad_request("truncated_input", f"the .nii.gz is truncated: {len(out)} of {expected} bytes")
     if expected > limit:
@@ -219,7 +251,7 @@ def check_zip_entries(zf: zipfile.ZipFile, settings: Settings) -> list[zipfile.Z
     if len(infos) > settings.max_zip_entries:
         raise too_large("too_many_entries", f"the zip has {len(infos)} entries, over {settings.max_zip_entries}")
     files: list[zipfile.ZipInfo] = []
-    total = 0
+    total = compressed = 0
     for info in infos:
         name = info.filename
         parts = PurePosixPath(name.replace("\\", "/")).parts
@@ -233,10 +265,12 @@ def check_zip_entries(zf: zipfile.ZipFile, settings: Settings) -> list[zipfile.Z
         if info.is_dir():
             continue
         total += info.file_size
+        compressed += info.compress_size
         if total > settings.max_decompressed_bytes:
             raise too_large("decompressed_too_large", "the zip's contents exceed the decompressed size limit")
-        if info.file_size > _CHUNK and info.file_size > settings.max_compression_ratio * max(info.compress_size, 1):
-            raise too_large("decompressed_too_large", "a zip entry has a compression ratio typical of zip bombs")
+        # Per entry, and over the whole archive: many small entries of zeros are a bomb too.
+        if _bomb_ratio(info.file_size, info.compress_size, settings) or _bomb_ratio(total, compressed, settings):
+            raise too_large("decompressed_too_large", "the zip has a compression ratio typical of zip bombs")
         files.append(info)
     if not files:
         raise bad_request("empty_archive", "the zip holds no files")
@@ -261,18 +295,24 @@ def _dicom_limits(settings: Settings):
     )
 
 
-def _read_dicom_zip(path: Path, settings: Settings, series_uid: str | None) -> tuple[Volume, object]:
+def _read_dicom_zip(
+    path: Path, settings: Settings, series_uid: str | None, reserve: Reserve | None = None
+) -> tuple[Volume, object]:
     try:
         with zipfile.ZipFile(path) as zf:
-            check_zip_entries(zf, settings)
+            entries = check_zip_entries(zf, settings)
     except zipfile.BadZipFile as exc:
         raise bad_request("truncated_input", f"not a readable zip file: {exc}") from None
+    if reserve is not None:
+        reserve(dicom_job_bytes(sum(info.file_size for info in entries)))
     volume, source = _dicom_io().read_dicom_zip(path, series_uid, limits=_dicom_limits(settings))
     check_finite(volume.data)
     return volume, source
 
 
-def _read_dicom_file(path: Path, settings: Settings) -> tuple[Volume, object]:
+def _read_dicom_file(path: Path, settings: Settings, reserve: Reserve | None = None) -> tuple[Volume, object]:
+    if reserve is not None:
+        reserve(dicom_job_bytes(path.stat().st_size))
     volume, source = _dicom_io().read_dicom_file(path, limits=_dicom_limits(settings))
     check_finite(volume.data)
     return volume, source
@@ -288,8 +328,13 @@ class DecodedVolume:
     dicom_source: object | None = None
 
 
-def decode_volume(path: Path, settings: Settings, series_uid: str | None = None) -> DecodedVolume:
+def decode_volume(
+    path: Path, settings: Settings, series_uid: str | None = None, reserve: Reserve | None = None
+) -> DecodedVolume:
     """Decode an MRI upload (NIfTI-1/2, gzip-compressed NIfTI, zip of a DICOM series, DICOM file).
+
+    ``reserve`` is called with the job's estimated peak memory (service.memory) as soon as the header or the
+    zip's directory tells it, before the voxels are decompressed; it raises to refuse the volume.
 
     Raises:
         ServiceError / PianoError: every refusal, with a code (see the module docstring).
@@ -301,18 +346,20 @@ def decode_volume(path: Path, settings: Settings, series_uid: str | None = None)
         head = fh.read(_NIFTI2_HEADER)
     kind = sniff(head)
     if kind == "gzip":
-        raw = _read_gzip_bounded(path, settings.max_decompressed_bytes, settings)
+        raw = _read_gzip_bounded(path, settings.max_decompressed_bytes, settings, reserve)
         return DecodedVolume(_volume_from_nifti_bytes(raw), "nifti_gz")
     if kind in ("nifti1", "nifti2"):
         info = check_nifti_header(head, settings)
         if size < info.data_bytes:
             raise bad_request("truncated_input", f"the .nii is truncated: {size} of {info.data_bytes} bytes")
+        if reserve is not None:
+            reserve(info.job_bytes)
         return DecodedVolume(_volume_from_nifti_bytes(path.read_bytes()[: info.data_bytes]), "nifti")
     if kind == "zip":
-        volume, source = _read_dicom_zip(path, settings, series_uid)
+        volume, source = _read_dicom_zip(path, settings, series_uid, reserve)
         return DecodedVolume(volume, "dicom_zip", source)
     if kind == "dicom":
-        volume, source = _read_dicom_file(path, settings)
+        volume, source = _read_dicom_file(path, settings, reserve)
         return DecodedVolume(volume, "dicom", source)
     if kind in ("png", "jpeg"):
         raise ServiceError(415, "unsupported_format", f"a {kind.upper()} photo; /v1/mri takes NIfTI or a DICOM zip")

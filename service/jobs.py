@@ -187,7 +187,7 @@ def run_mri(state: ServiceState, job: Job, upload: Upload, side: str, series_uid
     started = time.perf_counter()
     job.update("decoding", 0.05)
     try:
-        decoded = decode_volume(upload.path, state.settings, series_uid)
+        decoded = decode_volume(upload.path, state.settings, series_uid, lambda n: state.memory.reserve(job.id, n))
     finally:
         upload.cleanup()
     volume = decoded.volume

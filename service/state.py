@@ -20,6 +20,7 @@ from service.batcher import DynamicBatcher, QueueFullError
 from service.config import Settings
 from service.errors import ServiceError, from_piano_error, model_unavailable
 from service.layer import load_layer
+from service.memory import MemoryBudget
 from service.metrics import Metrics
 from service.pipelines import Pipelines
 from service.store import LocalDiskStore, ResultStore
@@ -70,6 +71,7 @@ class ServiceState:
         self.post_executor = ThreadPoolExecutor(settings.post_threads, thread_name_prefix="piano-post")
         self.job_pool = ThreadPoolExecutor(settings.max_concurrent_jobs, thread_name_prefix="piano-job")
         self.jobs: dict[str, Job] = {}
+        self.memory = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
         self._jobs_lock = threading.Lock()
         self._batchers: list[DynamicBatcher] = []
         self.started = False
@@ -160,6 +162,7 @@ class ServiceState:
         return job
 
     def end_job(self, job_id: str) -> None:
+        self.memory.release(job_id)
         with self._jobs_lock:
             if self.jobs.pop(job_id, None) is not None:
                 self.metrics.jobs_in_flight.dec()

@@ -30,13 +30,13 @@ def with_dims(raw_nii: bytes, dims: tuple[int, ...]) -> bytes:
     return bytes(header) + raw_nii[348:]
 
 
-def gzip_bomb_nifti(dims=(2000, 2000, 2000)) -> bytes:
+def gzip_bomb_nifti(dims=(2000, 2000, 2000), dtype=np.int16, mib: int = 256) -> bytes:
     """A valid-looking NIfTI header announcing a huge volume, followed by a long run of zeros, gzip'd."""
-    header = with_dims(nib.Nifti1Image(np.zeros((2, 2, 2), np.int16), np.eye(4)).to_bytes(), dims)[:352]
+    header = with_dims(nib.Nifti1Image(np.zeros((2, 2, 2), dtype), np.eye(4)).to_bytes(), dims)[:352]
     comp = zlib.compressobj(9, zlib.DEFLATED, 31)
     out = [comp.compress(header)]
     block = bytes(1 << 20)
-    for _ in range(256):  # 256 MiB of zeros, ~250 KiB compressed
+    for _ in range(mib):  # 256 MiB of zeros, ~250 KiB compressed
         out.append(comp.compress(block))
     out.append(comp.flush())
     return b"".join(out)
@@ -69,6 +69,16 @@ def zip_bomb(mib: int = 200) -> bytes:
         block = bytes(1 << 20)
         for _ in range(mib):
             fh.write(block)
+    return buffer.getvalue()
+
+
+def zip_of_small_zero_entries(entries: int = 300, entry_bytes: int = 1 << 20) -> bytes:
+    """A zip bomb made of many entries of at most 1 MiB of zeros each (each ~1 KiB compressed)."""
+    buffer = io.BytesIO()
+    block = bytes(entry_bytes)
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as zf:
+        for i in range(entries):
+            zf.writestr(f"IM{i:04d}.dcm", block)
     return buffer.getvalue()
 
 

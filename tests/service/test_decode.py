@@ -132,6 +132,75 @@ def test_gzip_bomb_stops_early(tmp_path, settings):
     assert refused(write(tmp_path, big), tight) == (413, "decompressed_too_large")
 
 
+MiB = 1024 * 1024
+
+
+def default_limits(tmp_path) -> Settings:
+    """The shipped limits (2 GiB decompressed, 512^3 voxels, 200x compression, 2 GiB memory budget)."""
+    return Settings(store_dir=tmp_path / "results", _env_file=None)
+
+
+def refused_within(path, settings, reserve=None, max_alloc=64 * MiB) -> tuple[int, str]:
+    """The refusal of ``path``, after checking that decoding allocated at most ``max_alloc`` bytes on the way."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        with pytest.raises((ServiceError, PianoError)) as info:
+            decode_volume(path, settings, reserve=reserve)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < max_alloc, f"decoding allocated {peak >> 20} MiB before refusing"
+    return status_of(info.value)
+
+
+def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
+    """Headers that pass the voxel and size limits: the compression ratio (any dtype) and the memory estimate
+    (a 512^3 float64 volume needs more than the whole budget) stop them after a few MiB of output."""
+    from service.memory import MemoryBudget
+
+    settings = default_limits(tmp_path)
+    budget = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
+    int16 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.int16, mib=64), "int16.nii.gz")
+    assert refused_within(int16, settings, lambda n: budget.reserve("a", n)) == (413, "decompressed_too_large")
+    float64 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.float64, mib=64), "float64.nii.gz")
+    assert float64.stat().st_size < 1 * MiB
+    assert refused_within(float64, settings, lambda n: budget.reserve("b", n)) == (413, "volume_too_large")
+    assert refused_within(float64, settings) == (413, "decompressed_too_large")  # without a budget: the ratio
+    assert budget.held_bytes > 0  # "a" still holds what it reserved until its job ends
+    budget.release("a")
+    assert budget.held_bytes == 0
+
+
+def test_zip_of_many_small_bomb_entries(tmp_path):
+    """300 entries of 1 MiB zeros (~300 KiB compressed in all): refused from the directory, nothing inflated."""
+    path = write(tmp_path, inputs.zip_of_small_zero_entries(300), "many.zip")
+    assert path.stat().st_size < 3 * MiB
+    start = time.perf_counter()
+    assert refused_within(path, default_limits(tmp_path)) == (413, "decompressed_too_large")
+    assert time.perf_counter() - start < 1.0
+
+
+def test_memory_budget_admits_what_fits_beside_running_jobs():
+    from service.memory import MemoryBudget, volume_job_bytes
+
+    budget = MemoryBudget(1024 * MiB, retry_after_s=3)
+    need = volume_job_bytes(256 * 256 * 200, 2)  # a 256x256x200 int16 volume
+    assert 64 * MiB < need < 256 * MiB
+    for owner in ("a", "b", "c"):
+        budget.reserve(owner, need)
+    with pytest.raises(ServiceError) as info:
+        budget.reserve("d", 3 * need)
+    assert (info.value.status, info.value.code, info.value.headers) == (503, "queue_full", {"Retry-After": "3"})
+    budget.release("a")
+    budget.release("b")
+    budget.reserve("d", 3 * need)
+    with pytest.raises(ServiceError) as info:
+        budget.reserve("e", 2048 * MiB)
+    assert (info.value.status, info.value.code) == (413, "volume_too_large")
+
+
 def test_zip_path_tricks_links_and_bombs(tmp_path, settings):
     for name in ("../evil.dcm", "/etc/cron.d/evil", "a/../../evil.dcm", "C:/evil.dcm", "..\\evil.dcm"):
         path = write(tmp_path, inputs.zip_with({name: b"x"}))
