@@ -147,7 +147,7 @@ def refused_within(path, settings, reserve=None, max_alloc=64 * MiB) -> tuple[in
     tracemalloc.start()
     try:
         with pytest.raises((ServiceError, PianoError)) as info:
-            decode_volume(path, settings, reserve=reserve)
+            decode_volume(path, settings, **({} if reserve is None else {"reserve": reserve}))
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
@@ -163,6 +163,7 @@ def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
     settings = default_limits(tmp_path)
     budget = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
     int16 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.int16, mib=64), "int16.nii.gz")
+    assert refused_within(int16, settings) == (413, "decompressed_too_large")
     assert refused_within(int16, settings, lambda n: budget.reserve("a", n)) == (413, "decompressed_too_large")
     float64 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.float64, mib=64), "float64.nii.gz")
     assert float64.stat().st_size < 1 * MiB
