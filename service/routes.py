@@ -17,7 +17,7 @@ from service.errors import ServiceError, error_body
 from service.layer import layer_inputs
 from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, ResultDoc
 from service.state import Job, ServiceState, as_service_error
-from service.store import new_result_id, valid_id
+from service.store import JOB_MARKER, new_result_id, valid_id
 from service.uploads import receive_upload
 
 _bearer = HTTPBearer(auto_error=False, description="API key, when the service is configured with keys")
@@ -145,6 +145,8 @@ async def _run_job(
     try:
         # Off the event loop: an S3-compatible store makes this a network round trip.
         await asyncio.to_thread(state.store.create, job_id)
+        if run_async:  # so that a restart can tell this job's status URL what became of it
+            await asyncio.to_thread(state.store.put, job_id, JOB_MARKER, results.dumps({"kind": kind}))
     except BaseException:
         state.end_job(job_id)
         if not_started is not None:

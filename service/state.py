@@ -24,6 +24,7 @@ from service.memory import MemoryBudget
 from service.metrics import Metrics
 from service.pipelines import Pipelines
 from service.store import LocalDiskStore, ResultStore
+from service.uploads import sweep_orphan_uploads
 
 log = logging.getLogger("piano_serve")
 
@@ -67,6 +68,7 @@ class ServiceState:
         self.load_errors: dict[str, str] = {}
         self.store: ResultStore = open_store(settings)
         settings.upload_dir.mkdir(parents=True, exist_ok=True)
+        sweep_orphan_uploads(settings.upload_dir)  # what a crashed process left there
         self.executor = ThreadPoolExecutor(settings.worker_threads, thread_name_prefix="piano-work")
         self.post_executor = ThreadPoolExecutor(settings.post_threads, thread_name_prefix="piano-post")
         self.job_pool = ThreadPoolExecutor(settings.max_concurrent_jobs, thread_name_prefix="piano-job")

@@ -72,6 +72,22 @@ class _Entry:
 
 
 FINAL_BLOBS = frozenset({"result.json", "error.json"})
+# Written when an asynchronous job is accepted: a result that has it but no final blob when the store opens was
+# cut off by a crash, and its status URL must say so rather than answer 404.
+JOB_MARKER = "job.json"
+
+
+def interrupted_error(result_id: str) -> bytes:
+    """The ``error.json`` of an asynchronous job that a restart cut off."""
+    return json.dumps(
+        {
+            "error": "job_interrupted",
+            "detail": "the service restarted while this job was running; send the input again",
+            "id": result_id,
+            "status": "failed",
+            "http_status": 500,
+        }
+    ).encode()
 
 
 class LocalDiskStore(ResultStore):
@@ -104,10 +120,25 @@ class LocalDiskStore(ResultStore):
                 continue
             try:
                 meta = json.loads((directory / _META).read_text())
+                created, expires = float(meta["created"]), float(meta["expires"])
+                if not any((directory / name).is_file() for name in FINAL_BLOBS):
+                    # Cut off by a crash: an asynchronous job's status URL reports it (from now on, for the
+                    # TTL); a synchronous request's client saw its connection drop, so its blobs go.
+                    if not (directory / JOB_MARKER).is_file():
+                        raise ValueError("unfinished synchronous result")
+                    (directory / "error.json").write_bytes(interrupted_error(directory.name))
+                    expires = time.time() + self.ttl_s
+                    self._write_meta(directory, created, expires)
                 size = sum(f.stat().st_size for f in directory.iterdir() if f.is_file())
-                self._entries[directory.name] = _Entry(float(meta["created"]), float(meta["expires"]), size)
+                self._entries[directory.name] = _Entry(created, expires, size)
             except (OSError, ValueError, KeyError, TypeError):
                 shutil.rmtree(directory, ignore_errors=True)  # a half-written result from a crash
+
+    @staticmethod
+    def _write_meta(directory: Path, created: float, expires: float) -> int:
+        meta = json.dumps({"created": created, "expires": expires}).encode()
+        (directory / _META).write_bytes(meta)
+        return len(meta)
 
     def _dir(self, result_id: str) -> Path:
         if not valid_id(result_id):
@@ -123,9 +154,7 @@ class LocalDiskStore(ResultStore):
         now = time.time()
         entry = _Entry(now, now + self.ttl_s, 0, pinned=True)
         directory.mkdir(parents=True, exist_ok=False)
-        meta = json.dumps({"created": entry.created, "expires": entry.expires}).encode()
-        (directory / _META).write_bytes(meta)
-        entry.size = len(meta)
+        entry.size = self._write_meta(directory, entry.created, entry.expires)
         with self._lock:
             self._entries[result_id] = entry
             self._total += entry.size

@@ -6,12 +6,17 @@ limits hold before anything is buffered whole: total size (``Content-Length`` is
 actually received are counted too), number of parts, header lines and header bytes per part, text field
 size, the wait for each chunk (a client trickling bytes slower than that is cut off) and the time for the
 whole body. Whatever happens, the temporary file is removed unless the caller took ownership of it.
+
+Each spooled file is locked (``flock``) by the process that owns it for as long as it exists, so that a process
+starting after a crash can tell the dead one's leftovers (patient data) from another live worker's uploads and
+remove only those (:func:`sweep_orphan_uploads`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
 import tempfile
 import time
@@ -25,6 +30,7 @@ from service.config import Settings
 from service.errors import ServiceError, bad_request, too_large
 
 FILE_FIELD = "file"
+UPLOAD_PREFIX, UPLOAD_SUFFIX = "upload-", ".part"
 
 
 @dataclass
@@ -40,10 +46,28 @@ class Upload:
     filename: str
     content_type: str
     fields: dict[str, str] = field(default_factory=dict)
+    lock: object | None = field(default=None, repr=False)  # the open, flock'ed file (see the module docstring)
 
     def cleanup(self) -> None:
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
+        if self.lock is not None:
+            self.lock.close()  # type: ignore[attr-defined]
+            self.lock = None
+
+
+def sweep_orphan_uploads(upload_dir: Path) -> int:
+    """Remove spooled uploads that no live process holds (left by a crash); returns how many went."""
+    removed = 0
+    for path in upload_dir.glob(f"{UPLOAD_PREFIX}*{UPLOAD_SUFFIX}"):
+        try:
+            with path.open("rb") as fh:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                path.unlink()
+                removed += 1
+        except (BlockingIOError, FileNotFoundError):  # a live upload, or gone meanwhile
+            continue
+    return removed
 
 
 class _PartState:
@@ -201,7 +225,10 @@ async def receive_upload(request: Request, settings: Settings) -> Upload:
         if declared_size > settings.max_upload_bytes:
             raise too_large("payload_too_large", f"upload exceeds {settings.max_upload_bytes} bytes")
     settings.upload_dir.mkdir(parents=True, exist_ok=True)
-    out = tempfile.NamedTemporaryFile(dir=settings.upload_dir, prefix="upload-", suffix=".part", delete=False)  # noqa: SIM115
+    out = tempfile.NamedTemporaryFile(  # noqa: SIM115
+        dir=settings.upload_dir, prefix=UPLOAD_PREFIX, suffix=UPLOAD_SUFFIX, delete=False
+    )
+    fcntl.flock(out.fileno(), fcntl.LOCK_EX)  # held until the file is removed
     path = Path(out.name)
     sink = _MultipartSink(settings, out)
     parser = MultipartParser(
@@ -244,13 +271,14 @@ async def receive_upload(request: Request, settings: Settings) -> Upload:
             raise bad_request("invalid_multipart", "the multipart body ends before its closing boundary")
         if sink.file_part is None:
             raise ServiceError(422, "missing_file", f"no {FILE_FIELD!r} part in the form")
-        out.close()
+        out.flush()
         return Upload(
             path=path,
             size=sink.file_size,
             filename=sink.file_part.filename or "",
             content_type=sink.file_part.content_type,
             fields=sink.fields,
+            lock=out,
         )
     except BaseException:
         out.close()

@@ -3,13 +3,18 @@ store cap and TTL semantics, identifiers in logs, 16-bit photos, method errors, 
 
 from __future__ import annotations
 
+import contextlib
+import socket
+import threading
+import time
+
 import httpx
 import pytest
 
 from tests.service import inputs
 from tests.service.conftest import start_server
 from tests.service.test_dicom_io import _right_handed_sample
-from tests.service.test_uploads_http import assert_clean, expect_error, post_file
+from tests.service.test_uploads_http import assert_clean, expect_error, post_file, trickle_head
 
 MiB = 1024 * 1024
 
@@ -36,3 +41,56 @@ def test_memory_admission_refuses_what_cannot_fit(tight_memory):
             hand = _right_handed_sample().to_nifti_bytes(compress=True)
             response = post_file(http, "/v1/mri", hand, "hand.nii.gz")
             assert response.status_code == 200, response.text[:300]
+
+
+def _wait(predicate, timeout_s: float = 60.0, every_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(every_s)
+    raise AssertionError("timed out waiting")
+
+
+def test_a_crash_loses_nothing_silently(tmp_path):
+    """kill -9 during an async job, a sync job and an upload; after a restart on the same directories the async
+    status URL reports the job as interrupted (GET and DELETE agree), the sync job's half-written result and the
+    spooled upload (patient data) are gone."""
+    first = start_server(tmp_path)
+    if not mri_available(first):
+        first.stop()
+        pytest.skip("the service has no MRI model")
+    hand = _right_handed_sample().to_nifti_bytes(compress=True)
+    with first.client() as http:
+        accepted = post_file(http, "/v1/mri", hand, "hand.nii.gz", **{"async": "true"})
+        assert accepted.status_code == 202
+        status_url = accepted.json()["status_url"]
+        sync = threading.Thread(target=lambda: _ignore_errors(post_file, http, "/v1/mri", hand, "h.nii.gz"))
+        sync.start()
+        sock = socket.create_connection(("127.0.0.1", first.port))
+        sock.sendall(trickle_head(first) + b"x" * 5000)  # an upload still arriving, from a slow client
+        _wait(lambda: len(first.leftover_uploads()) >= 1 and len(list(first.store_dir.iterdir())) >= 2)
+        _wait(lambda: http.get(status_url).json().get("status") == "running")
+        first.proc.kill()  # kill -9: nothing runs on the way out
+        first.proc.wait(10)
+        sock.close()
+        sync.join(30)
+    assert first.leftover_uploads(), "the killed upload should have left its spooled file"
+    second = start_server(tmp_path)
+    try:
+        with second.client() as http:
+            polled = http.get(status_url)
+            body = expect_error(polled, 500, "job_interrupted")
+            assert body["status"] == "failed"
+            assert [p.name for p in second.store_dir.iterdir()] == [status_url.rsplit("/", 1)[1]]
+            assert second.leftover_uploads() == []
+            assert http.delete(status_url).status_code == 204
+            assert http.get(status_url).status_code == 404 and http.delete(status_url).status_code == 404
+    finally:
+        second.stop()
+
+
+def _ignore_errors(fn, *args):
+    with contextlib.suppress(httpx.HTTPError):  # the server is killed while this request runs
+        fn(*args)
