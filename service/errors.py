@@ -127,6 +127,11 @@ def install_handlers(app: FastAPI) -> None:
         return error_response(from_piano_error(exc))
 
     from service.batcher import BatcherClosedError, QueueFullError
+    from service.store import StoreFullError
+
+    @app.exception_handler(StoreFullError)
+    async def _store_full(_: Request, exc: StoreFullError) -> JSONResponse:
+        return JSONResponse(error_body("store_full", str(exc)), status_code=507)
 
     @app.exception_handler(QueueFullError)
     async def _queue_full(_: Request, exc: QueueFullError) -> JSONResponse:

@@ -144,6 +144,11 @@ def finish_layer(
     if job is None:  # a synchronous request: its result id is made here, off the event loop
         job = Job(new_result_id(), "layer")
         state.store.create(job.id)
+        try:
+            return finish_layer(state, job, arrays, outputs, started, infer_ms, measurements)
+        except BaseException:
+            state.store.delete(job.id)  # never a half-written result (it would not expire while unfinished)
+            raise
     theta, beta, trans, sides = arrays
     hands = layer_hands(theta, beta, trans, sides, outputs)
     return store_result(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import time
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from service.errors import ServiceError, error_body
 from service.layer import layer_inputs
 from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, ResultDoc
 from service.state import Job, ServiceState, as_service_error
-from service.store import JOB_MARKER, new_result_id, valid_id
+from service.store import JOB_MARKER, StoreFullError, new_result_id, valid_id
 from service.uploads import receive_upload
 
 _bearer = HTTPBearer(auto_error=False, description="API key, when the service is configured with keys")
@@ -347,7 +348,8 @@ def _artifact(state: ServiceState, result_id: str, name: str, make: Callable[[],
     data = state.store.get(result_id, name)
     if data is None and make is not None:
         data = make()
-        state.store.put(result_id, name, data)
+        with contextlib.suppress(StoreFullError):  # kept with its result only if the result stays within the cap
+            state.store.put(result_id, name, data)
     if data is None:
         raise _not_found()
     return data

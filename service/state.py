@@ -23,7 +23,7 @@ from service.layer import load_layer
 from service.memory import MemoryBudget
 from service.metrics import Metrics
 from service.pipelines import Pipelines
-from service.store import LocalDiskStore, ResultStore
+from service.store import LocalDiskStore, ResultStore, StoreFullError
 from service.uploads import sweep_orphan_uploads
 
 log = logging.getLogger("piano_serve")
@@ -182,4 +182,6 @@ def as_service_error(exc: BaseException, retry_after_s: int) -> ServiceError | N
         return from_piano_error(exc)
     if isinstance(exc, QueueFullError):
         return ServiceError(503, "queue_full", str(exc), headers={"Retry-After": str(retry_after_s)})
+    if isinstance(exc, StoreFullError):
+        return ServiceError(507, "store_full", str(exc))
     return None

@@ -33,6 +33,10 @@ def valid_id(result_id: str) -> bool:
     return bool(ID_PATTERN.match(result_id))
 
 
+class StoreFullError(Exception):
+    """A result would be larger than the whole store may hold (the service answers 507 ``store_full``)."""
+
+
 class ResultStore(abc.ABC):
     """Where results live between the POST that makes them and the GETs that fetch them."""
 
@@ -68,7 +72,7 @@ class _Entry:
     created: float
     expires: float
     size: int
-    pinned: bool = False  # being written: never evicted for size until its final document is stored
+    pinned: bool = False  # being written: neither evicted nor expired until its final document is stored
 
 
 FINAL_BLOBS = frozenset({"result.json", "error.json"})
@@ -90,11 +94,18 @@ def interrupted_error(result_id: str) -> bytes:
     ).encode()
 
 
+def _meta_bytes(created: float, expires: float) -> bytes:
+    return json.dumps({"created": created, "expires": expires}).encode()
+
+
 class LocalDiskStore(ResultStore):
     """Results as directories ``root/{id}/{name}``.
 
-    Expiry is checked on every read and by :meth:`sweep`; the size cap by an eviction thread that a write over
-    the cap wakes (oldest results first, down to 90 % of the cap), and inline only if writes outrun it.
+    A result lives ``ttl_s`` from when its final document (``result.json`` / ``error.json``) is stored, however
+    long its job ran. Expiry is checked on every read and by :meth:`sweep`; the size cap by an eviction thread
+    that a write over the cap wakes (oldest results first, down to 90 % of the cap, never the one just written),
+    and inline only if writes outrun it. A blob that would make its own result larger than the cap is refused
+    with :class:`StoreFullError` rather than stored and evicted at once.
     """
 
     def __init__(self, root: str | os.PathLike[str], *, ttl_s: float, max_bytes: int) -> None:
@@ -111,6 +122,7 @@ class LocalDiskStore(ResultStore):
         # Eviction runs in its own thread, woken when a write crosses the cap: deleting hundreds of result
         # directories must not stall the request that happened to cross it.
         self._over_cap = threading.Event()
+        self._last_written: str | None = None  # the evictor spares it: its reader is about to fetch it
         self._evictor = threading.Thread(target=self._evict_loop, name="store-evictor", daemon=True)
         self._evictor.start()
 
@@ -136,13 +148,13 @@ class LocalDiskStore(ResultStore):
 
     @staticmethod
     def _write_meta(directory: Path, created: float, expires: float) -> int:
-        meta = json.dumps({"created": created, "expires": expires}).encode()
+        meta = _meta_bytes(created, expires)
         (directory / _META).write_bytes(meta)
         return len(meta)
 
     def _dir(self, result_id: str) -> Path:
         if not valid_id(result_id):
-            raise KeyError(result_id)
+            raise KeyError("not a result id")
         return self.root / result_id
 
     @property
@@ -167,18 +179,31 @@ class LocalDiskStore(ResultStore):
         with self._lock:
             entry = self._entries.get(result_id)
         if entry is None:
-            raise KeyError(result_id)
+            raise KeyError("no such result in the store")  # no id: this may end up in a log
         target = directory / name
+        old = target.stat().st_size if target.exists() else 0
+        if name != "error.json" and entry.size + len(data) - old > self.max_bytes:
+            raise StoreFullError(
+                f"the result needs more than the {self.max_bytes} bytes the result store may hold (STORE_MAX_BYTES)"
+            )
         tmp = directory / f".{name}.{threading.get_ident()}.{next(self._tmp_counter)}.tmp"
         tmp.write_bytes(data)
         old = target.stat().st_size if target.exists() else 0
+        grown = len(data) - old
+        expires = entry.expires
+        if name in FINAL_BLOBS:  # the TTL runs from here, not from the job's start
+            expires = time.time() + self.ttl_s
+            before = len(_meta_bytes(entry.created, entry.expires))
+            grown += self._write_meta(directory, entry.created, expires) - before
         os.replace(tmp, target)  # readers never see half a file
         with self._lock:
             if self._entries.get(result_id) is entry:
-                entry.size += len(data) - old
-                self._total += len(data) - old
+                entry.size += grown
+                self._total += grown
+                entry.expires = expires
                 if name in FINAL_BLOBS:
                     entry.pinned = False
+        self._last_written = result_id
         if self._total > self.max_bytes:
             self._over_cap.set()
             if self._total > self.max_bytes * 1.25:  # writes outpace the evictor: hold this writer back
@@ -189,7 +214,7 @@ class LocalDiskStore(ResultStore):
             self._over_cap.wait()
             self._over_cap.clear()
             try:
-                self.sweep(target_bytes=int(self.max_bytes * 0.9))
+                self.sweep(keep=self._last_written, target_bytes=int(self.max_bytes * 0.9))
             except Exception:  # a failed eviction is retried on the next write over the cap
                 continue
 
@@ -208,7 +233,7 @@ class LocalDiskStore(ResultStore):
             entry = self._entries.get(result_id)
         if entry is None:
             return False
-        if entry.expires < time.time():
+        if entry.expires < time.time() and not entry.pinned:
             self.delete(result_id)
             return False
         return True
@@ -231,7 +256,7 @@ class LocalDiskStore(ResultStore):
         now = time.time()
         target = self.max_bytes if target_bytes is None else target_bytes
         with self._lock:
-            expired = {rid for rid, e in self._entries.items() if e.expires < now and rid != keep}
+            expired = {rid for rid, e in self._entries.items() if e.expires < now and rid != keep and not e.pinned}
             total = sum(e.size for rid, e in self._entries.items() if rid not in expired)
             over = []
             for rid, entry in sorted(self._entries.items(), key=lambda item: item[1].created):

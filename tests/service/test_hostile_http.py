@@ -94,3 +94,63 @@ def test_a_crash_loses_nothing_silently(tmp_path):
 def _ignore_errors(fn, *args):
     with contextlib.suppress(httpx.HTTPError):  # the server is killed while this request runs
         fn(*args)
+
+
+def _urls(doc: dict) -> list[str]:
+    hand = doc["hands"][0]
+    return [doc["result_url"], *(hand[k] for k in ("mesh_url", "preview_url", "labels_url", "seg_url") if hand.get(k))]
+
+
+def test_store_cap_near_or_below_one_result(tmp_path):
+    """STORE_MAX_BYTES=300000: every URL of an MRI result answers, also after the mesh and preview are made on
+    first GET (they are not cached when they would not fit); a cap below one result answers 507, not 200."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    srv = start_server(tmp_path / "a", {"PIANO_SERVE_STORE_MAX_BYTES": "300000"})
+    try:
+        if not mri_available(srv):
+            pytest.skip("the service has no MRI model")
+        with srv.client() as http:
+            response = post_file(http, "/v1/mri", _right_handed_sample().to_nifti_bytes(compress=True), "h.nii.gz")
+            assert response.status_code == 200, response.text[:300]
+            for _ in range(2):
+                for url in _urls(response.json()):
+                    assert http.get(url).status_code == 200, url
+    finally:
+        srv.stop()
+    srv = start_server(tmp_path / "b", {"PIANO_SERVE_STORE_MAX_BYTES": "20000"})
+    try:
+        with srv.client() as http:
+            expect_error(http.post("/v1/layer", json={}), 507, "store_full")
+            accepted = http.post("/v1/layer", json={}, params={"async": "true"})
+            status_url = accepted.json()["status_url"]
+            _wait(lambda: http.get(status_url).status_code != 202)
+            expect_error(http.get(status_url), 507, "store_full")
+            assert list((tmp_path / "b" / "results").iterdir()) == [tmp_path / "b" / "results" / status_url[12:]]
+    finally:
+        srv.stop()
+
+
+def test_ttl_counts_from_the_finished_result(tmp_path):
+    """STORE_TTL_S=1 with MRI jobs taking longer: sync and async both answer the result, which then lives about
+    a TTL; no result id reaches the log."""
+    srv = start_server(tmp_path, {"PIANO_SERVE_STORE_TTL_S": "1"})
+    try:
+        if not mri_available(srv):
+            pytest.skip("the service has no MRI model")
+        hand = _right_handed_sample().to_nifti_bytes(compress=True)
+        with srv.client() as http:
+            sync = post_file(http, "/v1/mri", hand, "h.nii.gz")
+            assert sync.status_code == 200, sync.text[:300]
+            assert sync.json()["timings_ms"]["total"] > 1000.0  # the job outlived the TTL
+            assert http.get(sync.json()["result_url"]).status_code == 200
+            accepted = post_file(http, "/v1/mri", hand, "h.nii.gz", **{"async": "true"})
+            status_url = accepted.json()["status_url"]
+            polled = _wait(lambda: (r := http.get(status_url)).status_code != 202 and r)
+            assert polled.status_code == 200, polled.text[:300]
+            time.sleep(2.5)
+            assert http.get(status_url).status_code == 404  # expired, a TTL after it finished
+        ids = [sync.json()["id"], accepted.json()["id"]]
+        assert not any(i in srv.log_text() for i in ids)
+    finally:
+        srv.stop()

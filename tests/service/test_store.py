@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from service.store import LocalDiskStore, new_result_id, valid_id
+from service.store import LocalDiskStore, StoreFullError, new_result_id, valid_id
 
 
 def test_ids_are_unguessable_and_validated():
@@ -38,10 +38,55 @@ def test_ttl_expires_results(tmp_path):
     rid = new_result_id()
     store.create(rid)
     store.put(rid, "a.bin", b"123")
+    store.put(rid, "result.json", b"{}")
     assert store.exists(rid)
     time.sleep(0.3)
     assert store.get(rid, "a.bin") is None
     assert not (tmp_path / rid).exists()
+
+
+def test_ttl_runs_from_the_finished_result_not_the_job_start(tmp_path):
+    """A job running longer than the TTL keeps its entry, and its result then lives a whole TTL, also after a
+    restart."""
+    store = LocalDiskStore(tmp_path, ttl_s=0.3, max_bytes=10**6)
+    rid = new_result_id()
+    store.create(rid)
+    store.put(rid, "hand0.npz", b"123")
+    time.sleep(0.5)  # the job is still running, past the TTL
+    assert store.sweep() == 0 and store.exists(rid)
+    store.put(rid, "hand0_labels.nii.gz", b"456")
+    store.put(rid, "result.json", b"{}")
+    time.sleep(0.15)
+    assert store.get(rid, "result.json") == b"{}"
+    assert LocalDiskStore(tmp_path, ttl_s=0.3, max_bytes=10**6).get(rid, "hand0.npz") == b"123"
+    time.sleep(0.25)
+    assert not store.exists(rid)
+
+
+def test_a_result_larger_than_the_cap_is_refused_not_stored_and_lost(tmp_path):
+    store = LocalDiskStore(tmp_path, ttl_s=60, max_bytes=20_000)
+    rid = new_result_id()
+    store.create(rid)
+    store.put(rid, "hand0.npz", bytes(12_000))
+    with pytest.raises(StoreFullError):
+        store.put(rid, "hand0_labels.nii.gz", bytes(12_000))
+    store.put(rid, "error.json", b'{"error": "store_full"}')  # the failure can always be recorded
+    assert store.get(rid, "error.json") is not None and store.get(rid, "hand0_labels.nii.gz") is None
+
+
+def test_a_blob_made_on_first_read_never_evicts_its_own_result(tmp_path):
+    store = LocalDiskStore(tmp_path, ttl_s=60, max_bytes=30_000)
+    old, new = new_result_id(), new_result_id()
+    for rid in (old, new):
+        store.create(rid)
+        store.put(rid, "result.json", bytes(9_000))
+        time.sleep(0.01)
+    store.put(old, "hand0_mesh.glb", bytes(14_000))  # the oldest result, pushed over the cap by its own GET
+    deadline = time.monotonic() + 5
+    while store.total_bytes > 30_000 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert store.exists(old) and store.get(old, "hand0_mesh.glb") is not None
+    assert not store.exists(new)
 
 
 def test_size_cap_evicts_oldest_first(tmp_path):
