@@ -33,6 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    from service.log_privacy import keep_identifiers_out_of_logs
+
+    keep_identifiers_out_of_logs(logging.getLogger().level)
     app = create_app(settings)
     try:
         from service.http_protocol import BoundedHttpToolsProtocol

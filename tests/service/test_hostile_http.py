@@ -4,15 +4,18 @@ store cap and TTL semantics, identifiers in logs, 16-bit photos, method errors, 
 from __future__ import annotations
 
 import contextlib
+import io
 import socket
 import threading
 import time
 
 import httpx
+import pydicom
 import pytest
 
 from tests.service import inputs
 from tests.service.conftest import start_server
+from tests.service.dicom_series import series_datasets, series_zip
 from tests.service.test_dicom_io import _right_handed_sample
 from tests.service.test_uploads_http import assert_clean, expect_error, post_file, trickle_head
 
@@ -154,3 +157,21 @@ def test_ttl_counts_from_the_finished_result(tmp_path):
         assert not any(i in srv.log_text() for i in ids)
     finally:
         srv.stop()
+
+
+def test_no_dicom_identifiers_in_logs(server, tmp_path):
+    """A DICOM series through the whole pipeline (SEG included): none of its UIDs, nor the SEG's, in the log."""
+    if not mri_available(server):
+        pytest.skip("the service has no MRI model")
+    datasets = series_datasets(_right_handed_sample())
+    path = series_zip(tmp_path / "series.zip", datasets)
+    with server.client() as http:
+        response = post_file(http, "/v1/mri", path.read_bytes(), "series.zip")
+        assert response.status_code == 200, response.text[:300]
+        seg = pydicom.dcmread(io.BytesIO(http.get(response.json()["hands"][0]["seg_url"]).content))
+    time.sleep(0.3)
+    log = server.log_text()
+    uids = {seg.SOPInstanceUID, seg.SeriesInstanceUID, datasets[0].StudyInstanceUID, datasets[0].SeriesInstanceUID}
+    uids |= {ds.SOPInstanceUID for ds in datasets}
+    assert "POST /v1/mri 200" in log
+    assert not [uid for uid in uids if uid in log]
