@@ -330,7 +330,12 @@ def photo_pixels(img: Any) -> tuple[np.ndarray, dict[int, Any]]:
 
     img.load()
     exif = exif_tags(img)
-    return np.asarray(ImageOps.exif_transpose(img).convert("RGB"), dtype=np.uint8), exif
+    upright = ImageOps.exif_transpose(img)
+    if upright.mode.startswith("I"):
+        # 16-bit greyscale (I;16*, or I from some PNGs): PIL's convert would clip every value above 255 to white.
+        grey = np.rint(np.clip(np.asarray(upright, dtype=np.float64), 0.0, 65535.0) / 257.0).astype(np.uint8)
+        return np.repeat(grey[:, :, None], 3, axis=2), exif
+    return np.asarray(upright.convert("RGB"), dtype=np.uint8), exif
 
 
 def process_photo(

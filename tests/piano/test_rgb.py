@@ -162,3 +162,15 @@ def test_missing_detector_models(tmp_path):
 
     with pytest.raises(ModelRuntimeError, match=r"model_export\.rgb\.convert"):
         rgb.load_models(tmp_path)
+
+
+def test_16bit_greyscale_is_scaled_not_clipped(tmp_path):
+    values = np.arange(0, 65536, 257, dtype=np.uint16).reshape(16, 16)  # 0, 257, ..., 65535: 8-bit 0..255
+    path = tmp_path / "grey16.png"
+    Image.fromarray(values).save(path)
+    with Image.open(path) as img:
+        assert img.mode.startswith("I")
+        pixels, _ = rgb.photo_pixels(img)
+    assert pixels.shape == (16, 16, 3) and pixels.dtype == np.uint8
+    np.testing.assert_array_equal(pixels[:, :, 0], np.arange(256).reshape(16, 16))
+    np.testing.assert_array_equal(pixels[:, :, 0], pixels[:, :, 2])

@@ -99,3 +99,24 @@ def test_rgb_upload(http, readiness, model):
         sigma = np.array(hand["extras"]["joint_sigma_mm"])  # per joint, camera x / y / depth
         assert sigma.shape == (25, 3) and np.all(sigma > 0)
         assert np.median(sigma[:, 2]) > np.median(sigma[:, :2])  # one photo: depth is the least certain
+
+
+def test_rgb_16bit_greyscale_png(http, readiness):
+    """A 16-bit greyscale PNG is the same photo as its 8-bit copy (not clipped to white): the same hands."""
+    photo = PHOTOS / "photo1.jpg"
+    if not photo.is_file():
+        pytest.skip("sample photos not found next to the checkout")
+    if "rgb" in readiness["models"]["unavailable"]:
+        pytest.skip("the service has no photo models")
+    grey = np.asarray(Image.open(photo).convert("L"))
+    answers = []
+    for pixels in (grey, grey.astype(np.uint16) * 257):
+        buffer = io.BytesIO()
+        Image.fromarray(pixels).save(buffer, format="PNG")
+        answers.append(http.post("/v1/rgb", files={"file": ("grey.png", buffer.getvalue(), "image/png")}))
+    assert [a.status_code for a in answers] == [200, 200], [a.text[:200] for a in answers]
+    eight, sixteen = (a.json()["hands"] for a in answers)
+    assert len(sixteen) == len(eight) >= 1
+    for a, b in zip(eight, sixteen, strict=True):
+        joints_a = np.array([j["position_mm"] for j in a["joints"]])
+        np.testing.assert_allclose(np.array([j["position_mm"] for j in b["joints"]]), joints_a, atol=1e-3)
