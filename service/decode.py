@@ -119,7 +119,9 @@ def check_nifti_header(head: bytes, settings: Settings) -> NiftiHeaderInfo:
             raise bad_request("truncated_input", "the NIfTI header is truncated")
         dim = struct.unpack(order + "8h", head[40:56])
         datatype = struct.unpack(order + "h", head[70:72])[0]
+        pixdim = struct.unpack(order + "8f", head[76:108])
         vox_offset = struct.unpack(order + "f", head[108:112])[0]
+        sform_code = struct.unpack(order + "h", head[254:256])[0]
         magic = head[344:348]
         if magic == b"ni1\x00":
             raise ServiceError(415, "unsupported_format", "a two-file NIfTI (.hdr/.img); send a single .nii or .nii.gz")
@@ -132,7 +134,9 @@ def check_nifti_header(head: bytes, settings: Settings) -> NiftiHeaderInfo:
             raise ServiceError(415, "unsupported_format", "not a single-file NIfTI-2 (magic bytes missing)")
         datatype = struct.unpack(order + "h", head[12:14])[0]
         dim = struct.unpack(order + "8q", head[16:80])
+        pixdim = struct.unpack(order + "8d", head[104:168])
         vox_offset = struct.unpack(order + "q", head[168:176])[0]
+        sform_code = struct.unpack(order + "i", head[348:352])[0]
     ndim = dim[0]
     if not 1 <= ndim <= 7:
         raise bad_request("bad_header", f"NIfTI header has an invalid number of dimensions ({ndim})")
@@ -141,6 +145,11 @@ def check_nifti_header(head: bytes, settings: Settings) -> NiftiHeaderInfo:
         raise bad_request("bad_header", f"NIfTI header has non-positive dimensions {list(dims)}")
     if ndim < 3:
         raise unprocessable("not_3d", f"a {ndim}D image (shape {list(dims)}); /v1/mri needs a 3D volume")
+    spacing = pixdim[1:4]
+    if sform_code <= 0 and not all(np.isfinite(s) and s != 0 for s in spacing):
+        # Without an sform the voxel size comes from pixdim; nibabel would take a zero as 1 mm and the scan would
+        # be processed at the wrong scale.
+        raise bad_request("bad_header", f"the header's voxel sizes (pixdim) are zero or invalid: {list(spacing)}")
     if any(d > 1 for d in dims[3:]):
         raise unprocessable("not_3d", f"a {ndim}D image (shape {list(dims)}); send one 3D volume")
     if any(d > settings.max_dim for d in dims[:3]):

@@ -30,6 +30,15 @@ def with_dims(raw_nii: bytes, dims: tuple[int, ...]) -> bytes:
     return bytes(header) + raw_nii[348:]
 
 
+def with_pixdim(raw_nii: bytes, pixdim: tuple[float, float, float], *, sform: bool) -> bytes:
+    """An uncompressed NIfTI-1 whose header says other voxel sizes (and, without ``sform``, has no sform)."""
+    header = bytearray(raw_nii[:348])
+    header[80:92] = struct.pack("<3f", *pixdim)
+    if not sform:
+        header[254:256] = struct.pack("<h", 0)
+    return bytes(header) + raw_nii[348:]
+
+
 def gzip_bomb_nifti(dims=(2000, 2000, 2000), dtype=np.int16, mib: int = 256) -> bytes:
     """A valid-looking NIfTI header announcing a huge volume, followed by a long run of zeros, gzip'd."""
     header = with_dims(nib.Nifti1Image(np.zeros((2, 2, 2), dtype), np.eye(4)).to_bytes(), dims)[:352]

@@ -227,3 +227,14 @@ def test_images(tmp_path, settings):
     nii = inputs.nifti_bytes(inputs.small_volume())
     assert refused(write(tmp_path, nii), settings, decode_image) == (415, "unsupported_format")
     assert refused(write(tmp_path, gzip.compress(b"x")), settings, decode_image) == (415, "unsupported_format")
+
+
+def test_zero_voxel_size_is_a_bad_header(tmp_path, settings):
+    """pixdim 0 without an sform: 400 bad_header (nibabel would read it as 1 mm); with an sform, the sform rules."""
+    raw = inputs.nifti_bytes(inputs.small_volume(), compress=False)
+    for pixdim in ((0.8, 0.8, 0.0), (0.0, 0.8, 1.5), (float("nan"), 0.8, 1.5)):
+        bad = inputs.with_pixdim(raw, pixdim, sform=False)
+        assert refused(write(tmp_path, bad, "a.nii"), settings) == (400, "bad_header"), pixdim
+        assert refused(write(tmp_path, gzip.compress(bad), "a.nii.gz"), settings) == (400, "bad_header"), pixdim
+    decoded = decode_volume(write(tmp_path, inputs.with_pixdim(raw, (0.8, 0.8, 0.0), sform=True), "b.nii"), settings)
+    np.testing.assert_allclose(decoded.volume.spacing, [0.8, 0.8, 1.5], atol=1e-6)

@@ -62,6 +62,12 @@ MRI_CASES = [
         "too_many_voxels",
     ),
     ("gzip-bomb", lambda: inputs.gzip_bomb_nifti(), 413, "too_many_voxels"),
+    (
+        "zero-pixdim",
+        lambda: inputs.with_pixdim(inputs.nifti_bytes(inputs.small_volume(), compress=False), (1, 1, 0), sform=False),
+        400,
+        "bad_header",
+    ),
     ("zip-dotdot", lambda: inputs.zip_with({"../../evil.dcm": b"x"}), 400, "unsafe_zip_entry"),
     ("zip-absolute", lambda: inputs.zip_with({"/tmp/evil.dcm": b"x"}), 400, "unsafe_zip_entry"),
     ("zip-symlink", lambda: inputs.zip_with({"a.dcm": b"x"}, symlink="b.dcm"), 400, "unsafe_zip_entry"),
