@@ -49,10 +49,14 @@ def create_app(settings: Settings | None = None, *, state: ServiceState | None =
     async def lifespan(app: FastAPI):
         await asyncio.get_running_loop().run_in_executor(state.executor, state.start)
         sweeper = asyncio.create_task(_sweep_periodically(state))
+        port = settings.metrics_port
+        stop_metrics = state.metrics.serve_on_port(settings.host, port) if port is not None else None
         try:
             yield
         finally:
             sweeper.cancel()
+            if stop_metrics is not None:
+                stop_metrics()
             state.close()
 
     app = FastAPI(
@@ -111,7 +115,27 @@ def _mount_viewer(app: FastAPI) -> None:
 
     static = Path(__file__).with_name("web") / "static"
     if (static / "index.html").is_file():
-        app.mount("/", StaticFiles(directory=static, html=True), name="viewer")
+        app.mount("/", _BesideTheRoutes(StaticFiles(directory=static, html=True), app), name="viewer")
+
+
+class _BesideTheRoutes:
+    """The viewer's files at ``/``, except for a path an API route serves with other methods (``GET /v1/rgb``):
+    that route answers (405 with ``Allow``), as it would without the catch-all mount, rather than the files' 404."""
+
+    def __init__(self, files, app: FastAPI) -> None:
+        self.files = files
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        from starlette.routing import Match
+
+        if scope["type"] == "http":
+            for route in self.app.router.routes:
+                match, child_scope = route.matches(scope)
+                if match == Match.PARTIAL:  # the path is the route's, the method is not
+                    await route.handle({**scope, **child_scope}, receive, send)
+                    return
+        await self.files(scope, receive, send)
 
 
 async def _sweep_periodically(state: ServiceState, every_s: float = 300.0) -> None:

@@ -110,6 +110,13 @@ class Settings(BaseSettings):
     # Auth and CORS
     api_keys: CommaList = Field(default_factory=list, description="comma-separated Bearer keys; empty = no auth")
     cors_origins: CommaList = Field(default_factory=list, description="comma-separated allowed origins")
+    metrics_port: int | None = Field(
+        None,
+        ge=1,
+        le=65535,
+        description="serve /metrics only on this port (on HOST, without a key: expose it to the scraper alone); "
+        "unset: /metrics on the main port, behind the API keys when they are set",
+    )
 
     @field_validator("api_keys", "cors_origins", mode="before")
     @classmethod

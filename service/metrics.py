@@ -78,6 +78,19 @@ class Metrics:
     def render(self) -> bytes:
         return generate_latest(self.registry)
 
+    def serve_on_port(self, host: str, port: int) -> Callable[[], None]:
+        """Serve this registry at ``http://host:port/metrics`` from a thread (METRICS_PORT); returns its stop."""
+        from prometheus_client import start_http_server
+
+        server, thread = start_http_server(port, addr=host, registry=self.registry)
+
+        def stop() -> None:
+            server.shutdown()
+            server.server_close()
+            thread.join(5)
+
+        return stop
+
 
 class MetricsMiddleware:
     """Counts, times and logs every HTTP request by route template.

@@ -45,6 +45,15 @@ async def require_api_key(
         )
 
 
+async def require_metrics_access(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """``/metrics`` on the main port: absent when a separate metrics port is configured, else behind the keys."""
+    if get_state(request).settings.metrics_port is not None:
+        raise ServiceError(404, "not_found", "metrics are served on the metrics port")
+    await require_api_key(request, credentials)
+
+
 ops_router = APIRouter(tags=["operations"])
 v1_router = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)])
 
@@ -105,7 +114,13 @@ async def readyz(request: Request) -> JSONResponse:
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@ops_router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+@ops_router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    dependencies=[Depends(require_metrics_access)],
+    responses={401: _ERRORS[401], 404: {"model": ErrorBody, "description": "Served on METRICS_PORT instead"}},
+)
 async def metrics(request: Request) -> Response:
     state = get_state(request)
     return Response(state.metrics.render(), media_type=state.metrics.content_type)

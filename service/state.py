@@ -154,7 +154,7 @@ class ServiceState:
             if len(self.jobs) >= 4 * self.settings.max_concurrent_jobs:
                 raise ServiceError(
                     503,
-                    "busy",
+                    "queue_full",
                     "too many jobs in progress; retry later",
                     headers={"Retry-After": str(self.settings.retry_after_s)},
                 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from tests.service.conftest import start_server
+from tests.service.conftest import free_port, start_server
 
 KEY = "test-key-0123456789"
 ORIGIN = "https://viewer.example.org"
@@ -34,8 +34,27 @@ def test_api_keys(secured):
         url = ok.json()["hands"][0]["mesh_url"]
         assert http.get(url).status_code == 401
         assert http.get(url, headers={"Authorization": "Bearer other-key"}).status_code == 200
-        # Health, readiness and metrics stay open for probes and scrapers.
-        assert http.get("/healthz").status_code == 200 and http.get("/metrics").status_code == 200
+        # Health and readiness stay open for probes; metrics (route names, volumes, latencies) need a key.
+        assert http.get("/healthz").status_code == 200 and http.get("/readyz").status_code == 200
+        assert http.get("/metrics").status_code == 401
+        scraped = http.get("/metrics", headers={"Authorization": f"Bearer {KEY}"})
+        assert scraped.status_code == 200 and "piano_http_requests" in scraped.text
+
+
+def test_metrics_on_their_own_port(tmp_path):
+    """METRICS_PORT: metrics there without a key (for a scraper on a private network), not on the API port."""
+    metrics_port = free_port()
+    srv = start_server(tmp_path, {"PIANO_SERVE_API_KEYS": KEY, "PIANO_SERVE_METRICS_PORT": str(metrics_port)})
+    try:
+        with httpx.Client(base_url=srv.url, timeout=30) as http:
+            assert http.post("/v1/layer", json={}, headers={"Authorization": f"Bearer {KEY}"}).status_code == 200
+            hidden = http.get("/metrics", headers={"Authorization": f"Bearer {KEY}"})
+            assert hidden.status_code == 404 and hidden.json()["error"] == "not_found"
+        scraped = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10)
+        assert scraped.status_code == 200
+        assert 'piano_http_requests_total{method="POST",route="/v1/layer",status="200"} 1.0' in scraped.text
+    finally:
+        srv.stop()
 
 
 def test_cors_allow_list(secured):

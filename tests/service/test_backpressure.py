@@ -65,6 +65,6 @@ def test_busy_service_refuses_uploads_and_deletes_them(tmp_path):
         for i in range(4 * settings.max_concurrent_jobs):  # the most jobs the service keeps in progress
             state.new_job(f"job{i:020d}", "mri")
         response = client.post("/v1/mri", files={"file": ("a.nii", b"x" * 1000)})
-        assert response.status_code == 503 and response.json()["error"] == "busy"
+        assert response.status_code == 503 and response.json()["error"] == "queue_full"  # the README's code
         assert response.headers["retry-after"] == str(settings.retry_after_s)
         assert list((tmp_path / "uploads").iterdir()) == []

@@ -175,3 +175,15 @@ def test_no_dicom_identifiers_in_logs(server, tmp_path):
     uids |= {ds.SOPInstanceUID for ds in datasets}
     assert "POST /v1/mri 200" in log
     assert not [uid for uid in uids if uid in log]
+
+
+def test_a_wrong_method_on_an_api_route_is_405(server):
+    """GET on the POST-only routes: 405 with Allow (the viewer's files at / must not turn it into a 404)."""
+    with server.client() as http:
+        for route in ("/v1/rgb", "/v1/mri", "/v1/layer"):
+            response = http.get(route)
+            expect_error(response, 405, "method_not_allowed")
+            assert response.headers["allow"] == "POST", route
+        assert http.delete("/v1/layer").status_code == 405
+        assert http.get("/v1/nothing-here").status_code == 404
+        assert http.get("/").status_code == 200  # the viewer is still served
