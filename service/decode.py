@@ -172,6 +172,19 @@ def _bomb_ratio(out_bytes: int, in_bytes: int, settings: Settings) -> bool:
     return out_bytes > _RATIO_FLOOR and out_bytes > settings.max_compression_ratio * max(in_bytes, 1)
 
 
+def _check_gzip_header(head: bytes, file_size: int, settings: Settings) -> NiftiHeaderInfo:
+    """The header of a gzip'd NIfTI, also refused when the file is too small to hold the data it announces without
+    inflating beyond ``max_compression_ratio`` (a bomb, known before any memory is reserved for it)."""
+    info = check_nifti_header(head, settings)
+    if _bomb_ratio(info.data_bytes, file_size, settings):
+        raise too_large(
+            "decompressed_too_large",
+            f"{file_size} compressed bytes announce {info.data_bytes}: more than {settings.max_compression_ratio:g} "
+            "times, as gzip bombs do",
+        )
+    return info
+
+
 def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Reserve | None = None) -> bytes:
     """Decompress a gzip'd NIfTI, never producing more bytes than its header announces (nor than ``limit``).
 
@@ -183,6 +196,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Rese
     expected: int | None = None
     pending = b""
     read = 0
+    file_size = path.stat().st_size
     with path.open("rb") as fh:
         while True:
             if not pending:
@@ -198,7 +212,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Rese
                 raise bad_request("truncated_input", f"corrupt gzip data: {exc}") from None
             pending = decomp.unconsumed_tail
             if expected is None and len(out) >= _NIFTI2_HEADER:
-                info = check_nifti_header(bytes(out[:_NIFTI2_HEADER]), settings)
+                info = _check_gzip_header(bytes(out[:_NIFTI2_HEADER]), file_size, settings)
                 if reserve is not None:
                     reserve(info.job_bytes)
                 expected = info.data_bytes
@@ -214,7 +228,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Rese
             raise bad_request("truncated_input", "the gzip stream is empty or truncated")
         if sniff(bytes(out)) != "nifti1":
             raise ServiceError(415, "unsupported_format", "the gzip file does not hold a NIfTI volume")
-        info = check_nifti_header(bytes(out), settings)
+        info = _check_gzip_header(bytes(out), file_size, settings)
         if reserve is not None:
             reserve(info.job_bytes)
         expected = info.data_bytes

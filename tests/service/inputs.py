@@ -39,14 +39,16 @@ def with_pixdim(raw_nii: bytes, pixdim: tuple[float, float, float], *, sform: bo
     return bytes(header) + raw_nii[348:]
 
 
-def gzip_bomb_nifti(dims=(2000, 2000, 2000), dtype=np.int16, mib: int = 256) -> bytes:
-    """A valid-looking NIfTI header announcing a huge volume, followed by a long run of zeros, gzip'd."""
+def gzip_bomb_nifti(dims=(2000, 2000, 2000), dtype=np.int16, mib: int = 256, tail: bytes = b"") -> bytes:
+    """A valid-looking NIfTI header announcing a huge volume, followed by a long run of zeros (and ``tail``),
+    gzip'd as one stream."""
     header = with_dims(nib.Nifti1Image(np.zeros((2, 2, 2), dtype), np.eye(4)).to_bytes(), dims)[:352]
     comp = zlib.compressobj(9, zlib.DEFLATED, 31)
     out = [comp.compress(header)]
     block = bytes(1 << 20)
     for _ in range(mib):  # 256 MiB of zeros, ~250 KiB compressed
         out.append(comp.compress(block))
+    out.append(comp.compress(tail))
     out.append(comp.flush())
     return b"".join(out)
 

@@ -156,22 +156,34 @@ def refused_within(path, settings, reserve=None, max_alloc=64 * MiB) -> tuple[in
 
 
 def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
-    """Headers that pass the voxel and size limits: the compression ratio (any dtype) and the memory estimate
-    (a 512^3 float64 volume needs more than the whole budget) stop them after a few MiB of output."""
+    """Headers that pass the voxel and size limits (512^3 int16 and float64 in under 1 MiB): the file is too small
+    for the data it announces at the ratio limit, so it is refused from its header, before it takes any memory from
+    the budget; a stream that lies about its length is stopped by the ratio after a few MiB of output."""
     from service.memory import MemoryBudget
 
     settings = default_limits(tmp_path)
     budget = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
-    int16 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.int16, mib=64), "int16.nii.gz")
-    assert refused_within(int16, settings) == (413, "decompressed_too_large")
-    assert refused_within(int16, settings, lambda n: budget.reserve("a", n)) == (413, "decompressed_too_large")
-    float64 = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), np.float64, mib=64), "float64.nii.gz")
-    assert float64.stat().st_size < 1 * MiB
-    assert refused_within(float64, settings, lambda n: budget.reserve("b", n)) == (413, "volume_too_large")
-    assert refused_within(float64, settings) == (413, "decompressed_too_large")  # without a budget: the ratio
-    assert budget.held_bytes > 0  # "a" still holds what it reserved until its job ends
-    budget.release("a")
-    assert budget.held_bytes == 0
+    for dtype in (np.int16, np.float64):
+        bomb = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), dtype, mib=64), "bomb.nii.gz")
+        assert bomb.stat().st_size < 1 * MiB
+        assert refused_within(bomb, settings) == (413, "decompressed_too_large")
+        assert refused_within(bomb, settings, lambda n: budget.reserve("a", n)) == (413, "decompressed_too_large")
+        assert budget.held_bytes == 0
+    # 64 MiB of zeros, then 2 MiB of noise in the same stream: large enough for its header (256 MiB announced
+    # in 2 MiB, 128x), a bomb all the same: the zeros come out a thousand times faster than they go in.
+    padded = inputs.gzip_bomb_nifti((512, 512, 512), np.int16, mib=64, tail=np.random.default_rng(0).bytes(2 * MiB))
+    assert 256 * MiB / 200 < len(padded) < 256 * MiB / 100
+    assert refused_within(write(tmp_path, padded, "padded.nii.gz"), settings) == (413, "decompressed_too_large")
+
+
+def test_memory_estimate_over_the_budget(tmp_path):
+    """A 256x256x64 int16 volume of noise (not a bomb) needs about 106 MiB: refused by a 96 MiB budget."""
+    from service.memory import MemoryBudget
+
+    settings = default_limits(tmp_path)
+    budget = MemoryBudget(96 * MiB, retry_after_s=1)
+    path = write(tmp_path, inputs.nifti_bytes(inputs.small_volume((256, 256, 64))), "noise.nii.gz")
+    assert refused_within(path, settings, lambda n: budget.reserve("a", n)) == (413, "volume_too_large")
 
 
 def test_zip_of_many_small_bomb_entries(tmp_path):
