@@ -77,7 +77,7 @@ class Settings(BaseSettings):
     max_request_head_bytes: int = Field(64 * 1024, ge=1024, description="request line + HTTP headers, bytes")
     max_request_headers: int = Field(128, ge=8, description="HTTP header lines per request")
     request_head_timeout_s: float = Field(
-        10.0, gt=0, description="longest time for a request's head (request line + headers) to arrive"
+        5.0, gt=0, description="longest time for a request's head (request line + headers) to arrive"
     )
     max_field_bytes: int = Field(1024, ge=1, description="bytes of a non-file form field")
     upload_idle_timeout_s: float = Field(15.0, gt=0, description="longest wait for the next chunk of a request body")

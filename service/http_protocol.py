@@ -27,7 +27,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     max_head_bytes = 64 * 1024
     max_header_lines = 128
-    head_timeout_s = 10.0
+    head_timeout_s = 5.0
 
     _refused = False
     _head_bytes = 0  # URL and finished header lines of the current head
@@ -38,7 +38,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     @classmethod
     def with_limits(
-        cls, max_head_bytes: int, max_header_lines: int, head_timeout_s: float = 10.0
+        cls, max_head_bytes: int, max_header_lines: int, head_timeout_s: float = 5.0
     ) -> type[BoundedHttpToolsProtocol]:
         return type(
             "ConfiguredHttpToolsProtocol",
