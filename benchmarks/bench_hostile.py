@@ -27,7 +27,6 @@ import http.client
 import json
 import os
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -35,11 +34,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.request import urlopen
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from tests.service.conftest import read_until_closed  # noqa: E402  (the checkout's tests, after the path)
 
 GiB = 1024**3
 HEALTHZ_P99_MS = 50.0
@@ -79,54 +81,22 @@ class Scenario:
         return hostile_ok and self.mri_status == 200 and self.health_p(99) < HEALTHZ_P99_MS and self.peak_rss <= max_rss
 
 
-# -- the server -------------------------------------------------------------------------------------------------
+# -- the server ---------------------------------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+def start_server(workdir: Path):
+    """The service as the tests start it (tests.service.conftest), but with every limit at its shipped default."""
+    from service.config import Settings
+    from tests.service.conftest import TEST_LIMITS
+    from tests.service.conftest import start_server as start_test_server
 
-
-def start_server(workdir: Path) -> tuple[subprocess.Popen, int]:
-    port = free_port()
-    env = {
-        **os.environ,
-        "PYTHONPATH": str(ROOT),
-        "OMP_NUM_THREADS": "1",
-        "PIANO_SERVE_STORE_DIR": str(workdir / "results"),
-        "PIANO_SERVE_TMP_DIR": str(workdir / "uploads"),
-        "PIANO_SERVE_LAYER_ONNX": str(ROOT / "artifacts" / "piano_layer.onnx"),
-        "PIANO_SERVE_MRI_MODEL_DIR": str(ROOT / "models" / "mri"),
-        "PIANO_SERVE_RGB_MODEL_DIR": str(ROOT / "models" / "rgb"),
-        "PIANO_SERVE_RGB_DETECTOR_DIR": str(ROOT / "artifacts" / "rgb"),
-        "PIANO_SERVE_LOG_LEVEL": "warning",
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.main", "--port", str(port)],
-        cwd=workdir,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=(workdir / "server.log").open("wb"),
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"server exited: {(workdir / 'server.log').read_text()}")
-        try:
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=2)
-            conn.request("GET", "/readyz")
-            ready = json.loads(conn.getresponse().read())
-            conn.close()
-            if "mri" in ready["models"]["unavailable"]:
-                proc.kill()
-                raise SystemExit(f"the service has no MRI model: {ready['models']['unavailable']['mri']}")
-            if ready.get("ready"):
-                return proc, port
-        except OSError:
-            time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("server did not become ready")
+    shipped = {name: str(Settings.model_fields[name[len("PIANO_SERVE_") :].lower()].default) for name in TEST_LIMITS}
+    server = start_test_server(workdir, {**shipped, "PIANO_SERVE_LOG_LEVEL": "warning"}, timeout_s=120.0)
+    ready = json.loads(urlopen(f"{server.url}/readyz", timeout=10).read())
+    if "mri" in ready["models"]["unavailable"]:
+        server.stop()
+        raise SystemExit(f"the service has no MRI model: {ready['models']['unavailable']['mri']}")
+    return server
 
 
 def rss_bytes(pid: int) -> int:
@@ -212,17 +182,6 @@ def parse_raw_answer(data: bytes, start: float) -> Outcome:
     return Outcome(status, code, time.monotonic() - start)
 
 
-def read_answer(sock: socket.socket, timeout_s: float) -> bytes:
-    sock.settimeout(timeout_s)
-    data = b""
-    try:
-        while chunk := sock.recv(65536):
-            data += chunk
-    except (TimeoutError, ConnectionResetError):
-        pass
-    return data
-
-
 def header_flood(port: int, mib: int = 120) -> Outcome:
     start = time.monotonic()
     with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
@@ -233,7 +192,7 @@ def header_flood(port: int, mib: int = 120) -> Outcome:
                 sock.sendall(block)
         except OSError:  # refused: the server closed the connection
             pass
-        return parse_raw_answer(read_answer(sock, 30.0), start)
+        return parse_raw_answer(read_until_closed(sock, 30.0), start)
 
 
 def slow_client(port: int, lines: int = 30) -> Outcome:
@@ -251,10 +210,10 @@ def slow_client(port: int, lines: int = 30) -> Outcome:
             except ConnectionResetError:
                 first = b""
             seconds = time.monotonic() - start  # when the answer (or the close) arrived
-            outcome = parse_raw_answer(first + read_answer(sock, 10.0), start)
+            outcome = parse_raw_answer(first + read_until_closed(sock, 10.0), start)
             outcome.seconds = seconds
             return outcome
-        return parse_raw_answer(read_answer(sock, 30.0), start)
+        return parse_raw_answer(read_until_closed(sock, 30.0), start)
 
 
 def run_scenario(
@@ -310,46 +269,35 @@ def main(argv: list[str] | None = None) -> int:
     zips = [inputs.zip_of_small_zero_entries(300)] * 4
     sizes = sorted({len(b) for b in bombs} | {len(z) for z in zips})
     load_before = "/".join(f"{x:.1f}" for x in os.getloadavg())
+    too_large = {413: {"decompressed_too_large", "volume_too_large", "too_many_voxels"}}
+    plan: list[tuple[Scenario, Callable[[int], list[Callable[[], Outcome]]]]] = [
+        (Scenario("baseline: MRI upload alone", {}, 0.0), lambda port: []),
+        (
+            Scenario("header flood: 4 x 120 MiB header line", {431: {"request_header_too_large"}}, 3.0),
+            lambda port: [lambda: header_flood(port)] * 4,
+        ),
+        (
+            Scenario("8 gzip bombs at once (512^3 int16 / float64)", too_large, 5.0),
+            lambda port: [lambda b=b: post_upload(port, b, "bomb.nii.gz") for b in bombs],
+        ),
+        (
+            Scenario("4 zip bombs at once (300 x 1 MiB entries)", too_large, 5.0),
+            lambda port: [lambda z=z: post_upload(port, z, "bomb.zip") for z in zips],
+        ),
+        (
+            Scenario("20 slow clients (a header line a second)", {408: {"request_timeout"}}, 6.0),
+            lambda port: [lambda: slow_client(port)] * 20,
+        ),
+    ]
     with tempfile.TemporaryDirectory(prefix="bench-hostile-") as tmp:
-        proc, port = start_server(Path(tmp))
+        server = start_server(Path(tmp))
         try:
-            idle_rss = rss_bytes(proc.pid)
-            too_large = {413: {"decompressed_too_large", "volume_too_large", "too_many_voxels"}}
-            scenarios = [
-                run_scenario(Scenario("baseline: MRI upload alone", {}, 0.0), proc.pid, port, mri, []),
-                run_scenario(
-                    Scenario("header flood: 4 x 120 MiB header line", {431: {"request_header_too_large"}}, 3.0),
-                    proc.pid,
-                    port,
-                    mri,
-                    [lambda: header_flood(port)] * 4,
-                ),
-                run_scenario(
-                    Scenario("8 gzip bombs at once (512^3 int16 / float64)", too_large, 5.0),
-                    proc.pid,
-                    port,
-                    mri,
-                    [lambda b=b: post_upload(port, b, "bomb.nii.gz") for b in bombs],
-                ),
-                run_scenario(
-                    Scenario("4 zip bombs at once (300 x 1 MiB entries)", too_large, 5.0),
-                    proc.pid,
-                    port,
-                    mri,
-                    [lambda z=z: post_upload(port, z, "bomb.zip") for z in zips],
-                ),
-                run_scenario(
-                    Scenario("20 slow clients (a header line a second)", {408: {"request_timeout"}}, 6.0),
-                    proc.pid,
-                    port,
-                    mri,
-                    [lambda: slow_client(port)] * 20,
-                ),
-            ]
-            alive = proc.poll() is None
+            pid, port = server.proc.pid, server.port
+            idle_rss = rss_bytes(pid)
+            scenarios = [run_scenario(scenario, pid, port, mri, attacks(port)) for scenario, attacks in plan]
+            alive = server.proc.poll() is None
         finally:
-            proc.terminate()
-            proc.wait(20)
+            server.stop()
     load_after = "/".join(f"{x:.1f}" for x in os.getloadavg())
     report = markdown(scenarios, args, max_rss, idle_rss, sizes, alive, cpu_description(), load_before, load_after)
     Path(args.out).write_text(report)

@@ -28,6 +28,18 @@ TEST_LIMITS = {
 }
 
 
+def read_until_closed(sock: socket.socket, timeout_s: float) -> bytes:
+    """Everything the server sends on ``sock`` until it closes the connection (or ``timeout_s`` of silence)."""
+    sock.settimeout(timeout_s)
+    data = b""
+    try:
+        while chunk := sock.recv(65536):
+            data += chunk
+    except (TimeoutError, ConnectionResetError):
+        pass
+    return data
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

@@ -10,7 +10,7 @@ import time
 import httpx
 import pytest
 
-from tests.service.conftest import start_server
+from tests.service.conftest import read_until_closed, start_server
 
 HEAD_TIMEOUT_S = 1.5
 
@@ -20,17 +20,6 @@ def guarded(tmp_path_factory):
     srv = start_server(tmp_path_factory.mktemp("head"), {"PIANO_SERVE_REQUEST_HEAD_TIMEOUT_S": str(HEAD_TIMEOUT_S)})
     yield srv
     srv.stop()
-
-
-def _read_all(sock: socket.socket, timeout_s: float) -> bytes:
-    sock.settimeout(timeout_s)
-    data = b""
-    try:
-        while chunk := sock.recv(65536):
-            data += chunk
-    except (TimeoutError, ConnectionResetError):
-        pass
-    return data
 
 
 class _Prober:
@@ -74,7 +63,7 @@ def test_a_header_line_that_never_ends_is_refused_at_the_limit(guarded):
                 sent += len(block)
         except OSError:  # refused and closed: the rest is not read
             pass
-        data = _read_all(sock, 10.0)
+        data = read_until_closed(sock, 10.0)
         elapsed = time.monotonic() - start
     assert data.startswith(b"HTTP/1.1 431"), data[:200]
     body = json.loads(data.split(b"\r\n\r\n", 1)[1])
@@ -94,7 +83,7 @@ def test_a_head_sent_too_slowly_is_answered_408(guarded):
                 sock.sendall(f"X-Slow-{i}: y\r\n".encode())
         except OSError:
             pass
-        data = _read_all(sock, 10.0)
+        data = read_until_closed(sock, 10.0)
     elapsed = time.monotonic() - start
     assert data.startswith(b"HTTP/1.1 408"), data[:200]
     assert json.loads(data.split(b"\r\n\r\n", 1)[1])["error"] == "request_timeout"
@@ -104,7 +93,7 @@ def test_a_head_sent_too_slowly_is_answered_408(guarded):
 def test_a_silent_connection_is_closed(guarded):
     start = time.monotonic()
     with socket.create_connection(("127.0.0.1", guarded.port), timeout=10) as sock:
-        data = _read_all(sock, HEAD_TIMEOUT_S + 5.0)
+        data = read_until_closed(sock, HEAD_TIMEOUT_S + 5.0)
     assert data == b"" and time.monotonic() - start < HEAD_TIMEOUT_S + 3.0
 
 
@@ -125,5 +114,5 @@ def test_the_head_timeout_ends_with_the_head(guarded):
         first = sock.recv(65536)
         assert first.startswith(b"HTTP/1.1 200"), first[:200]
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
-        second = _read_all(sock, 10.0)
+        second = read_until_closed(sock, 10.0)
     assert second.split(b"\r\n", 1)[0].endswith(b"200 OK"), second[:200]

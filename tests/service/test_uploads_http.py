@@ -10,6 +10,7 @@ import pytest
 
 from piano.volume import Volume
 from tests.service import inputs
+from tests.service.conftest import read_until_closed
 from tests.service.dicom_series import encode, series_datasets
 
 PATIENT = "Doe^Janet"
@@ -188,13 +189,7 @@ def raw_request(
                 sock.sendall(piece)
             except OSError:  # the server may have answered and closed already
                 break
-        sock.settimeout(read_timeout)
-        data = b""
-        try:
-            while chunk := sock.recv(65536):
-                data += chunk
-        except (TimeoutError, ConnectionResetError):
-            pass
+        data = read_until_closed(sock, read_timeout)
     return data, time.monotonic() - start
 
 
