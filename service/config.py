@@ -76,9 +76,18 @@ class Settings(BaseSettings):
     max_header_bytes: int = Field(8192, ge=64, description="bytes of one multipart part's headers")
     max_request_head_bytes: int = Field(64 * 1024, ge=1024, description="request line + HTTP headers, bytes")
     max_request_headers: int = Field(128, ge=8, description="HTTP header lines per request")
+    request_head_timeout_s: float = Field(
+        5.0, gt=0, description="longest time for a request's head (request line + headers) to arrive"
+    )
     max_field_bytes: int = Field(1024, ge=1, description="bytes of a non-file form field")
     upload_idle_timeout_s: float = Field(15.0, gt=0, description="longest wait for the next chunk of a request body")
     upload_timeout_s: float = Field(300.0, gt=0, description="longest time to receive a whole request body")
+    memory_budget_bytes: int = Field(
+        2048 * MiB,
+        ge=64 * MiB,
+        description="estimated peak bytes that MRI jobs in progress may hold together (service.memory); a volume "
+        "needing more answers 413, one not fitting beside the running jobs 503 + Retry-After",
+    )
     max_layer_batch: int = Field(64, ge=1, le=64, description="hands per POST /v1/layer request")
 
     # Result store
@@ -101,6 +110,13 @@ class Settings(BaseSettings):
     # Auth and CORS
     api_keys: CommaList = Field(default_factory=list, description="comma-separated Bearer keys; empty = no auth")
     cors_origins: CommaList = Field(default_factory=list, description="comma-separated allowed origins")
+    metrics_port: int | None = Field(
+        None,
+        ge=1,
+        le=65535,
+        description="serve /metrics only on this port (on HOST, without a key: expose it to the scraper alone); "
+        "unset: /metrics on the main port, behind the API keys when they are set",
+    )
 
     @field_validator("api_keys", "cors_origins", mode="before")
     @classmethod

@@ -33,12 +33,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=settings.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    from service.log_privacy import keep_identifiers_out_of_logs
+
+    keep_identifiers_out_of_logs(logging.getLogger().level)
     app = create_app(settings)
     try:
         from service.http_protocol import BoundedHttpToolsProtocol
 
         http: object = BoundedHttpToolsProtocol.with_limits(
-            settings.max_request_head_bytes, settings.max_request_headers
+            settings.max_request_head_bytes, settings.max_request_headers, settings.request_head_timeout_s
         )
     except ImportError:  # no httptools: h11, whose own limit is set below
         http = "h11"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import time
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from service.errors import ServiceError, error_body
 from service.layer import layer_inputs
 from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, ResultDoc
 from service.state import Job, ServiceState, as_service_error
-from service.store import new_result_id, valid_id
+from service.store import JOB_MARKER, StoreFullError, new_result_id, valid_id
 from service.uploads import receive_upload
 
 _bearer = HTTPBearer(auto_error=False, description="API key, when the service is configured with keys")
@@ -42,6 +43,15 @@ async def require_api_key(
             "a valid API key is required (Authorization: Bearer <key>)",
             headers={"WWW-Authenticate": "Bearer"},
         )
+
+
+async def require_metrics_access(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
+    """``/metrics`` on the main port: absent when a separate metrics port is configured, else behind the keys."""
+    if get_state(request).settings.metrics_port is not None:
+        raise ServiceError(404, "not_found", "metrics are served on the metrics port")
+    await require_api_key(request, credentials)
 
 
 ops_router = APIRouter(tags=["operations"])
@@ -104,7 +114,13 @@ async def readyz(request: Request) -> JSONResponse:
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
-@ops_router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+@ops_router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    dependencies=[Depends(require_metrics_access)],
+    responses={401: _ERRORS[401], 404: {"model": ErrorBody, "description": "Served on METRICS_PORT instead"}},
+)
 async def metrics(request: Request) -> Response:
     state = get_state(request)
     return Response(state.metrics.render(), media_type=state.metrics.content_type)
@@ -145,6 +161,8 @@ async def _run_job(
     try:
         # Off the event loop: an S3-compatible store makes this a network round trip.
         await asyncio.to_thread(state.store.create, job_id)
+        if run_async:  # so that a restart can tell this job's status URL what became of it
+            await asyncio.to_thread(state.store.put, job_id, JOB_MARKER, results.dumps({"kind": kind}))
     except BaseException:
         state.end_job(job_id)
         if not_started is not None:
@@ -345,7 +363,8 @@ def _artifact(state: ServiceState, result_id: str, name: str, make: Callable[[],
     data = state.store.get(result_id, name)
     if data is None and make is not None:
         data = make()
-        state.store.put(result_id, name, data)
+        with contextlib.suppress(StoreFullError):  # kept with its result only if the result stays within the cap
+            state.store.put(result_id, name, data)
     if data is None:
         raise _not_found()
     return data

@@ -20,9 +20,11 @@ from service.batcher import DynamicBatcher, QueueFullError
 from service.config import Settings
 from service.errors import ServiceError, from_piano_error, model_unavailable
 from service.layer import load_layer
+from service.memory import MemoryBudget
 from service.metrics import Metrics
 from service.pipelines import Pipelines
-from service.store import LocalDiskStore, ResultStore
+from service.store import LocalDiskStore, ResultStore, StoreFullError
+from service.uploads import sweep_orphan_uploads
 
 log = logging.getLogger("piano_serve")
 
@@ -66,10 +68,12 @@ class ServiceState:
         self.load_errors: dict[str, str] = {}
         self.store: ResultStore = open_store(settings)
         settings.upload_dir.mkdir(parents=True, exist_ok=True)
+        sweep_orphan_uploads(settings.upload_dir)  # what a crashed process left there
         self.executor = ThreadPoolExecutor(settings.worker_threads, thread_name_prefix="piano-work")
         self.post_executor = ThreadPoolExecutor(settings.post_threads, thread_name_prefix="piano-post")
         self.job_pool = ThreadPoolExecutor(settings.max_concurrent_jobs, thread_name_prefix="piano-job")
         self.jobs: dict[str, Job] = {}
+        self.memory = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
         self._jobs_lock = threading.Lock()
         self._batchers: list[DynamicBatcher] = []
         self.started = False
@@ -150,7 +154,7 @@ class ServiceState:
             if len(self.jobs) >= 4 * self.settings.max_concurrent_jobs:
                 raise ServiceError(
                     503,
-                    "busy",
+                    "queue_full",
                     "too many jobs in progress; retry later",
                     headers={"Retry-After": str(self.settings.retry_after_s)},
                 )
@@ -160,6 +164,7 @@ class ServiceState:
         return job
 
     def end_job(self, job_id: str) -> None:
+        self.memory.release(job_id)
         with self._jobs_lock:
             if self.jobs.pop(job_id, None) is not None:
                 self.metrics.jobs_in_flight.dec()
@@ -177,4 +182,6 @@ def as_service_error(exc: BaseException, retry_after_s: int) -> ServiceError | N
         return from_piano_error(exc)
     if isinstance(exc, QueueFullError):
         return ServiceError(503, "queue_full", str(exc), headers={"Retry-After": str(retry_after_s)})
+    if isinstance(exc, StoreFullError):
+        return ServiceError(507, "store_full", str(exc))
     return None

@@ -132,6 +132,88 @@ def test_gzip_bomb_stops_early(tmp_path, settings):
     assert refused(write(tmp_path, big), tight) == (413, "decompressed_too_large")
 
 
+MiB = 1024 * 1024
+
+
+def default_limits(tmp_path) -> Settings:
+    """The shipped limits (2 GiB decompressed, 512^3 voxels, 200x compression, 2 GiB memory budget)."""
+    return Settings(store_dir=tmp_path / "results", _env_file=None)
+
+
+def refused_within(path, settings, reserve=None, max_alloc=64 * MiB) -> tuple[int, str]:
+    """The refusal of ``path``, after checking that decoding allocated at most ``max_alloc`` bytes on the way."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        with pytest.raises((ServiceError, PianoError)) as info:
+            decode_volume(path, settings, **({} if reserve is None else {"reserve": reserve}))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < max_alloc, f"decoding allocated {peak >> 20} MiB before refusing"
+    return status_of(info.value)
+
+
+def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
+    """Headers that pass the voxel and size limits (512^3 int16 and float64 in under 1 MiB): the file is too small
+    for the data it announces at the ratio limit, so it is refused from its header, before it takes any memory from
+    the budget; a stream that lies about its length is stopped by the ratio after a few MiB of output."""
+    from service.memory import MemoryBudget
+
+    settings = default_limits(tmp_path)
+    budget = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
+    for dtype in (np.int16, np.float64):
+        bomb = write(tmp_path, inputs.gzip_bomb_nifti((512, 512, 512), dtype, mib=64), "bomb.nii.gz")
+        assert bomb.stat().st_size < 1 * MiB
+        assert refused_within(bomb, settings) == (413, "decompressed_too_large")
+        assert refused_within(bomb, settings, lambda n: budget.reserve("a", n)) == (413, "decompressed_too_large")
+        assert budget.held_bytes == 0
+    # 64 MiB of zeros, then 2 MiB of noise in the same stream: large enough for its header (256 MiB announced
+    # in 2 MiB, 128x), a bomb all the same: the zeros come out a thousand times faster than they go in.
+    padded = inputs.gzip_bomb_nifti((512, 512, 512), np.int16, mib=64, tail=np.random.default_rng(0).bytes(2 * MiB))
+    assert 256 * MiB / 200 < len(padded) < 256 * MiB / 100
+    assert refused_within(write(tmp_path, padded, "padded.nii.gz"), settings) == (413, "decompressed_too_large")
+
+
+def test_memory_estimate_over_the_budget(tmp_path):
+    """A 256x256x64 int16 volume of noise (not a bomb) needs about 106 MiB: refused by a 96 MiB budget."""
+    from service.memory import MemoryBudget
+
+    settings = default_limits(tmp_path)
+    budget = MemoryBudget(96 * MiB, retry_after_s=1)
+    path = write(tmp_path, inputs.nifti_bytes(inputs.small_volume((256, 256, 64))), "noise.nii.gz")
+    assert refused_within(path, settings, lambda n: budget.reserve("a", n)) == (413, "volume_too_large")
+
+
+def test_zip_of_many_small_bomb_entries(tmp_path):
+    """300 entries of 1 MiB zeros (~300 KiB compressed in all): refused from the directory, nothing inflated."""
+    path = write(tmp_path, inputs.zip_of_small_zero_entries(300), "many.zip")
+    assert path.stat().st_size < 3 * MiB
+    start = time.perf_counter()
+    assert refused_within(path, default_limits(tmp_path)) == (413, "decompressed_too_large")
+    assert time.perf_counter() - start < 1.0
+
+
+def test_memory_budget_admits_what_fits_beside_running_jobs():
+    from service.memory import MemoryBudget, volume_job_bytes
+
+    budget = MemoryBudget(1024 * MiB, retry_after_s=3)
+    need = volume_job_bytes(256 * 256 * 200, 2)  # a 256x256x200 int16 volume
+    assert 64 * MiB < need < 256 * MiB
+    for owner in ("a", "b", "c"):
+        budget.reserve(owner, need)
+    with pytest.raises(ServiceError) as info:
+        budget.reserve("d", 3 * need)
+    assert (info.value.status, info.value.code, info.value.headers) == (503, "queue_full", {"Retry-After": "3"})
+    budget.release("a")
+    budget.release("b")
+    budget.reserve("d", 3 * need)
+    with pytest.raises(ServiceError) as info:
+        budget.reserve("e", 2048 * MiB)
+    assert (info.value.status, info.value.code) == (413, "volume_too_large")
+
+
 def test_zip_path_tricks_links_and_bombs(tmp_path, settings):
     for name in ("../evil.dcm", "/etc/cron.d/evil", "a/../../evil.dcm", "C:/evil.dcm", "..\\evil.dcm"):
         path = write(tmp_path, inputs.zip_with({name: b"x"}))
@@ -157,3 +239,14 @@ def test_images(tmp_path, settings):
     nii = inputs.nifti_bytes(inputs.small_volume())
     assert refused(write(tmp_path, nii), settings, decode_image) == (415, "unsupported_format")
     assert refused(write(tmp_path, gzip.compress(b"x")), settings, decode_image) == (415, "unsupported_format")
+
+
+def test_zero_voxel_size_is_a_bad_header(tmp_path, settings):
+    """pixdim 0 without an sform: 400 bad_header (nibabel would read it as 1 mm); with an sform, the sform rules."""
+    raw = inputs.nifti_bytes(inputs.small_volume(), compress=False)
+    for pixdim in ((0.8, 0.8, 0.0), (0.0, 0.8, 1.5), (float("nan"), 0.8, 1.5)):
+        bad = inputs.with_pixdim(raw, pixdim, sform=False)
+        assert refused(write(tmp_path, bad, "a.nii"), settings) == (400, "bad_header"), pixdim
+        assert refused(write(tmp_path, gzip.compress(bad), "a.nii.gz"), settings) == (400, "bad_header"), pixdim
+    decoded = decode_volume(write(tmp_path, inputs.with_pixdim(raw, (0.8, 0.8, 0.0), sform=True), "b.nii"), settings)
+    np.testing.assert_allclose(decoded.volume.spacing, [0.8, 0.8, 1.5], atol=1e-6)

@@ -10,6 +10,7 @@ import pytest
 
 from piano.volume import Volume
 from tests.service import inputs
+from tests.service.conftest import read_until_closed
 from tests.service.dicom_series import encode, series_datasets
 
 PATIENT = "Doe^Janet"
@@ -62,6 +63,12 @@ MRI_CASES = [
         "too_many_voxels",
     ),
     ("gzip-bomb", lambda: inputs.gzip_bomb_nifti(), 413, "too_many_voxels"),
+    (
+        "zero-pixdim",
+        lambda: inputs.with_pixdim(inputs.nifti_bytes(inputs.small_volume(), compress=False), (1, 1, 0), sform=False),
+        400,
+        "bad_header",
+    ),
     ("zip-dotdot", lambda: inputs.zip_with({"../../evil.dcm": b"x"}), 400, "unsafe_zip_entry"),
     ("zip-absolute", lambda: inputs.zip_with({"/tmp/evil.dcm": b"x"}), 400, "unsafe_zip_entry"),
     ("zip-symlink", lambda: inputs.zip_with({"a.dcm": b"x"}, symlink="b.dcm"), 400, "unsafe_zip_entry"),
@@ -182,13 +189,7 @@ def raw_request(
                 sock.sendall(piece)
             except OSError:  # the server may have answered and closed already
                 break
-        sock.settimeout(read_timeout)
-        data = b""
-        try:
-            while chunk := sock.recv(65536):
-                data += chunk
-        except (TimeoutError, ConnectionResetError):
-            pass
+        data = read_until_closed(sock, read_timeout)
     return data, time.monotonic() - start
 
 
