@@ -46,6 +46,7 @@ from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import FINGER_NAMES, N_BONES, PianoModel
 from piano.mri_bones import MARGIN_MM, N_PARTS, BoneFit, BoneFitResult, BoneMap, layer_sign, map_grid, prior_channels
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
+from piano.mri_geometry import principal_axes_of
 from piano.result import HandResult, result_record
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel
@@ -239,15 +240,7 @@ def principal_axes(crop: np.ndarray) -> np.ndarray:
     idx = np.argwhere(crop > otsu_threshold(crop.ravel()))
     if len(idx) < 10:
         return np.eye(3)
-    pts = ax[idx]
-    d = pts - pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(d.T @ d)
-    e = vecs[:, ::-1].copy()
-    for k in (0, 2):
-        if np.sum((d @ e[:, k]) ** 3) < 0:
-            e[:, k] = -e[:, k]
-    e[:, 1] = np.cross(e[:, 2], e[:, 0])
-    return e.T
+    return principal_axes_of(ax[idx])
 
 
 def rotate_crop_by(crop: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -651,6 +644,20 @@ def default_encoder_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "mri" / "encoder.onnx"
 
 
+def map_image(volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
+    """``volume`` resampled (:func:`resample`, :func:`normalise`) to a bone net's 2 mm world-aligned grid
+    ``(shape, affine)``: float32 ``[X, Y, Z]``."""
+    lo = affine[:3, 3]
+    # Only the map's region is box-filtered (not the whole scan), padded with the whole scan's background.
+    try:
+        region = volume.crop_world(lo, lo + BONE_SPACING_MM * (np.array(shape) - 1), margin_mm=2 * BONE_SPACING_MM)
+    except InvalidInputError:  # the map lies outside the scan: nothing to see, and nothing to crop
+        region = volume
+    step = tuple(max(1, n // 48) for n in volume.shape)
+    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
+    return normalise(resample(region, affine, shape, background=background))
+
+
 def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray, model: PianoModel) -> BoneMap:
     """The bone net on ``volume`` resampled (:func:`resample`, :func:`normalise`) to the 2 mm grid around the
     estimated bones ``vertices [V, 3]`` (world mm; :func:`piano.mri_bones.map_grid`).
@@ -660,16 +667,7 @@ def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray, model: PianoM
     ``logits`` channel) the bone mask alone. The prior is made unless ``bonenet`` names its inputs
     (``input_names``, as :class:`piano.runtime.OnnxModel` and the service's batcher do) without it."""
     shape, affine = map_grid(vertices)
-    lo = affine[:3, 3]
-    # Only the map's region is box-filtered (not the whole scan), padded with the whole scan's background.
-    try:
-        region = volume.crop_world(lo, lo + BONE_SPACING_MM * (np.array(shape) - 1), margin_mm=2 * BONE_SPACING_MM)
-    except InvalidInputError:  # the map lies outside the scan: nothing to see, and nothing to crop
-        region = volume
-    step = tuple(max(1, n // 48) for n in volume.shape)
-    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
-    image = normalise(resample(region, affine, shape, background=background))
-    inputs = {"volume": image[None, None]}
+    inputs = {"volume": map_image(volume, shape, affine)[None, None]}
     if "prior" in (getattr(bonenet, "input_names", None) or ("prior",)):  # a bone net has no use for it
         inputs["prior"] = prior_channels(model, rasterize_bones(model, vertices, shape, affine))[None]
     logits = np.asarray(bonenet({k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()})["logits"])
@@ -751,10 +749,23 @@ def process_file(
     bonenet: Infer | None = None,
     bone_fit: BoneFit | None = None,
 ) -> dict:
-    """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``.
+    """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``
+    (:func:`write_files`)."""
 
-    A scan without a hand writes only ``<stem>.json`` with ``{"error": "no_hand_found", ...}``.
-    Returns the JSON written (plus ``"files"``).
+    def run(volume: Volume) -> list[HandResult]:
+        return predict(
+            volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
+        )
+
+    return write_files(path, out_dir, model, run, result_to_json)
+
+
+def write_files(
+    path: str | Path, out_dir: str | Path, model: PianoModel, run, to_json
+) -> dict:  # fmt: skip
+    """``run(volume) -> [HandResult]`` on one NIfTI file; writes ``<stem>.json`` (``to_json(hand, model)`` per
+    hand), ``<stem>.glb`` and ``<stem>_labels.nii.gz``. A scan without a hand writes only ``<stem>.json`` with
+    ``{"error": "no_hand_found", ...}``. Returns the JSON written (plus ``"files"``).
 
     Raises:
         InvalidInputError: unreadable or non-3D input (nothing written).
@@ -769,9 +780,7 @@ def process_file(
     t0 = time.perf_counter()
     volume = Volume.from_nifti(path)
     try:
-        (hand,) = predict(
-            volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
-        )
+        (hand,) = run(volume)
     except NoHandFoundError as exc:
         record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))
@@ -780,6 +789,6 @@ def process_file(
     files = [f"{stem}.json", f"{stem}.glb", f"{stem}_labels.nii.gz"]
     (out_dir / files[1]).write_bytes(bones_to_glb(model, hand.vertices, hand.joints, name=stem))
     Volume(labels, volume.affine).to_nifti(out_dir / files[2])
-    record = {"input": str(path), "hands": [result_to_json(hand, model)], "seconds": time.perf_counter() - t0}
+    record = {"input": str(path), "hands": [to_json(hand, model)], "seconds": time.perf_counter() - t0}
     (out_dir / files[0]).write_text(json.dumps(record, indent=1))
     return record | {"files": files}

@@ -29,19 +29,17 @@ Frames: world RAS mm throughout; a left hand is fitted as a right PIANO hand in 
 
 from __future__ import annotations
 
-import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
+from piano.errors import InvalidInputError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, PianoModel
-from piano.mri import MIRROR, encoder_resolution, find_hand, label_volume, normalise, resample
+from piano.mri import MIRROR, encoder_resolution, find_hand, label_volume, load_bonenet, map_image, write_files
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri_bones import BoneFit, BoneFitResult, BoneMap, layer_sign
 from piano.mri_geometry import MIN_VISIBLE_SHARE, CentroidFit, bone_centroids, hand_map, identify, region_grid
@@ -117,15 +115,7 @@ class MriFitters:
 def bone_map(bonenet: Infer, volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -> BoneMap:
     """The bone net on ``volume`` resampled (:func:`resample`, :func:`normalise`) to the 2 mm grid
     ``(shape, affine)`` (world-aligned; :func:`piano.mri_geometry.region_grid`)."""
-    lo = affine[:3, 3]
-    # Only the map's region is box-filtered (not the whole scan), padded with the whole scan's background.
-    try:
-        region = volume.crop_world(lo, lo + BONE_SPACING_MM * (np.array(shape) - 1), margin_mm=2 * BONE_SPACING_MM)
-    except InvalidInputError:  # the grid lies outside the scan: nothing to see, and nothing to crop
-        region = volume
-    step = tuple(max(1, n // 48) for n in volume.shape)
-    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
-    image = normalise(resample(region, affine, shape, background=background))
+    image = map_image(volume, shape, affine)
     logits = np.asarray(bonenet({"volume": np.ascontiguousarray(image[None, None], dtype=np.float32)})["logits"])
     prob = (1.0 / (1.0 + np.exp(-logits[0, 0].astype(np.float64)))).astype(np.float32)
     return BoneMap(prob, affine, BoneMap.fov_of(volume, shape, affine))
@@ -285,21 +275,12 @@ def load_models(directory: str | Path | None = None, *, intra_threads: int = 0, 
 
 def load_network(path: str | Path, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
     """One of the pipeline's networks; with ``verify``, its sha256 checked against the manifest beside it
-    (same name, ``.json``).
+    (same name, ``.json``; :func:`piano.mri.load_bonenet`).
 
     Raises:
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ModelRuntimeError(f"MRI model not found: {path}")
-    manifest_path = path.with_suffix(".json")
-    if verify and manifest_path.is_file():
-        manifest = json.loads(manifest_path.read_text())
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        if manifest.get("file") == path.name and manifest.get("sha256") != digest:
-            raise ModelRuntimeError(f"{path} does not match the sha256 in {manifest_path}")
-    return OnnxModel(path, intra_threads=intra_threads)
+    return load_bonenet(path, intra_threads=intra_threads, verify=verify)
 
 
 RESULT_EXTRAS = (
@@ -318,31 +299,10 @@ def process_file(
     path: str | Path, out_dir: str | Path, models: MriModels, model: PianoModel, *, side: str = "auto",
     fitters: MriFitters | None = None,
 ) -> dict:  # fmt: skip
-    """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``.
+    """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``
+    (:func:`piano.mri.write_files`; a scan without a hand gets only the JSON, with its error)."""
 
-    A scan without a hand writes only ``<stem>.json`` with ``{"error": "no_hand_found", ...}``.
-    Returns the JSON written (plus ``"files"``).
+    def run(volume: Volume) -> list[HandResult]:
+        return predict(volume, models, model, side=side, fitters=fitters)
 
-    Raises:
-        InvalidInputError: unreadable or non-3D input (nothing written).
-    """
-    from piano.mesh import bones_to_glb
-
-    path, out_dir = Path(path), Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = path.name.removesuffix(".gz").removesuffix(".nii")
-    t0 = time.perf_counter()
-    volume = Volume.from_nifti(path)
-    try:
-        (hand,) = predict(volume, models, model, side=side, fitters=fitters)
-    except NoHandFoundError as exc:
-        record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
-        (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))
-        return record | {"files": [f"{stem}.json"]}
-    labels = label_volume(model, hand, volume.shape, volume.affine)
-    files = [f"{stem}.json", f"{stem}.glb", f"{stem}_labels.nii.gz"]
-    (out_dir / files[1]).write_bytes(bones_to_glb(model, hand.vertices, hand.joints, name=stem))
-    Volume(labels, volume.affine).to_nifti(out_dir / files[2])
-    record = {"input": str(path), "hands": [result_to_json(hand, model)], "seconds": time.perf_counter() - t0}
-    (out_dir / files[0]).write_text(json.dumps(record, indent=1))
-    return record | {"files": files}
+    return write_files(path, out_dir, model, run, result_to_json)

@@ -74,26 +74,31 @@ def region_grid(center: np.ndarray, extent_mm: np.ndarray) -> tuple[tuple[int, i
     return tuple(int(s) for s in shape), affine
 
 
-def principal_frame(prob: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(Q [3, 3], centre [3])`` of the bone voxels (``prob > 0.5``) of a world-aligned map: their centroid
-    (world mm) and a proper rotation whose rows are their principal axes by decreasing spread (for most hands
-    along the fingers or forearm, across the palm, the palm's normal). The first and third axes point to
-    the side with the longer tail (third moment); the second is their cross product, so a left hand never
-    turns into a right one. The identity net sees every map in this frame: hands lie alike in it, whatever
-    their orientation in the scanner."""
-    idx = np.argwhere(prob > 0.5)
-    if len(idx) < 10:
-        return np.eye(3), affine[:3, 3] + np.diag(affine)[:3] * (np.array(prob.shape) - 1) / 2
-    pts = idx * np.diag(affine)[:3] + affine[:3, 3]
-    centre = pts.mean(axis=0)
-    d = pts - centre
+def principal_axes_of(points: np.ndarray) -> np.ndarray:
+    """A proper rotation ``Q [3, 3]`` whose rows are the principal axes of ``points [N, 3]`` by decreasing
+    spread. Each eigenvector's sign is the solver's choice, so the first and third are turned toward the side
+    with the longer tail (third moment) and the second is their cross product (``det Q = +1``: a left hand
+    never turns into a right one)."""
+    d = points - points.mean(axis=0)
     _, vecs = np.linalg.eigh(d.T @ d)
     e = vecs[:, ::-1].copy()
     for k in (0, 2):
         if np.sum((d @ e[:, k]) ** 3) < 0:
             e[:, k] = -e[:, k]
     e[:, 1] = np.cross(e[:, 2], e[:, 0])
-    return e.T, centre
+    return e.T
+
+
+def principal_frame(prob: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q [3, 3], centre [3])`` of the bone voxels (``prob > 0.5``) of a world-aligned map: their
+    :func:`principal_axes_of` (for most hands along the fingers or forearm, across the palm, the palm's normal)
+    and their centroid (world mm). The identity net sees every map in this frame: hands lie alike in it,
+    whatever their orientation in the scanner."""
+    idx = np.argwhere(prob > 0.5)
+    if len(idx) < 10:
+        return np.eye(3), affine[:3, 3] + np.diag(affine)[:3] * (np.array(prob.shape) - 1) / 2
+    pts = idx * np.diag(affine)[:3] + affine[:3, 3]
+    return principal_axes_of(pts), pts.mean(axis=0)
 
 
 def canonical_view(

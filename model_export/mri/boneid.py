@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 from torch import nn
 
-from model_export.mri.bonenet import add_training_arguments, train_patches, validation_log, write_onnx
+from model_export.mri.bonenet import _conv, add_training_arguments, train_patches, validation_log, write_onnx
 from model_export.synth import forearm, generator, poses
 from model_export.synth.config import TRAINING
 from model_export.synth.scanner import Grid, smooth_field
@@ -51,10 +51,6 @@ VAL_SEED = 31_000_000
 N_VAL = 16
 ONNX_NAME = "boneid.onnx"
 MANIFEST_NAME = "boneid.json"
-
-
-def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm3d(c_out), nn.ReLU(inplace=True))
 
 
 class BoneIdNet(nn.Module):

@@ -21,33 +21,16 @@ from piano.mri_bones import BoneMap
 from piano.mri_geometry import FOREARM_CLASS, N_CLASSES, canonical_view, principal_frame
 from piano.volume import Volume
 
+from .test_mri import _phantom as _scan
+
 MX = np.array([-1.0, 1.0, 1.0])
 
 
-def _oblique_affine(spacing: tuple[float, float, float], angle: float, origin: np.ndarray) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, c, s], [0, -s, c]])
-    affine = np.eye(4)
-    affine[:3, :3] = rot @ np.diag(spacing)
-    affine[:3, 3] = origin
-    return affine
-
-
 def _phantom(model, theta, beta, side: str) -> tuple[Volume, np.ndarray, np.ndarray]:
-    """A crude hand scan: bones bright, a soft-tissue envelope, noise; on an oblique anisotropic grid.
-    Returns (volume, world joints, world vertices)."""
-    out = NumpyPiano(model, 10)(theta[None], beta[None], np.array([[20.0, -40.0, 10.0]]))
-    sign = MX if side == "left" else np.ones(3)
-    verts, joints = out.vertices[0] * sign, out.joints[0] * sign
-    shape = (200, 200, 110)
-    centre = (verts.min(0) + verts.max(0)) / 2
-    affine = _oblique_affine((1.2, 1.2, 2.0), 0.3, np.zeros(3))
-    affine[:3, 3] = centre - affine[:3, :3] @ ((np.array(shape) - 1) / 2)
-    bone = rasterize_bones(model, verts, shape, affine) > 0
-    tissue = ndimage.binary_dilation(bone, iterations=4)
-    rng = np.random.default_rng(0)
-    data = np.where(bone, 900.0, np.where(tissue, 400.0, 20.0)) + rng.normal(0, 15, shape)
-    return Volume(data.astype(np.int16), affine), joints, verts
+    """:func:`tests.piano.test_mri._phantom` (a crude oblique, anisotropic hand scan): (volume, world joints,
+    world vertices)."""
+    volume, joints, verts, _ = _scan(model, theta, beta, side)
+    return volume, joints, verts
 
 
 def _block_mode(labels: np.ndarray) -> np.ndarray:
