@@ -93,6 +93,22 @@ class DynamicBatcher:
         self._worker = threading.Thread(target=self._run, name=f"batcher-{name}", daemon=True)
         self._worker.start()
 
+    @classmethod
+    def from_settings(
+        cls, infer: Infer, name: str, settings, on_batch: Callable[[int, int, float], None] | None = None
+    ) -> DynamicBatcher:
+        """A batcher with the service's configured policy (``service.config.Settings``; batch size 1 when
+        batching is off)."""
+        return cls(
+            infer,
+            name=name,
+            max_batch_size=settings.max_batch_size if settings.batching else 1,
+            max_queue_delay_s=settings.max_queue_delay_ms / 1000.0 if settings.batching else 0.0,
+            max_queue_size=settings.max_queue_size,
+            retry_after_s=settings.retry_after_s,
+            on_batch=on_batch,
+        )
+
     # -- callers ---------------------------------------------------------------------------------------------
 
     @property

@@ -6,6 +6,7 @@ explicit arguments and never reads this.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -60,7 +61,23 @@ class Settings(BaseSettings):
         description="threads finishing layer requests (placement, measurements, JSON, store); each extra one "
         "competes with the event loop for the GIL, which /healthz latency under load shows",
     )
-    max_concurrent_jobs: int = Field(8, ge=1, description="MRI/RGB jobs in progress at once; more answer 503")
+    max_concurrent_jobs: int = Field(
+        8, ge=1, description="thread mode only: threads running MRI/photo jobs (process mode: the workers)"
+    )
+
+    # Pipelines and per-route admission (service.runtime)
+    pipeline_mode: Literal["process", "thread"] = Field(
+        "process",
+        description="process: MRI and photo pipelines in worker processes, the API process only parses, admits "
+        "and serves; thread: in the API process's job threads (Ray mode, whose models are deployments)",
+    )
+    mri_workers: int = Field(0, ge=0, description="MRI worker processes (jobs at once); 0 = the CPU count")
+    rgb_workers: int = Field(0, ge=0, description="photo worker processes (jobs at once); 0 = half the CPUs, >= 1")
+    mri_queue_size: int = Field(8, ge=0, description="MRI requests waiting for a worker; more answer 503 queue_full")
+    rgb_queue_size: int = Field(8, ge=0, description="photo requests waiting for a worker; more answer 503")
+    layer_concurrency: int = Field(32, ge=1, description="layer requests in progress at once")
+    layer_queue_size: int = Field(256, ge=0, description="layer requests waiting; more answer 503 queue_full")
+    worker_start_timeout_s: float = Field(300.0, gt=0, description="longest wait for a worker to load its models")
 
     # Limits
     max_upload_bytes: int = Field(512 * MiB, ge=1)
@@ -108,6 +125,20 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [item.strip() for item in value.split(",") if item.strip()]
         return value
+
+    def route_concurrency(self, route: str) -> int:
+        """Jobs a route runs at once: its workers (MRI, photos; 0 = sized from the CPU count) or, for the layer,
+        ``layer_concurrency``."""
+        cpus = os.cpu_count() or 1
+        if route == "mri":
+            return self.mri_workers or cpus
+        if route == "rgb":
+            return self.rgb_workers or max(1, cpus // 2)
+        return self.layer_concurrency
+
+    def route_queue_size(self, route: str) -> int:
+        """Requests a route keeps waiting before it answers 503 ``queue_full``."""
+        return {"mri": self.mri_queue_size, "rgb": self.rgb_queue_size}.get(route, self.layer_queue_size)
 
     @property
     def upload_dir(self) -> Path:

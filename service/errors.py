@@ -91,6 +91,32 @@ def from_piano_error(exc: PianoError) -> ServiceError:
     return error
 
 
+class WorkerLostError(Exception):
+    """The worker process running a job died (killed, out of memory) before the job finished."""
+
+
+SHUTDOWN_RETRY_AFTER_S = 5
+
+
+def as_service_error(exc: BaseException, retry_after_s: int) -> ServiceError | None:
+    """The one mapping of an expected failure to its HTTP error, for synchronous and asynchronous jobs alike
+    (None: unexpected, a 500). ``retry_after_s``: the route's estimate, for the retryable refusals."""
+    from service.batcher import BatcherClosedError, QueueFullError  # the batcher does not import this module
+
+    if isinstance(exc, ServiceError):
+        return exc
+    if isinstance(exc, PianoError):
+        return from_piano_error(exc)
+    retry = {"Retry-After": str(max(1, int(retry_after_s)))}
+    if isinstance(exc, QueueFullError):
+        return ServiceError(503, "queue_full", str(exc), headers=retry)
+    if isinstance(exc, WorkerLostError):
+        return ServiceError(503, "worker_lost", str(exc), headers=retry)
+    if isinstance(exc, BatcherClosedError):
+        return ServiceError(503, "shutting_down", str(exc), headers={"Retry-After": str(SHUTDOWN_RETRY_AFTER_S)})
+    return None
+
+
 def error_body(code: str, detail: object) -> dict[str, object]:
     return {"error": code, "detail": detail}
 
@@ -129,13 +155,11 @@ def install_handlers(app: FastAPI) -> None:
     from service.batcher import BatcherClosedError, QueueFullError
 
     @app.exception_handler(QueueFullError)
-    async def _queue_full(_: Request, exc: QueueFullError) -> JSONResponse:
-        retry = str(max(1, round(exc.retry_after_s)))
-        return JSONResponse(error_body("queue_full", str(exc)), status_code=503, headers={"Retry-After": retry})
-
     @app.exception_handler(BatcherClosedError)
-    async def _closed(_: Request, exc: BatcherClosedError) -> JSONResponse:
-        return JSONResponse(error_body("shutting_down", str(exc)), status_code=503, headers={"Retry-After": "5"})
+    @app.exception_handler(WorkerLostError)
+    async def _retryable(_: Request, exc: Exception) -> JSONResponse:
+        retry = getattr(exc, "retry_after_s", None) or 1
+        return error_response(as_service_error(exc, max(1, round(retry))))  # type: ignore[arg-type]
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

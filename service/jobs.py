@@ -1,14 +1,19 @@
-"""The work behind each POST, as plain blocking functions run in the job thread pool (never on the event loop).
+"""The work behind each POST, as plain blocking functions (never run on the event loop).
 
-Each job decodes its input, runs its pipeline (models through the batchers), encodes and stores the result,
-reporting ``(stage, progress)`` as it goes. The upload's temporary file is removed when decoding is done,
-whatever happens.
+An MRI or photo job (:func:`compute_mri`, :func:`compute_rgb`) decodes its input file, runs its pipeline
+(models through the batchers), and encodes the result into an :class:`Outcome`: the result document and the
+blobs to store. It runs where the pipeline lives (a worker process, or the API process's job threads in thread
+mode) and reports ``(stage, progress)`` as it goes; :func:`save_result` then writes the outcome to the store
+in the API process. The upload's temporary file is removed when decoding is done, whatever happens.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -18,12 +23,31 @@ from piano.volume import Volume
 from service import preview, results
 from service.decode import decode_image, decode_volume
 from service.errors import ServiceError
-from service.layer import LEFT_MIRROR, check_params, layer_inputs, place
+from service.layer import LEFT_MIRROR, check_params, place
+from service.pipelines import Pipelines
 from service.state import Job, ServiceState
-from service.store import new_result_id
-from service.uploads import Upload
+from service.store import ResultStore
 
 SIDES = ("auto", "left", "right")
+Progress = Callable[[str, float], None]
+
+
+class PipelineContext(Protocol):
+    """What a pipeline job needs from where it runs (:class:`ServiceState` or a worker process's context)."""
+
+    settings: Any
+    pipelines: Pipelines | None
+
+    def require_model(self) -> Any: ...
+
+
+@dataclass
+class Outcome:
+    """A finished job: the result document (without ``expires_at``) and the blobs to store beside it."""
+
+    result_id: str
+    doc: dict[str, Any]
+    blobs: dict[str, bytes]
 
 
 def _ms(start: float) -> float:
@@ -36,9 +60,10 @@ def check_side(side: str) -> str:
     return side
 
 
-def store_result(
-    state: ServiceState,
-    job: Job,
+def build_result(
+    ctx: PipelineContext,
+    result_id: str,
+    kind: str,
     hands: list[HandResult],
     *,
     input_info: dict[str, Any],
@@ -47,51 +72,61 @@ def store_result(
     slice_blobs: dict[int, bytes] | None = None,
     seg_blobs: dict[int, bytes] | None = None,
     overlay_blobs: dict[int, bytes] | None = None,
+    extra_blobs: dict[str, bytes] | None = None,
     measurements: bool = True,
     started: float,
-) -> bytes:
-    """Write every blob and ``result.json``; returns the response document as JSON bytes (encoded once)."""
-    model = state.require_model()
+) -> Outcome:
+    """The result document and every blob of a result, not yet stored."""
+    model = ctx.require_model()
     encode_start = time.perf_counter()
-    store = state.store
+    blobs: dict[str, bytes] = dict(extra_blobs or {})
     docs = []
     for i, hand in enumerate(hands):
         doc = results.hand_json(
             model,
             hand,
-            result_id=job.id,
+            result_id=result_id,
             index=i,
-            kind=job.kind,
+            kind=kind,
             has_labels=i in label_blobs,
             measurements=results.measurements_of(model, hand) if measurements else None,
         )
-        store.put(job.id, results.hand_npz_name(i), results.hand_npz(hand))
+        blobs[results.hand_npz_name(i)] = results.hand_npz(hand)
         if i in label_blobs:
-            store.put(job.id, results.labels_name(i, job.kind), label_blobs[i])
+            blobs[results.labels_name(i, kind)] = label_blobs[i]
         if slice_blobs and i in slice_blobs:
-            store.put(job.id, results.slice_name(i), slice_blobs[i])
+            blobs[results.slice_name(i)] = slice_blobs[i]
         if seg_blobs and i in seg_blobs:
-            store.put(job.id, results.seg_name(i), seg_blobs[i])
-            doc["seg_url"] = results.seg_url(job.id, i)
+            blobs[results.seg_name(i)] = seg_blobs[i]
+            doc["seg_url"] = results.seg_url(result_id, i)
         if overlay_blobs and i in overlay_blobs:
-            store.put(job.id, results.overlay_raw_name(i), overlay_blobs[i])
-            doc["overlay_url"] = results.overlay_url(job.id, i)
+            blobs[results.overlay_raw_name(i)] = overlay_blobs[i]
+            doc["overlay_url"] = results.overlay_url(result_id, i)
         docs.append(doc)
     timings = {**timings, "encode": _ms(encode_start)}
     timings["total"] = _ms(started)
     doc = {
-        "id": job.id,
-        "kind": job.kind,
+        "id": result_id,
+        "kind": kind,
         "status": "done",
         "input": input_info,
         "hands": docs,
         "timings_ms": timings,
-        "models": state.models_info(),
-        "result_url": results.result_url(job.id),
-        "expires_at": time.time() + state.store.ttl_s,
+        "result_url": results.result_url(result_id),
     }
+    return Outcome(result_id, doc, blobs)
+
+
+def save_result(store: ResultStore, outcome: Outcome, models: dict[str, Any]) -> bytes:
+    """Write every blob, then ``result.json`` (last: its presence means the result is complete); returns the
+    response document as JSON bytes (encoded once). ``models``: the service's models, named in the document."""
+    started = time.perf_counter()
+    for name, data in outcome.blobs.items():
+        store.put(outcome.result_id, name, data)
+    doc = {**outcome.doc, "models": models, "expires_at": time.time() + store.ttl_s}
+    doc["timings_ms"] = {**doc["timings_ms"], "store": _ms(started)}
     body = results.dumps(doc)
-    store.put(job.id, results.RESULT_JSON, body)
+    store.put(outcome.result_id, results.RESULT_JSON, body)
     return body
 
 
@@ -134,21 +169,20 @@ def layer_hands(
 
 def finish_layer(
     state: ServiceState,
-    job: Job | None,
+    job: Job,
     arrays: tuple,
     outputs: dict[str, np.ndarray],
     started: float,
     infer_ms: float,
     measurements: bool = True,
 ) -> bytes:
-    if job is None:  # a synchronous request: its result id is made here, off the event loop
-        job = Job(new_result_id(), "layer")
-        state.store.create(job.id)
+    """The layer's outputs placed, measured, encoded and stored as ``job``'s result; the response JSON."""
     theta, beta, trans, sides = arrays
     hands = layer_hands(theta, beta, trans, sides, outputs)
-    return store_result(
+    outcome = build_result(
         state,
-        job,
+        job.id,
+        job.kind,
         hands,
         input_info={"hands": len(hands)},
         timings={"inference": infer_ms},
@@ -156,17 +190,7 @@ def finish_layer(
         measurements=measurements,
         started=started,
     )
-
-
-def run_layer(state: ServiceState, job: Job, hands: list[dict[str, Any]], measurements: bool = True) -> bytes:
-    """The whole layer request in one blocking call (used by ``?async=true``)."""
-    started = time.perf_counter()
-    arrays = layer_arrays(hands)
-    job.update("inference", 0.2)
-    outputs = state.require_layer()(layer_inputs(arrays[0], arrays[1], arrays[2]))
-    infer_ms = _ms(started)
-    job.update("encoding", 0.8)
-    return finish_layer(state, job, arrays, outputs, started, infer_ms, measurements)
+    return save_result(state.store, outcome, state.models_info())
 
 
 # -- MRI -----------------------------------------------------------------------------------------------------
@@ -183,23 +207,30 @@ def volume_info(volume: Volume, source_format: str) -> dict[str, Any]:
     }
 
 
-def run_mri(state: ServiceState, job: Job, upload: Upload, side: str, series_uid: str | None = None) -> dict[str, Any]:
+def _pipelines(ctx: PipelineContext) -> Pipelines:
+    if ctx.pipelines is None:
+        ctx.require_model()
+        raise ServiceError(503, "model_unavailable", "the service is still loading")
+    return ctx.pipelines
+
+
+def compute_mri(
+    ctx: PipelineContext, result_id: str, path: Path, side: str, series_uid: str | None, progress: Progress
+) -> Outcome:
+    """Decode the scan at ``path`` (removed once read), fit the hand, encode labels, slices and DICOM SEG."""
     started = time.perf_counter()
-    job.update("decoding", 0.05)
+    progress("decoding", 0.05)
     try:
-        decoded = decode_volume(upload.path, state.settings, series_uid)
+        decoded = decode_volume(path, ctx.settings, series_uid)
     finally:
-        upload.cleanup()
+        path.unlink(missing_ok=True)
     volume = decoded.volume
     timings = {"decode": _ms(started)}
-    pipelines = state.pipelines
-    if pipelines is None:
-        state.require_model()
-        raise ServiceError(503, "model_unavailable", "the service is still loading")
+    pipelines = _pipelines(ctx)
     t = time.perf_counter()
-    hands = pipelines.run_mri(volume, side, job.update)
+    hands = pipelines.run_mri(volume, side, progress)
     timings["inference"] = _ms(t)
-    job.update("labels", 0.7)
+    progress("labels", 0.7)
     t = time.perf_counter()
     labels: dict[int, bytes] = {}
     slices: dict[int, bytes] = {}
@@ -212,20 +243,23 @@ def run_mri(state: ServiceState, job: Job, upload: Upload, side: str, series_uid
         if decoded.dicom_source is not None:
             segs[i] = _seg(decoded.dicom_source, label_volume, hand.side)
     timings["labels"] = _ms(t)
-    job.update("encoding", 0.9)
+    progress("encoding", 0.9)
     info = volume_info(volume, decoded.source_format)
+    extra: dict[str, bytes] = {}
     if decoded.dicom_source is not None:
-        state.store.put(job.id, results.INPUT_VOLUME, volume.to_nifti_bytes())
-        info["volume_url"] = results.volume_url(job.id)
-    return store_result(
-        state,
-        job,
+        extra[results.INPUT_VOLUME] = volume.to_nifti_bytes()
+        info["volume_url"] = results.volume_url(result_id)
+    return build_result(
+        ctx,
+        result_id,
+        "mri",
         hands,
         input_info=info,
         timings=timings,
         label_blobs=labels,
         slice_blobs=slices,
         seg_blobs=segs,
+        extra_blobs=extra,
         started=started,
     )
 
@@ -240,20 +274,18 @@ def _seg(source: object, labels: np.ndarray, side: str) -> bytes:
 # -- photos --------------------------------------------------------------------------------------------------
 
 
-def run_rgb(state: ServiceState, job: Job, upload: Upload, side: str) -> bytes:
+def compute_rgb(ctx: PipelineContext, result_id: str, path: Path, side: str, progress: Progress) -> Outcome:
+    """Decode the photo at ``path`` (removed once read), fit every hand, encode label images and overlays."""
     started = time.perf_counter()
-    job.update("decoding", 0.05)
+    progress("decoding", 0.05)
     try:
-        image = decode_image(upload.path, state.settings)
+        image = decode_image(path, ctx.settings)
     finally:
-        upload.cleanup()
+        path.unlink(missing_ok=True)
     timings = {"decode": _ms(started)}
-    pipelines = state.pipelines
-    if pipelines is None:
-        state.require_model()
-        raise ServiceError(503, "model_unavailable", "the service is still loading")
+    pipelines = _pipelines(ctx)
     t = time.perf_counter()
-    hands = pipelines.run_rgb(image.rgb, image.exif, side, job.update)
+    hands = pipelines.run_rgb(image.rgb, image.exif, side, progress)
     timings["inference"] = _ms(t)
     t = time.perf_counter()
     labels = {
@@ -262,9 +294,10 @@ def run_rgb(state: ServiceState, job: Job, upload: Upload, side: str) -> bytes:
     overlays = {i: blob for i, hand in enumerate(hands) if (blob := pipelines.rgb_overlay_raw(hand)) is not None}
     timings["labels"] = _ms(t)
     height, width = image.rgb.shape[:2]
-    return store_result(
-        state,
-        job,
+    return build_result(
+        ctx,
+        result_id,
+        "rgb",
         hands,
         input_info={"format": image.format, "size_px": [width, height]},
         timings=timings,
@@ -272,3 +305,7 @@ def run_rgb(state: ServiceState, job: Job, upload: Upload, side: str) -> bytes:
         overlay_blobs=overlays,
         started=started,
     )
+
+
+# What a worker process can run, by route: ``(ctx, result_id, *args, progress) -> Outcome``.
+PIPELINE_JOBS: dict[str, Callable[..., Outcome]] = {"mri": compute_mri, "rgb": compute_rgb}

@@ -1,4 +1,5 @@
-"""Prometheus metrics: request counts and latencies per route, batch sizes, queue depths, jobs in flight.
+"""Prometheus metrics: request counts and latencies per route, batch sizes, queue depths, jobs in flight, and
+per admission route (mri, rgb, layer) queue depth, in-flight jobs, wait and service times, rejections, workers.
 
 Each app gets its own registry (several apps in one test process do not collide); ``/metrics`` serves it.
 The middleware is plain ASGI (no per-request objects beyond a timer) so it costs microseconds.
@@ -56,6 +57,19 @@ class Metrics:
             "piano_queue_rejected", "requests turned away with 503 (queue full)", ["model"], registry=self.registry
         )
         self.jobs_in_flight = Gauge("piano_jobs_in_flight", "MRI/RGB/layer jobs running", registry=self.registry)
+        r = self.registry
+        self.route_queue = Gauge("piano_route_queue_depth", "requests waiting for a slot", ["route"], registry=r)
+        self.route_in_flight = Gauge("piano_route_in_flight", "requests holding a slot", ["route"], registry=r)
+        self.route_rejected = Counter(
+            "piano_route_rejected", "requests turned away with 503 queue_full", ["route"], registry=r
+        )
+        self.route_wait = Histogram(
+            "piano_route_wait_seconds", "admission to slot", ["route"], buckets=LATENCY_BUCKETS, registry=r
+        )
+        self.route_service = Histogram(
+            "piano_route_service_seconds", "time holding a slot", ["route"], buckets=LATENCY_BUCKETS, registry=r
+        )
+        self.route_workers = Gauge("piano_route_workers", "worker processes alive", ["route"], registry=r)
 
     def batch_observer(self, model: str) -> Callable[[int, int, float], None]:
         """A callback for :class:`service.batcher.DynamicBatcher`'s ``on_batch``."""
@@ -74,6 +88,21 @@ class Metrics:
 
     def track_queue(self, model: str, depth: Callable[[], int]) -> None:
         self.queue_depth.labels(model).set_function(depth)
+
+    def route_observers(self, route: str) -> dict[str, Callable[[float], None]]:
+        """``on_wait`` / ``on_service`` callbacks for :class:`service.runtime.admission.RouteAdmission`."""
+        return {
+            "on_wait": self.route_wait.labels(route).observe,
+            "on_service": self.route_service.labels(route).observe,
+        }
+
+    def track_route(self, route: str, stats) -> None:
+        """Read a route's :class:`service.runtime.admission.RouteStats` at scrape time."""
+        self.route_queue.labels(route).set_function(lambda: stats.waiting)
+        self.route_in_flight.labels(route).set_function(lambda: stats.in_flight)
+
+    def track_workers(self, route: str, alive: Callable[[], int]) -> None:
+        self.route_workers.labels(route).set_function(alive)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -54,7 +54,14 @@ def _describe(path: Path) -> dict[str, str]:
 class Pipelines:
     """Loads what is available; ``errors`` says why the rest is not."""
 
-    def __init__(self, settings: Settings, model: PianoModel, make_batcher: Callable[..., Any]) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        model: PianoModel,
+        make_batcher: Callable[..., Any],
+        routes: tuple[str, ...] = ("mri", "rgb"),
+    ) -> None:
+        """``routes``: the pipelines to load (a worker process loads only its own route's)."""
         self.settings = settings
         self.model = model
         self.make_batcher = make_batcher
@@ -65,8 +72,10 @@ class Pipelines:
         self._mri_layer = None
         self._rgb_models = None
         self._local = threading.local()
-        self._load_mri()
-        self._load_rgb()
+        if "mri" in routes:
+            self._load_mri()
+        if "rgb" in routes:
+            self._load_rgb()
 
     # -- MRI -----------------------------------------------------------------------------------------------
 

@@ -52,7 +52,7 @@ from piano.errors import InvalidInputError
 from service.batcher import QueueFullError
 from service.config import Settings
 from service.errors import ServiceError
-from service.pipelines import MRI_ENCODER
+from service.pipelines import MRI_BONENET, MRI_ENCODER
 from service.state import Job, ServiceState
 from service.store import LocalDiskStore
 
@@ -345,7 +345,8 @@ class RayServiceState(ServiceState):
     """
 
     def __init__(self, settings: Settings, handles: dict[str, Any], paths: dict[str, str]) -> None:
-        super().__init__(settings)
+        # The pipelines stay in the ingress's job threads: their models are the Serve deployments.
+        super().__init__(settings.model_copy(update={"pipeline_mode": "thread"}))
         # Progress of running jobs is shared through the store when the store is shared (S3).
         self.shared_status = not isinstance(self.store, LocalDiskStore)
         self.handles = handles
@@ -495,12 +496,15 @@ def resolve_settings(overrides: dict[str, Any] | None, root: Path = ROOT) -> dic
 
 
 def discover_models(settings: Settings) -> dict[str, str | None]:
-    """The models to deploy, by the service's names for them: the PIANO layer always; the MRI encoder if its
-    file exists; the photo models if the photo pipeline (``piano.rgb``) is installed and their files exist."""
+    """The models to deploy, by the service's names for them: the PIANO layer always; the MRI encoder and bone
+    net if their files exist; the photo models if the photo pipeline (``piano.rgb``) is installed and their files exist."""
     models: dict[str, str | None] = {LAYER: None}
-    encoder = settings.mri_model_dir / MRI_ENCODER
-    if encoder.is_file():
-        models["mri_encoder"] = str(encoder)
+    for name, path in (
+        ("mri_encoder", settings.mri_model_dir / MRI_ENCODER),
+        ("mri_bonenet", settings.mri_model_dir / MRI_BONENET),
+    ):
+        if path.is_file():
+            models[name] = str(path)
     try:
         from piano import rgb
     except ImportError:

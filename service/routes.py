@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import json
+import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Query, Request
@@ -13,12 +15,16 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service import jobs, preview, results
-from service.errors import ServiceError, error_body
+from service.batcher import QueueFullError
+from service.errors import ServiceError, as_service_error, error_body
 from service.layer import layer_inputs
+from service.runtime.admission import Ticket
 from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, ResultDoc
-from service.state import Job, ServiceState, as_service_error
+from service.state import ROUTES, Job, ServiceState
 from service.store import new_result_id, valid_id
-from service.uploads import receive_upload
+from service.uploads import Upload, receive_upload
+
+log = logging.getLogger("piano_serve")
 
 _bearer = HTTPBearer(auto_error=False, description="API key, when the service is configured with keys")
 
@@ -58,7 +64,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         413: "Input over a size limit",
         415: "Unsupported file type",
         422: "Input that cannot be used (not 3D, NaN voxels, no hand, ...)",
-        503: "Model unavailable or queue full (see Retry-After)",
+        503: "Model unavailable, queue full or worker lost (see Retry-After)",
     }.items()
 }
 
@@ -87,15 +93,46 @@ _MULTIPART_BODY = {
 
 @ops_router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
 async def healthz() -> dict[str, str]:
+    # Answered by the event loop alone: nothing here waits for a pipeline, a lock or a thread.
     return {"status": "ok"}
 
 
-@ops_router.get("/readyz", response_model=Ready, summary="Readiness: models loaded", responses={503: {"model": Ready}})
-async def readyz(request: Request) -> JSONResponse:
+def _route_status(state: ServiceState, route: str) -> dict[str, Any]:
+    admission = state.admission[route]
+    pool = state.pools.get(route)
+    reason = state.route_unavailable(route)
+    return {
+        "ready": reason is None,
+        "reason": reason,
+        "queue_depth": admission.stats.waiting,
+        "queue_size": admission.queue_size,
+        "in_flight": admission.stats.in_flight,
+        "concurrency": admission.concurrency,
+        "workers": pool.alive if pool is not None else None,
+        "retry_after_s": admission.retry_after_s(),
+    }
+
+
+@ops_router.get(
+    "/readyz",
+    response_model=Ready,
+    summary="Readiness per route: models loaded and room in the queue",
+    responses={503: {"model": Ready}},
+)
+async def readyz(
+    request: Request,
+    route: Annotated[
+        str | None, Query(description="answer for this route alone (mri, rgb, layer)", pattern="^(mri|rgb|layer)$")
+    ] = None,
+) -> JSONResponse:
+    """200 when every route (or ``route``) can take work; 503 when one's models are missing or its queue is
+    full. Read from counters in memory: it never waits for the pipelines."""
     state = get_state(request)
-    ready = state.started and state.model is not None and state.layer is not None
+    routes = {name: _route_status(state, name) for name in ROUTES}
+    ready = state.started and all(status["ready"] for name, status in routes.items() if route in (None, name))
     body = {
         "ready": ready,
+        "routes": routes,
         "models": {
             **state.models_info(),
             "unavailable": dict(state.load_errors),
@@ -126,51 +163,86 @@ def _status_doc(job: Job) -> dict[str, Any]:
 
 async def _run_job(
     state: ServiceState,
-    kind: str,
-    work: Callable[[Job], bytes],
+    route: str,
+    ticket: Ticket,
+    work: Callable[[Job], Awaitable[bytes]],
     run_async: bool,
-    not_started: Callable[[], None] | None = None,
+    cleanup: Callable[[], None] | None = None,
 ) -> Response:
-    """Run ``work(job)`` in the job pool; answer its JSON (sync) or 202 + status URL (async).
+    """Run ``work(job)`` once ``ticket`` has a slot of its route; answer its JSON (sync) or 202 + status URL.
 
-    ``not_started`` runs if the job is refused before it starts (busy service), e.g. to delete the upload.
+    ``cleanup`` runs when the job ends however it ends (or when it never starts), e.g. to delete the upload.
+    A failed job leaves no result behind: a synchronous one is deleted, an asynchronous one keeps only its
+    ``error.json``. Errors are mapped once (:func:`service.errors.as_service_error`) for both.
     """
     job_id = new_result_id()
-    try:
-        job = state.new_job(job_id, kind)
-    except BaseException:
-        if not_started is not None:
-            not_started()
-        raise
     try:
         # Off the event loop: an S3-compatible store makes this a network round trip.
         await asyncio.to_thread(state.store.create, job_id)
     except BaseException:
-        state.end_job(job_id)
-        if not_started is not None:
-            not_started()
+        ticket.release()
+        if cleanup is not None:
+            cleanup()
         raise
+    job = state.new_job(job_id, route)
 
-    def task() -> bytes:
+    async def execute() -> bytes:
         try:
-            return work(job)
+            async with ticket:
+                return await work(job)
         except BaseException as exc:
-            error = as_service_error(exc, state.settings.retry_after_s)
+            error = as_service_error(exc, state.admission[route].retry_after_s())
             if run_async:
-                body = error_body(error.code, error.detail) if error else error_body("internal_error", "internal error")
-                body.update({"id": job_id, "status": "failed", "http_status": error.status if error else 500})
-                state.store.put(job_id, results.ERROR_JSON, results.dumps(body))
+                await asyncio.to_thread(_record_failure, state, job_id, error)
             else:
-                state.store.delete(job_id)
+                await asyncio.to_thread(state.store.delete, job_id)
+            if error is not None and error is not exc:
+                raise error from exc  # carries the route's own Retry-After
             raise
         finally:
             state.end_job(job_id)
+            if cleanup is not None:
+                cleanup()
 
-    future = state.job_pool.submit(task)
-    if run_async:
-        return JSONResponse(_status_doc(job), status_code=202, headers={"Location": results.result_url(job_id)})
-    body = await asyncio.wrap_future(future)
-    return Response(body, media_type="application/json")
+    if not run_async:
+        return Response(await execute(), media_type="application/json")
+    task = asyncio.create_task(execute())
+    state.background.add(task)  # a task nobody references may be garbage-collected mid-run
+    task.add_done_callback(lambda done: _job_done(state, done))
+    return JSONResponse(_status_doc(job), status_code=202, headers={"Location": results.result_url(job_id)})
+
+
+def _record_failure(state: ServiceState, job_id: str, error: ServiceError | None) -> None:
+    body = error_body(error.code, error.detail) if error else error_body("internal_error", "internal error")
+    body.update({"id": job_id, "status": "failed", "http_status": error.status if error else 500})
+    if error is not None and "Retry-After" in error.headers:
+        body["retry_after_s"] = int(error.headers["Retry-After"])
+    state.store.put(job_id, results.ERROR_JSON, results.dumps(body))
+
+
+def _job_done(state: ServiceState, task: asyncio.Task) -> None:
+    state.background.discard(task)
+    if not task.cancelled() and (exc := task.exception()) is not None and as_service_error(exc, 1) is None:
+        log.error("unexpected %s in an asynchronous job", type(exc).__name__, exc_info=exc)
+
+
+async def _pipeline(state: ServiceState, route: str, job: Job, args: tuple) -> bytes:
+    """The route's pipeline on ``args`` where it runs (a worker process), then the outcome into the store."""
+    outcome = await asyncio.wrap_future(state.run_pipeline(route, job, args))
+    return await asyncio.get_running_loop().run_in_executor(
+        state.executor, jobs.save_result, state.store, outcome, state.models_info()
+    )
+
+
+async def _admit_upload(state: ServiceState, route: str, request: Request) -> tuple[Ticket, Upload]:
+    """Admit before reading the body (a full route costs no upload), then stream the upload to disk."""
+    state.require_route(route)
+    ticket = state.admission[route].admit()
+    try:
+        return ticket, await receive_upload(request, state.settings)
+    except BaseException:
+        ticket.release()
+        raise
 
 
 def _side(value: str | None, default: str) -> str:
@@ -199,19 +271,25 @@ async def post_layer(
     state = get_state(request)
     layer = state.require_layer()
     hands = _layer_hands(body, state.settings.max_layer_batch)
-    if run_async:
-        return await _run_job(state, "layer", lambda job: jobs.run_layer(state, job, hands, measurements), True)
-    started = time.perf_counter()
-    loop = asyncio.get_running_loop()
     arrays = jobs.layer_arrays(hands)
-    future = layer.submit(layer_inputs(arrays[0], arrays[1], arrays[2]))  # QueueFullError -> 503 below
-    outputs = await asyncio.wrap_future(future)
-    infer_ms = round((time.perf_counter() - started) * 1000.0, 3)
-    # The new id (os.urandom) and the store directory are made off the event loop, with the rest.
-    body = await loop.run_in_executor(
-        state.post_executor, jobs.finish_layer, state, None, arrays, outputs, started, infer_ms, measurements
-    )
-    return Response(body, media_type="application/json")
+    admission = state.admission["layer"]
+    ticket = admission.admit()
+
+    async def work(job: Job) -> bytes:
+        started = time.perf_counter()
+        job.update("inference", 0.2)
+        try:
+            future = layer.submit(layer_inputs(arrays[0], arrays[1], arrays[2]))
+        except QueueFullError as exc:  # the model's own queue: the same answer as the route's
+            raise admission.queue_full_error(str(exc)) from exc
+        outputs = await asyncio.wrap_future(future)
+        infer_ms = round((time.perf_counter() - started) * 1000.0, 3)
+        job.update("encoding", 0.8)
+        return await asyncio.get_running_loop().run_in_executor(
+            state.post_executor, jobs.finish_layer, state, job, arrays, outputs, started, infer_ms, measurements
+        )
+
+    return await _run_job(state, "layer", ticket, work, run_async)
 
 
 def _layer_hands(body: LayerRequest, limit: int) -> list[dict[str, Any]]:
@@ -246,16 +324,17 @@ async def post_mri(
     """Multipart field ``file``: ``.nii``, ``.nii.gz`` or a ``.zip`` of one DICOM series (or an Enhanced MR
     file); ``side`` and ``series_uid`` as query parameters or form fields."""
     state = get_state(request)
-    state.require_model()
-    upload = await receive_upload(request, state.settings)
+    ticket, upload = await _admit_upload(state, "mri", request)
     try:
         chosen = _side(upload.fields.get("side"), side or "auto")
         series = upload.fields.get("series_uid", series_uid) or None
     except BaseException:
+        ticket.release()
         upload.cleanup()
         raise
+    args = (upload.path, chosen, series)
     return await _run_job(
-        state, "mri", lambda job: jobs.run_mri(state, job, upload, chosen, series), run_async, upload.cleanup
+        state, "mri", ticket, lambda job: _pipeline(state, "mri", job, args), run_async, upload.cleanup
     )
 
 
@@ -274,14 +353,17 @@ async def post_rgb(
 ) -> Response:
     """Multipart field ``file``: a JPEG or PNG photo with one or more hands."""
     state = get_state(request)
-    state.require_model()
-    upload = await receive_upload(request, state.settings)
+    ticket, upload = await _admit_upload(state, "rgb", request)
     try:
         chosen = _side(upload.fields.get("side"), side or "auto")
     except BaseException:
+        ticket.release()
         upload.cleanup()
         raise
-    return await _run_job(state, "rgb", lambda job: jobs.run_rgb(state, job, upload, chosen), run_async, upload.cleanup)
+    args = (upload.path, chosen)
+    return await _run_job(
+        state, "rgb", ticket, lambda job: _pipeline(state, "rgb", job, args), run_async, upload.cleanup
+    )
 
 
 # -- results -------------------------------------------------------------------------------------------------
@@ -311,10 +393,10 @@ async def get_result(request: Request, result_id: str) -> Response:
         return Response(data, media_type="application/json")
     error = await loop.run_in_executor(state.executor, state.store.get, result_id, results.ERROR_JSON)
     if error is not None:
-        import json
-
         body = json.loads(error)
-        return JSONResponse(body, status_code=int(body.get("http_status", 500)))
+        retry = body.get("retry_after_s")
+        headers = {"Retry-After": str(retry)} if retry is not None else None
+        return JSONResponse(body, status_code=int(body.get("http_status", 500)), headers=headers)
     raise _not_found()
 
 
@@ -332,8 +414,6 @@ async def delete_result(request: Request, result_id: str) -> Response:
 
 
 def _hand_count(state: ServiceState, result_id: str) -> int:
-    import json
-
     data = state.store.get(result_id, results.RESULT_JSON)
     if data is None:
         raise _not_found()

@@ -1,8 +1,10 @@
-"""What one running service holds: settings, the PIANO model, batchers, pipelines, store, jobs, thread pools.
+"""What one running service holds: settings, the PIANO model, the layer's batcher, per-route admission, the
+pipeline worker pools (or, in thread mode, the pipelines themselves), the store, jobs and thread pools.
 
-Built once at start-up (:meth:`ServiceState.start`, off the event loop) and torn down at shutdown.
-Jobs (MRI, photo, async layer requests) run in a bounded thread pool; their status lives in memory while
-they run and their outcome (``result.json`` or ``error.json``) in the store.
+Built once at start-up (:meth:`ServiceState.start`, off the event loop) and torn down at shutdown. MRI and
+photo jobs run in their route's worker processes (:class:`service.runtime.workers.WorkerPool`), or in thread
+mode in a job thread pool; their status lives in memory while they run and their outcome (``result.json`` or
+``error.json``) in the store.
 """
 
 from __future__ import annotations
@@ -10,21 +12,25 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 from piano.errors import PianoError
 from piano.model import PianoModel
-from service.batcher import DynamicBatcher, QueueFullError
+from service.batcher import DynamicBatcher
 from service.config import Settings
-from service.errors import ServiceError, from_piano_error, model_unavailable
+from service.errors import ServiceError, as_service_error, model_unavailable
 from service.layer import load_layer
 from service.metrics import Metrics
 from service.pipelines import Pipelines
+from service.runtime.admission import RouteAdmission
 from service.store import LocalDiskStore, ResultStore
 
 log = logging.getLogger("piano_serve")
+
+PIPELINE_ROUTES = ("mri", "rgb")  # the routes whose work runs in worker processes
+ROUTES = (*PIPELINE_ROUTES, "layer")
 
 
 @dataclass
@@ -68,8 +74,22 @@ class ServiceState:
         settings.upload_dir.mkdir(parents=True, exist_ok=True)
         self.executor = ThreadPoolExecutor(settings.worker_threads, thread_name_prefix="piano-work")
         self.post_executor = ThreadPoolExecutor(settings.post_threads, thread_name_prefix="piano-post")
-        self.job_pool = ThreadPoolExecutor(settings.max_concurrent_jobs, thread_name_prefix="piano-job")
+        self.job_pool: ThreadPoolExecutor | None = None  # thread mode: where the pipelines run
+        self.pools: dict = {}  # process mode: route -> service.runtime.workers.WorkerPool
+        self.admission = {
+            route: RouteAdmission(
+                route,
+                concurrency=settings.route_concurrency(route),
+                queue_size=settings.route_queue_size(route),
+                fallback_retry_after_s=settings.retry_after_s,
+                **self.metrics.route_observers(route),
+            )
+            for route in ROUTES
+        }
+        for route, admission in self.admission.items():
+            self.metrics.track_route(route, admission.stats)
         self.jobs: dict[str, Job] = {}
+        self.background: set = set()  # asynchronous jobs' asyncio tasks, referenced until they end
         self._jobs_lock = threading.Lock()
         self._batchers: list[DynamicBatcher] = []
         self.started = False
@@ -78,16 +98,7 @@ class ServiceState:
 
     def make_batcher(self, infer, name: str) -> DynamicBatcher:
         """A batcher for one model with the configured policy (batch size 1 when batching is off)."""
-        s = self.settings
-        batcher = DynamicBatcher(
-            infer,
-            name=name,
-            max_batch_size=s.max_batch_size if s.batching else 1,
-            max_queue_delay_s=s.max_queue_delay_ms / 1000.0 if s.batching else 0.0,
-            max_queue_size=s.max_queue_size,
-            retry_after_s=s.retry_after_s,
-            on_batch=self.metrics.batch_observer(name),
-        )
+        batcher = DynamicBatcher.from_settings(infer, name, self.settings, self.metrics.batch_observer(name))
         self.metrics.track_queue(name, lambda: batcher.queue_depth)
         self._batchers.append(batcher)
         return batcher
@@ -108,17 +119,41 @@ class ServiceState:
         except (ServiceError, PianoError) as exc:
             self.load_errors["piano_layer"] = getattr(exc, "detail", None) or str(exc)
             log.error("PIANO layer not loaded: %s", self.load_errors["piano_layer"])
-        self.pipelines = Pipelines(s, self.model, self.make_batcher)
-        self.load_errors.update(self.pipelines.errors)
+        if s.pipeline_mode == "process":
+            self._start_pools()
+        else:
+            self.pipelines = Pipelines(s, self.model, self.make_batcher)
+            self.load_errors.update(self.pipelines.errors)
+            threads = sum(self.admission[route].concurrency for route in PIPELINE_ROUTES)
+            self.job_pool = ThreadPoolExecutor(max(threads, s.max_concurrent_jobs), thread_name_prefix="piano-job")
         self.store.sweep()
         self.started = True
 
+    def _start_pools(self) -> None:
+        from service.runtime.workers import WorkerPool
+
+        pools = {
+            route: WorkerPool(route, self.admission[route].concurrency, self.settings) for route in PIPELINE_ROUTES
+        }
+        starters = [threading.Thread(target=pool.start) for pool in pools.values()]  # load side by side
+        for thread in starters:
+            thread.start()
+        for thread in starters:
+            thread.join()
+        for route, pool in pools.items():
+            self.pools[route] = pool
+            self.metrics.track_workers(route, lambda pool=pool: pool.alive)
+            self.load_errors.update(pool.errors)
+
     def close(self) -> None:
+        for pool in self.pools.values():
+            pool.close()
         for batcher in self._batchers:
             batcher.close()
         self.executor.shutdown(wait=False, cancel_futures=True)
         self.post_executor.shutdown(wait=False, cancel_futures=True)
-        self.job_pool.shutdown(wait=False, cancel_futures=True)
+        if self.job_pool is not None:
+            self.job_pool.shutdown(wait=False, cancel_futures=True)
 
     # -- readiness -----------------------------------------------------------------------------------------
 
@@ -130,7 +165,43 @@ class ServiceState:
             info["piano_layer"] = {**self.layer_info, "max_batch_size": self.layer.max_batch_size}
         if self.pipelines is not None:
             info.update(self.pipelines.info)
+        for pool in self.pools.values():
+            info.update(pool.info)
         return info
+
+    def route_unavailable(self, route: str) -> str | None:
+        """Why ``route`` cannot take work now (models missing, still loading, queue full); None if it can."""
+        if not self.started:
+            return "the service is still loading"
+        if self.model is None:
+            return self.load_errors.get("piano_model", "the PIANO model is not loaded")
+        if route == "layer":
+            reason = None if self.layer is not None else self.load_errors.get("piano_layer", "no PIANO layer")
+        else:
+            reason = self.load_errors.get(route)
+            pool = self.pools.get(route)
+            if reason is None and pool is not None and pool.alive == 0:
+                reason = f"no {route} worker process is running"
+        if reason is None and self.admission[route].full:
+            reason = f"the {route} queue is full"
+        return reason
+
+    def require_route(self, route: str) -> None:
+        """Raise 503 ``model_unavailable`` when the route's models did not load."""
+        self.require_model()
+        if route != "layer" and route in self.load_errors:
+            raise model_unavailable(self.load_errors[route])
+
+    def run_pipeline(self, route: str, job: Job, args: tuple) -> Future:
+        """Start ``route``'s job on ``args`` (the input file's path first); a future of its
+        :class:`service.jobs.Outcome`. Process mode: in a worker; thread mode: in the job thread pool."""
+        pool = self.pools.get(route)
+        if pool is not None:
+            return pool.submit(job.id, args, job.update)
+        from service.jobs import PIPELINE_JOBS
+
+        assert self.job_pool is not None, "start() first"
+        return self.job_pool.submit(PIPELINE_JOBS[route], self, job.id, *args, job.update)
 
     def require_model(self) -> PianoModel:
         if self.model is None:
@@ -146,15 +217,9 @@ class ServiceState:
     # -- jobs ----------------------------------------------------------------------------------------------
 
     def new_job(self, job_id: str, kind: str) -> Job:
+        """Record an admitted job (admission, per route, has bounded how many there are)."""
+        job = Job(job_id, kind)
         with self._jobs_lock:
-            if len(self.jobs) >= 4 * self.settings.max_concurrent_jobs:
-                raise ServiceError(
-                    503,
-                    "busy",
-                    "too many jobs in progress; retry later",
-                    headers={"Retry-After": str(self.settings.retry_after_s)},
-                )
-            job = Job(job_id, kind)
             self.jobs[job_id] = job
         self.metrics.jobs_in_flight.inc()
         return job
@@ -169,12 +234,4 @@ class ServiceState:
             return self.jobs.get(job_id)
 
 
-def as_service_error(exc: BaseException, retry_after_s: int) -> ServiceError | None:
-    """The HTTP error for an expected failure (None: unexpected, a 500)."""
-    if isinstance(exc, ServiceError):
-        return exc
-    if isinstance(exc, PianoError):
-        return from_piano_error(exc)
-    if isinstance(exc, QueueFullError):
-        return ServiceError(503, "queue_full", str(exc), headers={"Retry-After": str(retry_after_s)})
-    return None
+__all__ = ["PIPELINE_ROUTES", "ROUTES", "Job", "ServiceState", "as_service_error", "open_store"]

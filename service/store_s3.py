@@ -126,7 +126,7 @@ class S3Store(ResultStore):
             secret_access_key=secret(settings.s3_secret_access_key),
             create_bucket=settings.s3_create_bucket,
             lifecycle=settings.s3_lifecycle,
-            max_connections=max(10, settings.worker_threads + settings.max_concurrent_jobs + 4),
+            max_connections=max(10, settings.worker_threads + sum(map(settings.route_concurrency, ("mri", "rgb"))) + 4),
         )
 
     @staticmethod

@@ -60,9 +60,16 @@ applications:
           target_ongoing_requests: 32
           upscale_delay_s: 10
           downscale_delay_s: 120
-      # Once models/mri/encoder.onnx exists (Serve rejects entries for deployments the application lacks):
-      # - name: model_mri_encoder
-      #   max_ongoing_requests: 16
-      #   ray_actor_options: {num_cpus: 1}
-      #   user_config: {max_batch_size: 8, batch_wait_timeout_s: 0.01}
-      #   autoscaling_config: {min_replicas: 1, max_replicas: 8, target_ongoing_requests: 4}
+      # The MRI models (models/mri, committed): the encoder, and the bone net that refines every scan's fit
+      # (the heavier of the two: a 3D U-Net on the scan at 2 mm). Serve rejects entries for deployments the
+      # application lacks, so drop these where models/mri is not installed.
+      - name: model_mri_encoder
+        max_ongoing_requests: 16
+        ray_actor_options: {num_cpus: 0.25}
+        user_config: {max_batch_size: 8, batch_wait_timeout_s: 0.01}
+        autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 8, target_ongoing_requests: 4}
+      - name: model_mri_bonenet
+        max_ongoing_requests: 8
+        ray_actor_options: {num_cpus: 0.5}
+        user_config: {max_batch_size: 4, batch_wait_timeout_s: 0.01}
+        autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 8, target_ongoing_requests: 2}

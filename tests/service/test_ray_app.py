@@ -167,6 +167,9 @@ def test_discover_models_finds_what_exists(tmp_path):
     (tmp_path / "mri").mkdir()
     (tmp_path / "mri" / "encoder.onnx").write_bytes(b"x")
     assert ray_app.discover_models(settings)["mri_encoder"] == str(tmp_path / "mri" / "encoder.onnx")
+    assert "mri_bonenet" not in ray_app.discover_models(settings)
+    (tmp_path / "mri" / "bonenet.onnx").write_bytes(b"x")  # the bone net gets its own deployment too
+    assert ray_app.discover_models(settings)["mri_bonenet"] == str(tmp_path / "mri" / "bonenet.onnx")
 
 
 def test_shipped_serve_config_is_valid_and_names_real_deployments():
