@@ -89,11 +89,12 @@ class Metrics:
     def track_queue(self, model: str, depth: Callable[[], int]) -> None:
         self.queue_depth.labels(model).set_function(depth)
 
-    def route_observers(self, route: str) -> dict[str, Callable[[float], None]]:
-        """``on_wait`` / ``on_service`` callbacks for :class:`service.runtime.admission.RouteAdmission`."""
+    def route_observers(self, route: str) -> dict[str, Callable]:
+        """``on_wait`` / ``on_service`` / ``on_reject`` for :class:`service.runtime.admission.RouteAdmission`."""
         return {
             "on_wait": self.route_wait.labels(route).observe,
             "on_service": self.route_service.labels(route).observe,
+            "on_reject": self.route_rejected.labels(route).inc,
         }
 
     def track_route(self, route: str, stats) -> None:

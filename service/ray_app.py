@@ -497,7 +497,8 @@ def resolve_settings(overrides: dict[str, Any] | None, root: Path = ROOT) -> dic
 
 def discover_models(settings: Settings) -> dict[str, str | None]:
     """The models to deploy, by the service's names for them: the PIANO layer always; the MRI encoder and bone
-    net if their files exist; the photo models if the photo pipeline (``piano.rgb``) is installed and their files exist."""
+    net if their files exist; the photo models if the photo pipeline (``piano.rgb``) is installed and their
+    files exist."""
     models: dict[str, str | None] = {LAYER: None}
     for name, path in (
         ("mri_encoder", settings.mri_model_dir / MRI_ENCODER),

@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from service.errors import ServiceError
-from service.store import NAME_PATTERN, ResultStore, valid_id
+from service.store import FINAL_BLOBS, NAME_PATTERN, ResultStore, valid_id
 
 if TYPE_CHECKING:
     from service.config import Settings
@@ -306,8 +306,9 @@ class S3Store(ResultStore):
         return bool(keys)
 
     def sweep(self, keep: str | None = None, target_bytes: int | None = None) -> int:
-        """Delete expired results, then the oldest until at most ``target_bytes`` (default: the cap) remain;
-        returns how many went. ``keep`` (the result being written) is never evicted."""
+        """Delete expired results, then the oldest finished ones until at most ``target_bytes`` (default: the
+        cap) remain; returns how many went. ``keep`` and every result without its final document (still being
+        written) are never evicted for size."""
         now = time.time()
         target = self.max_bytes if target_bytes is None else target_bytes
         groups: dict[str, dict[str, Any]] = {}
@@ -315,13 +316,17 @@ class S3Store(ResultStore):
             result_id, _, name = item["Key"][len(self.prefix) :].partition("/")
             if not valid_id(result_id):
                 continue  # not ours (another tool's objects under the prefix)
-            group = groups.setdefault(result_id, {"keys": [], "size": 0, "created": math.inf, "marker": None})
+            group = groups.setdefault(
+                result_id, {"keys": [], "size": 0, "created": math.inf, "marker": None, "final": False}
+            )
             group["keys"].append(item["Key"])
             group["size"] += int(item.get("Size", 0))
             modified = item["LastModified"].timestamp()
             group["created"] = min(group["created"], modified)
             if name == MARKER:
                 group["marker"] = modified
+            elif name in FINAL_BLOBS:
+                group["final"] = True
         doomed: list[str] = []
         total = 0
         for result_id, group in groups.items():
@@ -334,7 +339,9 @@ class S3Store(ResultStore):
         for result_id, group in sorted(groups.items(), key=lambda kv: kv[1]["created"]):
             if total <= target:
                 break
-            if result_id in doomed or result_id == keep:
+            # A result still being written (by this or another replica: no final document yet) is never
+            # evicted for size; expiry still applies, so a writer that died leaves it only until the TTL.
+            if result_id in doomed or result_id == keep or not group["final"]:
                 continue
             doomed.append(result_id)
             total -= group["size"]

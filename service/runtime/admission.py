@@ -64,7 +64,8 @@ class RouteAdmission:
 
     @property
     def full(self) -> bool:
-        return self.stats.waiting >= self.queue_size and self.stats.in_flight >= self.concurrency
+        """Whether the next request would be turned away."""
+        return self.stats.waiting + self.stats.in_flight >= self.concurrency + self.queue_size
 
     def service_time_s(self) -> float | None:
         """Mean of the route's recent service times (None before the first request finished)."""
@@ -89,7 +90,7 @@ class RouteAdmission:
 
     def admit(self) -> Ticket:
         """Take a place in the queue, or raise 503 ``queue_full`` (with Retry-After) at once."""
-        if self.stats.waiting + self.stats.in_flight >= self.concurrency + self.queue_size:
+        if self.full:
             self.stats.rejected += 1
             if self._on_reject is not None:
                 self._on_reject()
@@ -141,8 +142,9 @@ class Ticket:
         seconds = time.perf_counter() - self._started
         a.stats.in_flight -= 1
         a._semaphore().release()
-        a.stats.served += 1
-        a._recent.append(seconds)  # failures held the slot too: they count towards the wait they cause
+        if not (isinstance(exc, ServiceError) and exc.status == 503):  # refusals are no measure of service
+            a.stats.served += 1
+            a._recent.append(seconds)  # other failures (bad input) held the slot too: they count
         if a._on_service is not None:
             a._on_service(seconds)
 

@@ -1,4 +1,4 @@
-"""A full model queue answers 503 with Retry-After at once, and the service recovers when it drains."""
+"""Full queues answer 503 queue_full with Retry-After at once, per route, and the service recovers when they drain."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ def test_queue_full_is_503_with_retry_after(tmp_path):
         max_batch_size=1,  # the held model call takes exactly one request, whatever the timing
         retry_after_s=7,
         mri_model_dir=tmp_path / "none",
+        pipeline_mode="thread",
         _env_file=None,
     )
     gate = threading.Event()
@@ -46,25 +47,45 @@ def test_queue_full_is_503_with_retry_after(tmp_path):
         assert codes.count(503) >= 1 and codes.count(200) >= 3, codes
         for r in responses:
             if r.status_code == 503:
+                # Nothing served yet when they were refused: the configured fallback.
                 assert r.json()["error"] == "queue_full" and r.headers["retry-after"] == "7"
         batcher.infer = real
         assert client.post("/v1/layer", json={}).status_code == 200
+        assert list((tmp_path / "results").iterdir()) != []
+        assert not [p for p in (tmp_path / "results").iterdir() if not (p / "result.json").exists()]
 
 
-def test_busy_service_refuses_uploads_and_deletes_them(tmp_path):
+def test_full_route_refuses_before_the_upload_and_leaves_others_alone(tmp_path):
     settings = Settings(
         store_dir=tmp_path / "results",
         tmp_dir=tmp_path / "uploads",
         layer_backend="numpy",
-        max_concurrent_jobs=1,
-        mri_model_dir=tmp_path / "none",
+        mri_workers=1,
+        mri_queue_size=2,
+        retry_after_s=3,
+        pipeline_mode="thread",
         _env_file=None,
     )
     with TestClient(create_app(settings)) as client:
         state = client.app.state.service
-        for i in range(4 * settings.max_concurrent_jobs):  # the most jobs the service keeps in progress
-            state.new_job(f"job{i:020d}", "mri")
+        if "mri" in state.load_errors:
+            state.load_errors.pop("mri")  # admission is checked whether or not the encoder is installed here
+        held = [state.admission["mri"].admit() for _ in range(3)]  # its one slot's worth + two waiting
         response = client.post("/v1/mri", files={"file": ("a.nii", b"x" * 1000)})
-        assert response.status_code == 503 and response.json()["error"] == "busy"
-        assert response.headers["retry-after"] == str(settings.retry_after_s)
+        assert response.status_code == 503 and response.json()["error"] == "queue_full"
+        assert response.headers["retry-after"] == "3"
         assert list((tmp_path / "uploads").iterdir()) == []
+        # A bulkhead: the other routes still take work and say so.
+        assert client.post("/v1/layer", json={}).status_code == 200
+        assert client.get("/readyz", params={"route": "layer"}).status_code == 200
+        ready = client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["routes"]["mri"]["reason"] == "the mri queue is full"
+        assert ready.json()["routes"]["mri"]["queue_depth"] == 3
+        assert client.get("/readyz", params={"route": "mri"}).status_code == 503
+        metrics = client.get("/metrics").text
+        assert 'piano_route_rejected_total{route="mri"} 1.0' in metrics
+        assert 'piano_route_queue_depth{route="mri"} 3.0' in metrics
+        for ticket in held:
+            ticket.release()
+        assert client.get("/readyz", params={"route": "mri"}).status_code in (200, 503)
+        assert client.get("/readyz").json()["routes"]["mri"]["queue_depth"] == 0

@@ -130,6 +130,7 @@ def test_size_cap_drops_oldest_results_first(s3_endpoint):
     for rid in ids:
         store.create(rid)
         store.put(rid, "blob.bin", b"x" * 1000)
+        store.put(rid, "result.json", b"{}")
         time.sleep(1.1)  # distinct LastModified seconds, so "oldest" is well defined
     # The third write passed the cap (3 x ~1050 bytes > 2600): the oldest result went, the newest stayed.
     assert not store.exists(ids[0]) and store.get(ids[0], "blob.bin") is None
@@ -142,6 +143,27 @@ def test_size_cap_drops_oldest_results_first(s3_endpoint):
     store.put(big, "big.bin", b"y" * 3000)
     assert store.get(big, "big.bin") == b"y" * 3000
     assert not store.exists(ids[1]) and not store.exists(ids[2])
+
+
+def test_size_cap_spares_a_result_another_job_is_still_writing(s3_endpoint):
+    store = make_store(s3_endpoint, max_bytes=2600)
+    writing, done = new_result_id(), new_result_id()
+    store.create(writing)
+    store.put(writing, "hand0.npz", b"w" * 1000)  # the oldest, but its job has not stored result.json yet
+    time.sleep(1.1)
+    store.create(done)
+    store.put(done, "hand0.npz", b"d" * 1000)
+    store.put(done, "result.json", b"{}")
+    time.sleep(1.1)
+    other = make_store(s3_endpoint, bucket=store.bucket, max_bytes=2600)  # another replica
+    third = new_result_id()
+    other.create(third)
+    other.put(third, "hand0.npz", b"t" * 1000)
+    assert other.sweep(keep=third) == 1  # its sweep (periodic, or after a write over the cap) finds 3 x 1 kB
+    assert store.get(writing, "hand0.npz") == b"w" * 1000
+    store.put(writing, "result.json", b"{}")  # so the job finishes its result
+    assert store.get(writing, "result.json") == b"{}"
+    assert not store.exists(done)  # the finished one went instead
 
 
 def test_lifecycle_rule_is_merged_with_existing_rules(s3_endpoint):
