@@ -413,11 +413,36 @@ async def delete_result(request: Request, result_id: str) -> Response:
     return Response(status_code=204)
 
 
-def _hand_count(state: ServiceState, result_id: str) -> int:
+def _result_doc(state: ServiceState, result_id: str) -> dict[str, Any]:
     data = state.store.get(result_id, results.RESULT_JSON)
     if data is None:
         raise _not_found()
-    return len(json.loads(data)["hands"])
+    return json.loads(data)
+
+
+_URL_FIELDS = ("mesh_url", "preview_url", "labels_url", "seg_url", "overlay_url")
+
+
+def _artifacts_of(doc: dict[str, Any], hand: int | None) -> list[str]:
+    """The artifact names (``mesh.glb``, ``labels.png``, ...) this result offers for ``hand`` (None: the
+    result's own, e.g. ``volume.nii.gz``), read from the URLs in its document."""
+    urls = [doc["hands"][hand].get(f) for f in _URL_FIELDS] if hand is not None else [doc["input"].get("volume_url")]
+    return [url.split("?")[0].rsplit("/", 1)[1] for url in urls if url]
+
+
+def _check_artifact(state: ServiceState, result_id: str, hand: int | None, artifact: str) -> None:
+    """404 ``not_found`` for an unknown result or hand; 404 ``artifact_not_available`` for an artifact this kind
+    of result does not have (naming the ones it has)."""
+    doc = _result_doc(state, result_id)
+    if hand is not None and hand >= len(doc["hands"]):
+        raise ServiceError(404, "not_found", f"the result has no hand {hand}")
+    available = _artifacts_of(doc, hand)
+    if artifact not in available:
+        raise ServiceError(
+            404,
+            "artifact_not_available",
+            f"this {doc.get('kind', '')} result has no {artifact}; it has: {', '.join(available) or 'none'}",
+        )
 
 
 def _artifact(state: ServiceState, result_id: str, name: str, make: Callable[[], bytes] | None) -> bytes:
@@ -435,6 +460,7 @@ async def _serve_artifact(
     request: Request,
     result_id: str,
     hand: int,
+    artifact: str,
     name_of: Callable[[int], str],
     media_type: str,
     maker: Callable[[ServiceState, str, int], bytes] | None,
@@ -444,8 +470,7 @@ async def _serve_artifact(
         raise _not_found()
 
     def work() -> bytes:
-        if hand >= _hand_count(state, result_id):
-            raise ServiceError(404, "not_found", f"the result has no hand {hand}")
+        _check_artifact(state, result_id, hand, artifact)
         make = (lambda: maker(state, result_id, hand)) if maker is not None else None
         return _artifact(state, result_id, name_of(hand), make)
 
@@ -485,7 +510,9 @@ HandIndex = Annotated[int, Query(ge=0, le=63, description="which hand (0 = first
     summary="The posed bones as GLB (metres)",
 )
 async def get_mesh(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
-    return await _serve_artifact(request, result_id, hand, results.mesh_name, "model/gltf-binary", _make_mesh)
+    return await _serve_artifact(
+        request, result_id, hand, "mesh.glb", results.mesh_name, "model/gltf-binary", _make_mesh
+    )
 
 
 @v1_router.get(
@@ -496,7 +523,9 @@ async def get_mesh(request: Request, result_id: str, hand: HandIndex = 0) -> Res
     summary="A PNG to glance at (bones; MRI: a labelled slice)",
 )
 async def get_preview(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
-    return await _serve_artifact(request, result_id, hand, results.preview_name, "image/png", _make_preview)
+    return await _serve_artifact(
+        request, result_id, hand, "preview.png", results.preview_name, "image/png", _make_preview
+    )
 
 
 @v1_router.get(
@@ -508,7 +537,7 @@ async def get_preview(request: Request, result_id: str, hand: HandIndex = 0) -> 
 )
 async def get_labels_nifti(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
     return await _serve_artifact(
-        request, result_id, hand, lambda i: results.labels_name(i, "mri"), "application/gzip", None
+        request, result_id, hand, "labels.nii.gz", lambda i: results.labels_name(i, "mri"), "application/gzip", None
     )
 
 
@@ -523,9 +552,12 @@ async def get_input_volume(request: Request, result_id: str) -> Response:
     state = get_state(request)
     if not valid_id(result_id) or state.job(result_id) is not None:
         raise _not_found()
-    data = await asyncio.get_running_loop().run_in_executor(
-        state.executor, lambda: _artifact(state, result_id, results.INPUT_VOLUME, None)
-    )
+
+    def work() -> bytes:
+        _check_artifact(state, result_id, None, "volume.nii.gz")
+        return _artifact(state, result_id, results.INPUT_VOLUME, None)
+
+    data = await asyncio.get_running_loop().run_in_executor(state.executor, work)
     return Response(data, media_type="application/gzip", headers={"Cache-Control": "private, max-age=3600"})
 
 
@@ -537,7 +569,9 @@ async def get_input_volume(request: Request, result_id: str) -> Response:
     summary="Photo: the per-pixel bone label image",
 )
 async def get_labels_png(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
-    return await _serve_artifact(request, result_id, hand, lambda i: results.labels_name(i, "rgb"), "image/png", None)
+    return await _serve_artifact(
+        request, result_id, hand, "labels.png", lambda i: results.labels_name(i, "rgb"), "image/png", None
+    )
 
 
 @v1_router.get(
@@ -548,7 +582,7 @@ async def get_labels_png(request: Request, result_id: str, hand: HandIndex = 0) 
     summary="MRI from DICOM: the DICOM Segmentation of the 20 bones, referencing the source series",
 )
 async def get_seg(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
-    return await _serve_artifact(request, result_id, hand, results.seg_name, "application/dicom", None)
+    return await _serve_artifact(request, result_id, hand, "seg.dcm", results.seg_name, "application/dicom", None)
 
 
 @v1_router.get(
@@ -559,7 +593,9 @@ async def get_seg(request: Request, result_id: str, hand: HandIndex = 0) -> Resp
     summary="Photo: the bones drawn over the photo",
 )
 async def get_overlay(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
-    return await _serve_artifact(request, result_id, hand, results.overlay_name, "image/png", _make_overlay)
+    return await _serve_artifact(
+        request, result_id, hand, "overlay.png", results.overlay_name, "image/png", _make_overlay
+    )
 
 
 def _make_overlay(state: ServiceState, result_id: str, hand: int) -> bytes:
