@@ -1,8 +1,8 @@
 """The FastAPI application: ``create_app(settings)`` wires state, middleware, error handlers and routes.
 
-The event loop only parses requests, awaits futures and sends responses: decoding, inference and encoding
-run in thread pools and the model calls in the batchers' worker threads, so ``/healthz`` stays fast while
-the service is saturated.
+The event loop only parses requests, streams uploads to disk, admits them per route and sends responses: MRI
+and photo pipelines run in worker processes (``service.runtime``), the layer's model call in its batcher's
+thread and the store's I/O in thread pools, so ``/healthz`` stays fast while the service is saturated.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ Hand bones from MRI volumes and photos with the PIANO parametric hand bone model
   `POST /v1/layer` — PIANO parameters straight to the layer.
 * Each answers the result JSON (β, θ, translation, 25 joints in mm, measurements, URLs of the GLB mesh,
   label volume / label image and preview PNG). `?async=true` answers 202 with a `status_url` to poll.
-* Errors are `{"error": code, "detail": message}` with a 4xx status for bad input, 503 (+ Retry-After)
-  when a model is unavailable or the queue is full.
+* Errors are `{"error": code, "detail": message}` with a 4xx status for bad input, 503 when a model is
+  unavailable, and 503 + Retry-After when the route's queue is full (`queue_full`) or the worker running the
+  job died (`worker_lost`).
 * Units: mm in JSON and NIfTI, metres in GLB. Frames: `world_ras_mm` (MRI: the input's NIfTI world),
   `camera_mm` (photo), `piano_mm` (layer). Left hands: the right-hand layer output mirrored by `mirror`.
 """

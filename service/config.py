@@ -74,7 +74,7 @@ class Settings(BaseSettings):
     mri_workers: int = Field(0, ge=0, description="MRI worker processes (jobs at once); 0 = the CPU count")
     rgb_workers: int = Field(0, ge=0, description="photo worker processes (jobs at once); 0 = half the CPUs, >= 1")
     mri_queue_size: int = Field(8, ge=0, description="MRI requests waiting for a worker; more answer 503 queue_full")
-    rgb_queue_size: int = Field(8, ge=0, description="photo requests waiting for a worker; more answer 503")
+    rgb_queue_size: int = Field(4, ge=0, description="photo requests waiting for a worker; more answer 503")
     layer_concurrency: int = Field(32, ge=1, description="layer requests in progress at once")
     layer_queue_size: int = Field(256, ge=0, description="layer requests waiting; more answer 503 queue_full")
     worker_start_timeout_s: float = Field(300.0, gt=0, description="longest wait for a worker to load its models")

@@ -123,6 +123,20 @@ class Health(BaseModel):
     status: str
 
 
+class RouteReady(BaseModel):
+    """Whether one route (mri, rgb, layer) can take work now, and how loaded it is."""
+
+    ready: bool
+    reason: str | None = Field(description="why not: models missing, no worker, queue full; null when ready")
+    queue_depth: int = Field(description="requests waiting for a slot")
+    queue_size: int = Field(description="most requests that may wait; beyond it 503 queue_full")
+    in_flight: int = Field(description="requests holding a slot")
+    concurrency: int = Field(description="slots: the route's worker processes, or layer requests at once")
+    workers: int | None = Field(description="worker processes alive (null: the route runs in the API process)")
+    retry_after_s: int = Field(description="the Retry-After this route would answer now")
+
+
 class Ready(BaseModel):
     ready: bool
+    routes: dict[str, RouteReady]
     models: dict[str, Any]
