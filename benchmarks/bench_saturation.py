@@ -131,7 +131,8 @@ def baseline_tree(ref: str, into: Path) -> Path:
 def probe_loop(port: int, every_s: float, stop, out) -> None:
     latencies: list[float] = []
     failures = 0
-    while not stop.is_set():
+    parent = os.getppid()
+    while not stop.is_set() and os.getppid() == parent:  # ends with the benchmark, however that ends
         start = time.perf_counter()
         try:
             conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)

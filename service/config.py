@@ -78,6 +78,13 @@ class Settings(BaseSettings):
     layer_concurrency: int = Field(32, ge=1, description="layer requests in progress at once")
     layer_queue_size: int = Field(256, ge=0, description="layer requests waiting; more answer 503 queue_full")
     worker_start_timeout_s: float = Field(300.0, gt=0, description="longest wait for a worker to load its models")
+    mri_worker_nice: int = Field(
+        5,
+        ge=0,
+        le=19,
+        description="niceness added to MRI workers: scans are long batch work, so when the CPU is contended "
+        "photos, layer requests and probes go first",
+    )
 
     # Limits
     max_upload_bytes: int = Field(512 * MiB, ge=1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import os
 import signal
 import sys
 import threading
@@ -79,6 +80,8 @@ def worker_main(conn: Connection, settings: Settings, route: str, name: str) -> 
     """The worker's life: load, say ``ready`` (with what loaded and what did not), then serve jobs."""
     _linux_process_setup(name)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the API process's to handle; it closes the workers
+    if route == "mri" and settings.mri_worker_nice:
+        os.nice(settings.mri_worker_nice)
     logging.basicConfig(
         level=settings.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )

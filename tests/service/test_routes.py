@@ -18,3 +18,29 @@ def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
     assert http.get(f"{base}/mesh.glb", params={"hand": 1}).json()["error"] == "not_found"
     gone = http.get("/v1/results/AAAAAAAAAAAAAAAAAAAAAA/seg.dcm")
     assert gone.status_code == 404 and gone.json()["error"] == "not_found"
+
+
+def test_readyz_is_503_for_a_route_whose_models_are_missing(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.config import Settings
+
+    settings = Settings(
+        store_dir=tmp_path / "results",
+        layer_backend="numpy",
+        mri_model_dir=tmp_path / "no-mri",
+        pipeline_mode="thread",
+        _env_file=None,
+    )
+    with TestClient(create_app(settings)) as client:
+        ready = client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["ready"] is False
+        mri = ready.json()["routes"]["mri"]
+        assert mri["ready"] is False and "encoder is missing" in mri["reason"]
+        assert ready.json()["routes"]["layer"]["ready"] is True
+        assert client.get("/readyz", params={"route": "layer"}).status_code == 200
+        assert client.get("/readyz", params={"route": "mri"}).status_code == 503
+        refused = client.post("/v1/mri", files={"file": ("a.nii", b"x" * 100)})
+        assert refused.status_code == 503 and refused.json()["error"] == "model_unavailable"
+        assert client.get("/healthz").json() == {"status": "ok"}
