@@ -38,7 +38,8 @@ spec:
             store_ttl_s: 86400
             store_max_bytes: 107374182400         # 100 GiB across all replicas
             onnx_threads: 1
-            max_concurrent_jobs: 4                # per ingress replica: about its CPUs
+            mri_workers: 3                        # job slots per ingress replica and route: about its CPUs
+            rgb_workers: 1
             worker_threads: 4
             # api_keys: set PIANO_SERVE_API_KEYS from a Secret in the pod env instead of here
         deployments:
