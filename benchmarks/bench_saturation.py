@@ -29,6 +29,7 @@ import datetime as dt
 import http.client
 import multiprocessing
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -49,6 +50,14 @@ from bench_rgb_service import PHOTO, one_megapixel_jpeg  # noqa: E402
 from model_export.machine import cpu_description  # noqa: E402
 
 BOUNDARY = "piano-bench-boundary"
+# (name, source tree (None: the baseline ref), server environment). The shipped default runs MRI workers at
+# niceness 5; "nice 0" gives them the same CPU weight as the in-process design's threads, for a like-for-like
+# MRI comparison on a machine where other jobs compete.
+DESIGNS = [
+    ("workers", ROOT, {}),
+    ("workers, MRI nice 0", ROOT, {"PIANO_SERVE_MRI_WORKER_NICE": "0"}),
+    ("in-process", None, {}),
+]
 
 
 # -- servers -----------------------------------------------------------------------------------------------------
@@ -77,7 +86,7 @@ class Server:
             self.proc.wait(5)
 
 
-def start_server(name: str, root: Path, base: Path) -> Server:
+def start_server(name: str, root: Path, base: Path, extra_env: dict[str, str] | None = None) -> Server:
     port = free_port()
     base.mkdir(parents=True, exist_ok=True)
     env = {
@@ -93,6 +102,7 @@ def start_server(name: str, root: Path, base: Path) -> Server:
         "PIANO_SERVE_RGB_DETECTOR_DIR": str(ROOT / "artifacts" / "rgb"),
         "PIANO_SERVE_BATCHING": "true",
         "PIANO_SERVE_LOG_LEVEL": "warning",
+        **(extra_env or {}),
     }
     log = base / "server.log"
     proc = subprocess.Popen(
@@ -333,7 +343,9 @@ def report(results: list[DesignResult], args, meta: dict) -> str:
         f"Measured {meta['date']} by `python benchmarks/bench_saturation.py` on {meta['cpu']}, "
         f"{os.cpu_count()} cores. Also running: {meta['others']}; load average {meta['load_before']} before, "
         f"{meta['load_after']} after. Designs, one after the other: *workers* = this checkout (MRI and photo "
-        f"pipelines in worker processes: {meta['workers']}; per-route queues), *in-process* = `{args.baseline_ref}` "
+        f"pipelines in worker processes: {meta['workers']}; per-route queues; MRI workers at niceness 5, the "
+        "default), *workers, MRI nice 0* = the same with MRI workers at the niceness of everything else (the "
+        f"like-for-like MRI comparison while other jobs compete for the CPU), *in-process* = `{args.baseline_ref}` "
         "(pipelines in threads of the API process). Batching on, onnxruntime and BLAS one thread per model.",
         "",
         "Inputs: the 384x384x128 int16 synthetic T1 hand of `bench_mri.py` as .nii.gz "
@@ -407,9 +419,10 @@ def main() -> None:
     parser.add_argument("--bursts", type=int, nargs="+", default=[16, 64])
     parser.add_argument("--scans-per-client", type=int, default=4)
     parser.add_argument("--max-attempts", type=int, default=40)
-    parser.add_argument("--only", choices=["workers", "in-process"], help="run one design (no report)")
+    parser.add_argument("--only", nargs="+", choices=[d[0] for d in DESIGNS], help="run these designs (no report)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "saturation.md")
     args = parser.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # stop the servers (finally:) when stopped
     os.environ.setdefault("PIANO_MODEL", str(ROOT.parent / "shared" / "piano_model" / "PIANO_RIGHT_dict.pkl"))
 
     cache = Path(tempfile.gettempdir()) / "piano-bench"
@@ -426,13 +439,12 @@ def main() -> None:
     }
     results = []
     with tempfile.TemporaryDirectory(prefix="piano-saturation-") as tmp:
-        designs = [("workers", ROOT), ("in-process", None)]
-        for name, root in designs:
-            if args.only and name != args.only:
+        for name, root, env in DESIGNS:
+            if args.only and name not in args.only:
                 continue
             if root is None:
                 root = baseline_tree(args.baseline_ref, Path(tmp) / "baseline")
-            server = start_server(name, root, Path(tmp) / name)
+            server = start_server(name, root, Path(tmp) / name.replace(" ", "_"), env)
             try:
                 if name == "workers":
                     routes = httpx.get(f"{server.url}/readyz", timeout=10).json()["routes"]
