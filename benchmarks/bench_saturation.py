@@ -101,7 +101,7 @@ def start_server(name: str, root: Path, base: Path, extra_env: dict[str, str] | 
         "PIANO_SERVE_RGB_MODEL_DIR": str(root / "models" / "rgb"),
         "PIANO_SERVE_RGB_DETECTOR_DIR": str(ROOT / "artifacts" / "rgb"),
         "PIANO_SERVE_BATCHING": "true",
-        "PIANO_SERVE_LOG_LEVEL": "warning",
+        "PIANO_SERVE_LOG_LEVEL": "info",  # the access log: what the server answered, as it saw it
         **(extra_env or {}),
     }
     log = base / "server.log"
@@ -219,7 +219,7 @@ async def send(client: httpx.AsyncClient, url: str, body: bytes, kind: str, max_
 
 async def sequential(url: str, body: bytes, clients: int, per_client: int) -> tuple[float, list[Request]]:
     """``clients`` clients each sending ``per_client`` scans back to back; (seconds, requests)."""
-    async with httpx.AsyncClient(timeout=600) as client:
+    async with httpx.AsyncClient(timeout=600, limits=httpx.Limits(keepalive_expiry=2.0)) as client:
         start = time.perf_counter()
 
         async def one() -> list[Request]:
@@ -230,7 +230,9 @@ async def sequential(url: str, body: bytes, clients: int, per_client: int) -> tu
 
 
 async def burst(url: str, scan: bytes, photo: bytes, n: int, max_attempts: int) -> tuple[float, list[Request]]:
-    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
+    # Pooled connections expire before the server's 5 s keep-alive timeout: a client reusing one at the moment
+    # the server closes it would see a broken connection that says nothing about the service.
+    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None, keepalive_expiry=2.0)
     async with httpx.AsyncClient(timeout=900, limits=limits) as client:
         start = time.perf_counter()
         tasks = [send(client, f"{url}/v1/mri", scan, "mri", max_attempts) for _ in range(n)]
@@ -247,6 +249,7 @@ class DesignResult:
     name: str
     rate_1: float = 0.0
     rate_4: float = 0.0
+    cores: dict[int, float] = field(default_factory=dict)  # CPU seconds of the server's processes per second
     bursts: dict[int, dict] = field(default_factory=dict)
 
 
@@ -287,26 +290,65 @@ def summarise_burst(seconds: float, requests: list[Request], health: np.ndarray,
     }
 
 
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU time (user + system) used so far by ``pid`` and its live descendants (the server and its workers):
+    over wall time, how many cores the design got while other jobs competed for them."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(entry.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    tree, frontier = {pid}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [p for p, (ppid, _) in stats.items() if ppid == parent and p not in tree]
+        tree.update(children)
+        frontier += children
+    return sum(stats[p][1] for p in tree if p in stats)
+
+
+def server_statuses(server: Server) -> dict[str, int]:
+    """Answers to the POSTs so far by status, from the server's access log."""
+    counts: dict[str, int] = {}
+    for line in server.log.read_text(errors="replace").splitlines():
+        parts = line.split()
+        if len(parts) >= 4 and parts[-4] == "POST":  # "... POST /v1/mri 503 12.3ms"
+            counts[parts[-2]] = counts.get(parts[-2], 0) + 1
+    return counts
+
+
 def run_design(server: Server, scan: bytes, photo: bytes, args) -> DesignResult:
     result = DesignResult(server.name)
     port = int(server.url.rsplit(":", 1)[1])
     asyncio.run(sequential(server.url, scan, 1, 1))  # warm-up: first calls of every model
     asyncio.run(burst(server.url, scan, photo, 1, 1))
     for clients in (1, 4):
+        cpu = tree_cpu_seconds(server.proc.pid)
         seconds, requests = asyncio.run(sequential(server.url, scan, clients, args.scans_per_client))
+        cores = (tree_cpu_seconds(server.proc.pid) - cpu) / seconds
         ok = sum(r.served for r in requests)
         rate = 60.0 * ok / seconds
         print(f"{server.name}: {clients} client(s) {ok}/{len(requests)} scans in {seconds:.1f} s = {rate:.1f}/min")
+        result.cores[clients] = cores
         if clients == 1:
             result.rate_1 = rate
         else:
             result.rate_4 = rate
     for n in args.bursts:
+        before = server_statuses(server)
+        cpu = tree_cpu_seconds(server.proc.pid)
         prober = Prober(port)
         time.sleep(0.3)
         seconds, requests = asyncio.run(burst(server.url, scan, photo, n, args.max_attempts))
         health, failures = prober.finish()
         result.bursts[n] = summarise_burst(seconds, requests, health, failures)
+        result.bursts[n]["cores"] = (tree_cpu_seconds(server.proc.pid) - cpu) / seconds
+        after = server_statuses(server)
+        result.bursts[n]["server_statuses"] = {k: after.get(k, 0) - before.get(k, 0) for k in after}
         print(f"{server.name}: burst {n}+{n}: {result.bursts[n]}")
     return result
 
@@ -321,13 +363,16 @@ def load_average() -> str:
 def other_processes() -> str:
     """The busiest other processes (name, nice, %CPU since start) at the start of the run."""
     out = subprocess.run(
-        ["ps", "-eo", "pid,ni,pcpu,comm", "--sort=-pcpu"], capture_output=True, text=True, check=False
+        ["ps", "-eo", "pid,ni,pcpu,args", "--sort=-pcpu"], capture_output=True, text=True, check=False
     ).stdout.splitlines()[1:]
     rows = []
     for line in out:
-        pid, ni, pcpu, comm = line.split(None, 3)
+        pid, ni, pcpu, command = line.split(None, 3)
+        words = command.split()
+        # The module or script, never paths or arguments (they may name files or data).
+        name = words[words.index("-m") + 1] if "-m" in words[:-1] else Path(words[min(1, len(words) - 1)]).name
         if int(pid) != os.getpid() and float(pcpu) >= 5.0:
-            rows.append(f"{comm} (nice {ni}, {pcpu}% CPU)")
+            rows.append(f"{name} (nice {ni}, {pcpu}% CPU)")
     return ", ".join(rows[:5]) or "nothing over 5% CPU"
 
 
@@ -344,9 +389,15 @@ def report(results: list[DesignResult], args, meta: dict) -> str:
         f"{os.cpu_count()} cores. Also running: {meta['others']}; load average {meta['load_before']} before, "
         f"{meta['load_after']} after. Designs, one after the other: *workers* = this checkout (MRI and photo "
         f"pipelines in worker processes: {meta['workers']}; per-route queues; MRI workers at niceness 5, the "
-        "default), *workers, MRI nice 0* = the same with MRI workers at the niceness of everything else (the "
-        f"like-for-like MRI comparison while other jobs compete for the CPU), *in-process* = `{args.baseline_ref}` "
-        "(pipelines in threads of the API process). Batching on, onnxruntime and BLAS one thread per model.",
+        "default), "
+        + (
+            "*workers, MRI nice 0* = the same with MRI workers at the niceness of everything else (the "
+            "like-for-like MRI comparison while other jobs compete for the CPU), "
+            if "workers, MRI nice 0" in names
+            else ""
+        )
+        + f"*in-process* = `{args.baseline_ref}` (pipelines in threads of the API process). Batching on, "
+        "onnxruntime and BLAS one thread per model.",
         "",
         "Inputs: the 384x384x128 int16 synthetic T1 hand of `bench_mri.py` as .nii.gz "
         f"({meta['scan_mb']:.1f} MB), the one-megapixel `photo3.jpg` of `bench_rgb_service.py` "
@@ -361,11 +412,21 @@ def report(results: list[DesignResult], args, meta: dict) -> str:
         f"| 1 (x{args.scans_per_client} scans) | " + " | ".join(fmt(r.rate_1, 1) for r in results) + " |",
         f"| 4 (x{args.scans_per_client} scans each) | " + " | ".join(fmt(r.rate_4, 1) for r in results) + " |",
         "| 4 clients / 1 client | " + " | ".join(fmt(r.rate_4 / r.rate_1) + "x" for r in results) + " |",
+        "| cores the server got (CPU s / s): 1 client, 4 clients | "
+        + " | ".join(f"{fmt(r.cores[1])}, {fmt(r.cores[4])}" for r in results)
+        + " |",
+        "| scans per CPU-minute: 1 client, 4 clients | "
+        + " | ".join(f"{fmt(r.rate_1 / r.cores[1], 1)}, {fmt(r.rate_4 / r.cores[4], 1)}" for r in results)
+        + " |",
         "",
     ]
     rows = [
         ("statuses of all attempts", lambda b: ", ".join(f"{k}: {v}" for k, v in sorted(b["statuses"].items()))),
         ("attempts neither 200 nor 503 + Retry-After", lambda b: str(b["bad"])),
+        (
+            "the server's answers to them (its log)",
+            lambda b: ", ".join(f"{k}: {v}" for k, v in sorted(b["server_statuses"].items())),
+        ),
         (
             "scans / photos served",
             lambda b: f"{b['served']['mri']}/{b['asked']['mri']}, {b['served']['rgb']}/{b['asked']['rgb']}",
@@ -382,6 +443,7 @@ def report(results: list[DesignResult], args, meta: dict) -> str:
         ("photo incl. retries: p50 / max (s)", lambda b: f"{fmt(b['photo_e2e_p50'])} / {fmt(b['photo_e2e_max'])}"),
         ("scan incl. retries: p50 / max (s)", lambda b: f"{fmt(b['scan_e2e_p50'], 1)} / {fmt(b['scan_e2e_max'], 1)}"),
         ("scans/min during the burst", lambda b: fmt(b["scans_per_min"], 1)),
+        ("cores the server got (CPU s / s)", lambda b: fmt(b["cores"])),
     ]
     for n in args.bursts:
         lines += [
@@ -398,7 +460,7 @@ def report(results: list[DesignResult], args, meta: dict) -> str:
 
 def targets(results: list[DesignResult], args) -> list[str]:
     new = results[0]
-    out = ["## Targets (workers design)", ""]
+    out = [f"## Targets ({new.name} design)", ""]
     bursts = new.bursts.values()
     checks = [
         ("every attempt 200 or 503 with Retry-After", all(b["bad"] == 0 for b in bursts)),
@@ -419,7 +481,9 @@ def main() -> None:
     parser.add_argument("--bursts", type=int, nargs="+", default=[16, 64])
     parser.add_argument("--scans-per-client", type=int, default=4)
     parser.add_argument("--max-attempts", type=int, default=40)
-    parser.add_argument("--only", nargs="+", choices=[d[0] for d in DESIGNS], help="run these designs (no report)")
+    parser.add_argument(
+        "--designs", nargs="+", choices=[d[0] for d in DESIGNS], default=["workers", "in-process"], help="to run"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "saturation.md")
     args = parser.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # stop the servers (finally:) when stopped
@@ -440,7 +504,7 @@ def main() -> None:
     results = []
     with tempfile.TemporaryDirectory(prefix="piano-saturation-") as tmp:
         for name, root, env in DESIGNS:
-            if args.only and name not in args.only:
+            if name not in args.designs:
                 continue
             if root is None:
                 root = baseline_tree(args.baseline_ref, Path(tmp) / "baseline")
@@ -453,8 +517,6 @@ def main() -> None:
             finally:
                 server.stop()
     meta["load_after"] = load_average()
-    if args.only:
-        return
     args.out.write_text(report(results, args, meta))
     print(f"wrote {args.out}")
 
