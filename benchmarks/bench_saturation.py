@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import datetime as dt
 import http.client
+import json
 import multiprocessing
 import os
 import signal
@@ -472,6 +474,15 @@ def targets(results: list[DesignResult], args) -> list[str]:
         (f"MRI 4 clients >= 1.6x one client ({fmt(new.rate_4 / new.rate_1)}x)", new.rate_4 >= 1.6 * new.rate_1),
     ]
     out += [f"- {label}: {'met' if ok else 'NOT met'}" for label, ok in checks]
+    out += ["", "## Reading (computed from the numbers above)", ""]
+    for r in results:
+        out.append(
+            f"- *{r.name}*: its processes got {fmt(r.cores[1])} cores with one client and {fmt(r.cores[4])} with "
+            f"4, so 4 clients ran {fmt(r.rate_4 / r.rate_1)}x the one-client rate; per CPU-minute it made "
+            f"{fmt(r.rate_1 / r.cores[1], 1)} and {fmt(r.rate_4 / r.cores[4], 1)} scans "
+            f"({fmt((r.rate_4 / r.cores[4]) / (r.rate_1 / r.cores[1]))}x). The 1.6x target needs a second core "
+            "for the second scan: where the server gets less than 1.6 cores, no design can reach it."
+        )
     return out
 
 
@@ -517,6 +528,9 @@ def main() -> None:
             finally:
                 server.stop()
     meta["load_after"] = load_average()
+    args.out.with_suffix(".json").write_text(
+        json.dumps({"meta": meta, "results": [dataclasses.asdict(r) for r in results]}, indent=1)
+    )
     args.out.write_text(report(results, args, meta))
     print(f"wrote {args.out}")
 
