@@ -116,17 +116,20 @@ def start_server(name: str, root: Path, base: Path, extra_env: dict[str, str] | 
     )
     server = Server(name, root, f"http://127.0.0.1:{port}", proc, log)
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{name} server exited:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"{server.url}/healthz", timeout=1).status_code == 200:
-                return server
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    server.stop()
-    raise RuntimeError(f"{name} server did not start")
+    try:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} server exited:\n{log.read_text()[-3000:]}")
+            try:
+                if httpx.get(f"{server.url}/healthz", timeout=1).status_code == 200:
+                    return server
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise RuntimeError(f"{name} server did not start")
+    except BaseException:
+        server.stop()
+        raise
 
 
 def baseline_tree(ref: str, into: Path) -> Path:
