@@ -26,8 +26,9 @@ def children_named(parent: int, name: str) -> list[int]:
             comm = (entry / "comm").read_text().strip()
         except OSError:
             continue
-        ppid = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("PPid:"))
-        if ppid == parent and comm == name:
+        fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+        alive = not fields.get("State", "").strip().startswith("Z")  # a killed worker not reaped yet
+        if int(fields.get("PPid", "0")) == parent and comm == name and alive:
             found.append(int(entry.name))
     return found
 
@@ -54,10 +55,11 @@ def scan(tmp_path_factory) -> bytes:
     return generate_sample(20240).volume.to_nifti_bytes()
 
 
-def mri_worker(server) -> int:
+def mri_worker(server, other_than: int | None = None) -> int:
+    """The MRI worker's pid (waiting for one other than ``other_than``: its replacement)."""
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        pids = children_named(server.proc.pid, "piano-mri-0")
+        pids = [pid for pid in children_named(server.proc.pid, "piano-mri-0") if pid != other_than]
         if pids:
             return pids[0]
         time.sleep(0.1)
@@ -100,8 +102,7 @@ def test_killed_worker_sync_job_answers_worker_lost(one_worker_server, scan):
     assert server.leftover_uploads() == []
     assert result_dirs(server) == []  # the failed synchronous job's result record went with it
 
-    after = mri_worker(server)
-    assert after != before  # replaced
+    assert mri_worker(server, other_than=before) != before  # replaced
     served = httpx.post(f"{server.url}/v1/mri", files={"file": ("hand.nii.gz", scan)}, timeout=120)
     assert served.status_code == 200, served.text
     assert result_dirs(server) == [served.json()["id"]]
@@ -124,5 +125,5 @@ def test_killed_worker_async_job_reports_worker_lost(one_worker_server, scan):
     assert status.status_code == 503 and status.json()["error"] == "worker_lost"
     assert int(status.headers["retry-after"]) >= 1
     assert server.leftover_uploads() == []
-    metrics = httpx.get(f"{server.url}/metrics").text
-    assert 'piano_route_workers{route="mri"} 1.0' in metrics  # replaced again
+    assert mri_worker(server, other_than=pid) != pid  # replaced again, and counted
+    assert 'piano_route_workers{route="mri"} 1.0' in httpx.get(f"{server.url}/metrics").text
