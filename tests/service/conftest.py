@@ -40,6 +40,16 @@ def read_until_closed(sock: socket.socket, timeout_s: float) -> bytes:
     return data
 
 
+def layer_only_settings(tmp_path: Path, **overrides):
+    """Settings of an in-process service with the numpy layer and no MRI models (pipelines as threads): the
+    routes, admission and error mapping without any network's cost."""
+    from service.config import Settings
+
+    base = {"store_dir": tmp_path / "results", "layer_backend": "numpy", "mri_model_dir": tmp_path / "none",
+            "pipeline_mode": "thread", "_env_file": None}  # fmt: skip
+    return Settings(**(base | overrides))
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

@@ -78,7 +78,7 @@ def _codes_in(path: Path, *, service: bool) -> dict[str, set[int]]:
 def sent_codes() -> dict[str, set[int]]:
     """Every error code the service can answer, with its status(es)."""
     codes: dict[str, set[int]] = {}
-    paths = [(p, True) for p in sorted((ROOT / "service").glob("*.py"))]
+    paths = [(p, True) for p in sorted((ROOT / "service").rglob("*.py"))]
     paths += [(ROOT / "piano" / f"{m}.py", False) for m in LIBRARY_MODULES]
     for path, service in paths:
         for code, statuses in _codes_in(path, service=service).items():

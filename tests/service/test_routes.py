@@ -1,0 +1,39 @@
+"""Result routes over real HTTP: an artifact a kind of result does not have is named as such, not as a lost id."""
+
+from __future__ import annotations
+
+
+def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
+    doc = http.post("/v1/layer", json={}).json()
+    base = doc["result_url"]
+    for artifact in ("labels.nii.gz", "seg.dcm", "labels.png", "overlay.png", "volume.nii.gz"):
+        response = http.get(f"{base}/{artifact}")
+        assert response.status_code == 404, artifact
+        body = response.json()
+        assert body["error"] == "artifact_not_available", body
+        assert artifact in body["detail"]
+        if artifact != "volume.nii.gz":
+            assert "mesh.glb" in body["detail"] and "preview.png" in body["detail"]  # what it does have
+    assert http.get(f"{base}/mesh.glb").content[:4] == b"glTF"
+    assert http.get(f"{base}/mesh.glb", params={"hand": 1}).json()["error"] == "not_found"
+    gone = http.get("/v1/results/AAAAAAAAAAAAAAAAAAAAAA/seg.dcm")
+    assert gone.status_code == 404 and gone.json()["error"] == "not_found"
+
+
+def test_readyz_is_503_for_a_route_whose_models_are_missing(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from tests.service.conftest import layer_only_settings
+
+    with TestClient(create_app(layer_only_settings(tmp_path, mri_model_dir=tmp_path / "no-mri"))) as client:
+        ready = client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["ready"] is False
+        mri = ready.json()["routes"]["mri"]
+        assert mri["ready"] is False and "encoder is missing" in mri["reason"]
+        assert ready.json()["routes"]["layer"]["ready"] is True
+        assert client.get("/readyz", params={"route": "layer"}).status_code == 200
+        assert client.get("/readyz", params={"route": "mri"}).status_code == 503
+        refused = client.post("/v1/mri", files={"file": ("a.nii", b"x" * 100)})
+        assert refused.status_code == 503 and refused.json()["error"] == "model_unavailable"
+        assert client.get("/healthz").json() == {"status": "ok"}
