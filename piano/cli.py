@@ -252,7 +252,7 @@ def cmd_labels(args: argparse.Namespace) -> int:
         raise CliError("--shape needs --spacing (voxel size in mm)")
     if args.shape is None and (args.spacing is not None or args.origin is not None):
         raise CliError("--spacing and --origin go with --shape (a --reference brings its own grid)")
-    from piano.label_table import label_table, write_itksnap_labels, write_label_table_json
+    from piano.label_table import label_table, write_itksnap_labels, write_label_table_json, write_slicer_colour_table
     from piano.labels import rasterize_bones
     from piano.model import PianoModel
     from piano.volume import Volume
@@ -286,6 +286,7 @@ def cmd_labels(args: argparse.Namespace) -> int:
         table = label_table(model)
         written.append(write_label_table_json(args.out.with_name(f"{stem}_labels.json"), table))
         written.append(write_itksnap_labels(args.out.with_name(f"{stem}_itksnap.txt"), table))
+        written.append(write_slicer_colour_table(args.out.with_name(f"{stem}_labels.ctbl"), table))
     print(f"wrote {', '.join(str(p) for p in written)} ({int(np.count_nonzero(labels))} bone voxels)")
     return 0
 

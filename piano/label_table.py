@@ -6,9 +6,9 @@ dis1, met2, pro2, int2, dis2, met3, ..., dis5). Names and colours come from :mod
 available without the model file; :func:`label_table` builds the same table from a loaded model (the tests
 check that the two agree).
 
-Files: :func:`write_label_table_json` (for programs) and :func:`write_itksnap_labels` (an ITK-SNAP label
+Files: :func:`write_label_table_json` (for programs), :func:`write_itksnap_labels` (an ITK-SNAP label
 description file, which ITK-SNAP, 3D Slicer's ITK-SNAP importer and c3d read; load it in ITK-SNAP with
-Segmentation > Import Label Descriptions).
+Segmentation > Import Label Descriptions) and :func:`write_slicer_colour_table` (3D Slicer's ``.ctbl``).
 """
 
 from __future__ import annotations
@@ -69,15 +69,19 @@ LABEL_TABLE: tuple[LabelEntry, ...] = _build(official_bone_names(), default_bone
 assert len(LABEL_TABLE) == N_BONES + 1
 
 
-def write_label_table_json(path: str | os.PathLike[str], table: tuple[LabelEntry, ...] = LABEL_TABLE) -> Path:
-    """Write the table as JSON: ``{"background": 0, "labels": [{"value", "name", "rgb", "bone"}, ...]}``."""
-    out = Path(path)
-    doc = {
+def label_table_document(table: tuple[LabelEntry, ...] = LABEL_TABLE) -> dict:
+    """The table as a JSON document: ``{"background": 0, "labels": [{"value", "name", "rgb", "bone"}, ...]}``."""
+    return {
         "description": "PIANO bone labels: value = official bone id + 1, 0 = background; rgb 0..255",
         "background": 0,
         "labels": [e.as_dict() for e in table],
     }
-    out.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+
+
+def write_label_table_json(path: str | os.PathLike[str], table: tuple[LabelEntry, ...] = LABEL_TABLE) -> Path:
+    """Write :func:`label_table_document` as JSON."""
+    out = Path(path)
+    out.write_text(json.dumps(label_table_document(table), indent=2) + "\n", encoding="utf-8")
     return out
 
 
@@ -105,6 +109,23 @@ def itksnap_label_text(table: tuple[LabelEntry, ...] = LABEL_TABLE) -> str:
         name = e.name.replace('"', "'")
         lines.append(f'{e.value:5d} {e.rgb[0]:5d} {e.rgb[1]:4d} {e.rgb[2]:4d} {alpha:8d} {vis:2d} {vis:2d}    "{name}"')
     return "\n".join(lines) + "\n"
+
+
+def slicer_colour_table_text(table: tuple[LabelEntry, ...] = LABEL_TABLE) -> str:
+    """The table as a 3D Slicer colour table (``.ctbl``: ``value name R G B A`` per line, 0..255; names without
+    spaces). Load it in Slicer with Add Data, then choose it as a label map's lookup table."""
+    lines = ["# Color table file piano_bones.ctbl", f"# {len(table)} values"]
+    for e in table:
+        alpha = 0 if e.bone is None else 255
+        lines.append(f"{e.value} {e.name.replace(' ', '_')} {e.rgb[0]} {e.rgb[1]} {e.rgb[2]} {alpha}")
+    return "\n".join(lines) + "\n"
+
+
+def write_slicer_colour_table(path: str | os.PathLike[str], table: tuple[LabelEntry, ...] = LABEL_TABLE) -> Path:
+    """Write the table as a 3D Slicer colour table file (plain text, ``.ctbl``)."""
+    out = Path(path)
+    out.write_text(slicer_colour_table_text(table), encoding="utf-8")
+    return out
 
 
 def write_itksnap_labels(path: str | os.PathLike[str], table: tuple[LabelEntry, ...] = LABEL_TABLE) -> Path:

@@ -363,22 +363,34 @@ def bones_to_scene(model: PianoModel, vertices: np.ndarray, joints: np.ndarray |
     return scene
 
 
-def write_obj(model: PianoModel, vertices: np.ndarray, path_or_file: str | os.PathLike[str] | IO) -> None:
+def write_obj(
+    model: PianoModel, vertices: np.ndarray, path_or_file: str | os.PathLike[str] | IO, *, space: str | None = None
+) -> None:
     """Write posed bones as Wavefront OBJ in millimetres: one object and group per bone, with normals.
 
     Each bone's object lists its own vertices and normals followed by its faces (OBJ indices are global and
     1-based), so the file splits into the 20 closed bone surfaces in any OBJ reader.
 
     Args:
+        vertices: ``[3345, 3]`` mm; with ``space``, in the patient's RAS frame (an MRI result's world).
         path_or_file: a path, or an open text or binary file.
+        space: None (no anatomical frame stated: the layer's or a camera's frame), ``"RAS"`` (written as
+            given, tagged ``# SPACE=RAS``) or ``"LPS"`` (x and y negated, tagged ``# SPACE=LPS``): the comment
+            3D Slicer reads to place a mesh file (without one it assumes LPS).
     """
+    if space not in (None, "RAS", "LPS"):
+        raise ValueError(f"space must be None, 'RAS' or 'LPS', got {space!r}")
     vertices, _ = _check_inputs(vertices, None)
+    if space == "LPS":
+        vertices = vertices * np.array([-1.0, -1.0, 1.0])  # a rotation: faces keep their outward winding
     topo = _topology(model)
     v_mm = vertices[topo.order]
     topo = _oriented(v_mm, topo)
     normals = _vertex_normals(v_mm, topo)
     out = io.StringIO()
     out.write(f"# PIANO bones, {N_BONES} objects, millimetres (piano-serve {_version()})\n")
+    if space is not None:
+        out.write(f"# SPACE={space}\n")
     for b, bone in enumerate(model.bone_names):
         v0, v1 = topo.vertex_start[b], topo.vertex_start[b + 1]
         f0, f1 = topo.face_start[b], topo.face_start[b + 1]

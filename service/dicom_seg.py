@@ -38,6 +38,10 @@ from service.dicom_io import DicomSource
 
 N_SEGMENTS = 20
 SEG_SERIES_NUMBER = 9801
+SEG_SERIES_DESCRIPTION = "PIANO hand bones (research use)"
+# The device block written on every object made here (SEG and SR alike).
+MANUFACTURER = "piano-serve"
+MODEL_NAME = "PIANO hand bones (MRI)"
 
 CATEGORY_TISSUE = Code("85756007", "SCT", "Tissue")
 TYPE_BONE = Code("272673000", "SCT", "Bone")
@@ -131,7 +135,7 @@ def segment_descriptions(side: str | None = None) -> list[hd.seg.SegmentDescript
     return out
 
 
-def _with_type2(ds: Dataset) -> Dataset:
+def with_type2(ds: Dataset) -> Dataset:
     """``ds``, or a copy of it with the missing :data:`SOURCE_TYPE2_ATTRIBUTES` present and empty (``ds`` is left
     as it is)."""
     missing = [name for name in SOURCE_TYPE2_ATTRIBUTES if name not in ds]
@@ -199,7 +203,7 @@ def build_seg(
     else:
         pixel = np.ascontiguousarray(np.transpose(array, (2, 1, 0)))
     seg = hd.seg.Segmentation(
-        source_images=[_with_type2(ds) for ds in source.datasets],
+        source_images=[with_type2(ds) for ds in source.datasets],
         pixel_array=pixel,
         segmentation_type=hd.seg.SegmentationTypeValues.BINARY,
         segment_descriptions=segment_descriptions(side),
@@ -207,10 +211,11 @@ def build_seg(
         series_number=series_number,
         sop_instance_uid=sop_instance_uid or hd.UID(),
         instance_number=1,
-        manufacturer="piano-serve",
-        manufacturer_model_name="PIANO hand bones (MRI)",
+        manufacturer=MANUFACTURER,
+        manufacturer_model_name=MODEL_NAME,
         software_versions=piano.__version__,
         device_serial_number=device_serial_number,
+        series_description=SEG_SERIES_DESCRIPTION,  # what PACS lists show for the series
         content_label="HANDBONES",
         content_description="PIANO hand bone segmentation",
         omit_empty_frames=True,
@@ -218,10 +223,10 @@ def build_seg(
     return seg
 
 
-def seg_bytes(seg: Dataset) -> bytes:
-    """A SEG as the bytes of a DICOM Part 10 file (what ``GET /v1/results/{id}/seg.dcm`` serves)."""
+def part10_bytes(ds: Dataset) -> bytes:
+    """A SEG or SR as the bytes of a DICOM Part 10 file (what ``seg.dcm`` and ``sr.dcm`` serve)."""
     buffer = io.BytesIO()
-    seg.save_as(buffer, enforce_file_format=True)
+    ds.save_as(buffer, enforce_file_format=True)
     return buffer.getvalue()
 
 

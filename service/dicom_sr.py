@@ -25,9 +25,10 @@ from pydicom.sr.codedict import codes
 import piano
 from piano.errors import InvalidInputError
 from service.dicom_io import DicomSource
-from service.dicom_seg import BONE_CODINGS, LATERALITY, REGION_DIGIT
+from service.dicom_seg import BONE_CODINGS, LATERALITY, MANUFACTURER, MODEL_NAME, REGION_DIGIT, with_type2
 
 SR_SERIES_NUMBER = 9802
+SR_SERIES_DESCRIPTION = "PIANO hand joints (research use)"
 RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0])
 
 
@@ -86,7 +87,7 @@ def build_joints_sr(
     observer = hd.sr.ObserverContext(
         observer_type=codes.DCM.Device,
         observer_identifying_attributes=hd.sr.DeviceObserverIdentifyingAttributes(
-            uid=hd.UID(), name="piano-serve", manufacturer_name="piano-serve", model_name="PIANO hand bones (MRI)"
+            uid=hd.UID(), name="piano-serve", manufacturer_name=MANUFACTURER, model_name=MODEL_NAME
         ),
     )
     report = hd.sr.MeasurementReport(
@@ -94,7 +95,8 @@ def build_joints_sr(
         procedure_reported=codes.SCT.ImagingProcedure,
         imaging_measurements=groups,
     )
-    evidence = list(source.datasets) + ([seg] if seg is not None else [])
+    # As for the SEG, an anonymised source without Type 2 patient/study attributes gets them empty.
+    evidence = [with_type2(ds) for ds in source.datasets] + ([seg] if seg is not None else [])
     return hd.sr.Comprehensive3DSR(
         evidence=evidence,
         content=report,
@@ -102,9 +104,11 @@ def build_joints_sr(
         series_number=series_number,
         sop_instance_uid=hd.UID(),
         instance_number=1,
-        manufacturer="piano-serve",
+        manufacturer=MANUFACTURER,
+        manufacturer_model_name=MODEL_NAME,
         is_complete=True,
         software_versions=piano.__version__,
+        series_description=SR_SERIES_DESCRIPTION,
     )
 
 

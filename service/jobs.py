@@ -18,6 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from piano.errors import InvalidInputError
+from piano.model import PianoModel
 from piano.result import HandResult
 from piano.volume import Volume
 from service import preview, results
@@ -71,6 +72,7 @@ def build_result(
     label_blobs: dict[int, bytes],
     slice_blobs: dict[int, bytes] | None = None,
     seg_blobs: dict[int, bytes] | None = None,
+    sr_blobs: dict[int, bytes] | None = None,
     overlay_blobs: dict[int, bytes] | None = None,
     extra_blobs: dict[str, bytes] | None = None,
     measurements: bool = True,
@@ -99,6 +101,9 @@ def build_result(
         if seg_blobs and i in seg_blobs:
             blobs[results.seg_name(i)] = seg_blobs[i]
             doc["seg_url"] = results.seg_url(result_id, i)
+        if sr_blobs and i in sr_blobs:
+            blobs[results.sr_name(i)] = sr_blobs[i]
+            doc["sr_url"] = results.sr_url(result_id, i)
         if overlay_blobs and i in overlay_blobs:
             blobs[results.overlay_raw_name(i)] = overlay_blobs[i]
             doc["overlay_url"] = results.overlay_url(result_id, i)
@@ -237,13 +242,14 @@ def compute_mri(
     labels: dict[int, bytes] = {}
     slices: dict[int, bytes] = {}
     segs: dict[int, bytes] = {}
+    srs: dict[int, bytes] = {}
     for i, hand in enumerate(hands):
         label_volume = pipelines.mri_labels(hand, volume)
         labels[i] = Volume(label_volume, volume.affine).to_nifti_bytes(dtype=np.uint8)
         picked = preview.extract_slice(volume.data, label_volume, volume.spacing)
         slices[i] = results.npz_bytes(**picked)
         if decoded.dicom_source is not None:
-            segs[i] = _seg(decoded.dicom_source, label_volume, hand.side)
+            segs[i], srs[i] = _dicom_objects(decoded.dicom_source, label_volume, hand, ctx.require_model())
     timings["labels"] = _ms(t)
     progress("encoding", 0.9)
     info = volume_info(volume, decoded.source_format)
@@ -261,16 +267,20 @@ def compute_mri(
         label_blobs=labels,
         slice_blobs=slices,
         seg_blobs=segs,
+        sr_blobs=srs,
         extra_blobs=extra,
         started=started,
     )
 
 
-def _seg(source: object, labels: np.ndarray, side: str) -> bytes:
-    """The DICOM Segmentation of the bones referencing the source series (service.dicom_seg)."""
-    from service import dicom_seg
+def _dicom_objects(source: object, labels: np.ndarray, hand: HandResult, model: PianoModel) -> tuple[bytes, bytes]:
+    """The DICOM Segmentation of the bones and the joints' Structured Report (its evidence: the source series
+    and that SEG), both in the source series' study (service.dicom_seg, service.dicom_sr)."""
+    from service import dicom_seg, dicom_sr
 
-    return dicom_seg.seg_bytes(dicom_seg.build_seg(source, labels, side=side))  # type: ignore[arg-type]
+    seg = dicom_seg.build_seg(source, labels, side=hand.side)  # type: ignore[arg-type]
+    sr = dicom_sr.build_joints_sr(source, hand.joints, model.joint_names, side=hand.side, seg=seg)  # type: ignore[arg-type]
+    return dicom_seg.part10_bytes(seg), dicom_seg.part10_bytes(sr)
 
 
 # -- photos --------------------------------------------------------------------------------------------------

@@ -33,6 +33,10 @@ def mesh_name(index: int) -> str:
     return f"hand{index}_mesh.glb"
 
 
+def obj_name(index: int, space: str | None) -> str:
+    return f"hand{index}_mesh{'_' + space if space else ''}.obj"
+
+
 def preview_name(index: int) -> str:
     return f"hand{index}_preview.png"
 
@@ -43,6 +47,14 @@ def slice_name(index: int) -> str:
 
 def seg_name(index: int) -> str:
     return f"hand{index}_seg.dcm"
+
+
+def seg_nrrd_name(index: int) -> str:
+    return f"hand{index}_labels.seg.nrrd"
+
+
+def sr_name(index: int) -> str:
+    return f"hand{index}_sr.dcm"
 
 
 def labels_name(index: int, kind: str) -> str:
@@ -60,10 +72,12 @@ def _hand_query(index: int) -> str:
 def hand_urls(result_id: str, index: int, kind: str, has_labels: bool) -> dict[str, str | None]:
     base = result_url(result_id)
     q = _hand_query(index)
-    labels = None
+    labels = seg_nrrd = None
     if has_labels:
         labels = f"{base}/labels.nii.gz{q}" if kind == "mri" else f"{base}/labels.png{q}"
-    return {"mesh_url": f"{base}/mesh.glb{q}", "labels_url": labels, "preview_url": f"{base}/preview.png{q}"}
+        seg_nrrd = f"{base}/labels.seg.nrrd{q}" if kind == "mri" else None
+    return {"mesh_url": f"{base}/mesh.glb{q}", "obj_url": f"{base}/mesh.obj{q}", "labels_url": labels,
+            "seg_nrrd_url": seg_nrrd, "preview_url": f"{base}/preview.png{q}"}  # fmt: skip
 
 
 def overlay_name(index: int) -> str:
@@ -84,6 +98,10 @@ def volume_url(result_id: str) -> str:
 
 def seg_url(result_id: str, index: int) -> str:
     return f"{result_url(result_id)}/seg.dcm{_hand_query(index)}"
+
+
+def sr_url(result_id: str, index: int) -> str:
+    return f"{result_url(result_id)}/sr.dcm{_hand_query(index)}"
 
 
 def measurements_of(model: PianoModel, hand: HandResult) -> dict[str, Any] | None:

@@ -5,16 +5,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import io
 import json
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Depends, Query, Request
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from piano.label_table import itksnap_label_text, label_table_document, slicer_colour_table_text
 from service import jobs, preview, results
 from service.batcher import QueueFullError
 from service.errors import ServiceError, as_service_error, error_body
@@ -438,7 +440,7 @@ def _result_doc(state: ServiceState, result_id: str) -> dict[str, Any]:
     return json.loads(data)
 
 
-_URL_FIELDS = ("mesh_url", "preview_url", "labels_url", "seg_url", "overlay_url")
+_URL_FIELDS = ("mesh_url", "obj_url", "preview_url", "labels_url", "seg_nrrd_url", "seg_url", "sr_url", "overlay_url")
 
 
 def _artifacts_of(doc: dict[str, Any], hand: int | None) -> list[str]:
@@ -535,6 +537,45 @@ async def get_mesh(request: Request, result_id: str, hand: HandIndex = 0) -> Res
 
 
 @v1_router.get(
+    "/results/{result_id}/mesh.obj",
+    tags=["results"],
+    responses=_ERRORS,
+    response_class=Response,
+    summary="The posed bones as Wavefront OBJ in mm, one object per bone (MRI: in the patient frame it states)",
+)
+async def get_obj(
+    request: Request,
+    result_id: str,
+    hand: HandIndex = 0,
+    space: Annotated[
+        Literal["ras", "lps"] | None,
+        Query(description="MRI: the patient frame to write (default ras; the file says which, as 3D Slicer reads)"),
+    ] = None,
+) -> Response:
+    state = get_state(request)
+    if valid_id(result_id) and state.job(result_id) is None:
+        kind = await asyncio.get_running_loop().run_in_executor(
+            state.executor, lambda: _result_doc(state, result_id).get("kind")
+        )
+        if kind != "mri" and space is not None:
+            raise ServiceError(400, "bad_space", f"a {kind} result has no patient frame; leave out space")
+        space = (space or "ras") if kind == "mri" else None
+    return await _serve_artifact(
+        request, result_id, hand, "mesh.obj", lambda i: results.obj_name(i, space), "text/plain; charset=utf-8",
+        lambda st, rid, i: _make_obj(st, rid, i, space),
+    )  # fmt: skip
+
+
+def _make_obj(state: ServiceState, result_id: str, hand: int, space: str | None) -> bytes:
+    from piano.mesh import write_obj
+
+    arrays = results.load_npz(_artifact(state, result_id, results.hand_npz_name(hand), None))
+    out = io.BytesIO()
+    write_obj(state.require_model(), arrays["vertices"], out, space=space.upper() if space else None)
+    return out.getvalue()
+
+
+@v1_router.get(
     "/results/{result_id}/preview.png",
     tags=["results"],
     responses=_ERRORS,
@@ -593,6 +634,47 @@ async def get_labels_png(request: Request, result_id: str, hand: HandIndex = 0) 
     )
 
 
+_LABEL_TABLES = {
+    "json": ("application/json", lambda: json.dumps(label_table_document(), indent=2) + "\n"),
+    "ctbl": ("text/plain; charset=utf-8", slicer_colour_table_text),
+    "txt": ("text/plain; charset=utf-8", itksnap_label_text),
+}
+
+
+@v1_router.get(
+    "/label-table.{fmt}",
+    tags=["results"],
+    responses=_ERRORS,
+    response_class=Response,
+    summary="The bone label table (value, name, colour): JSON, 3D Slicer colour table (ctbl) or ITK-SNAP (txt)",
+)
+async def get_label_table(fmt: str) -> Response:
+    if fmt not in _LABEL_TABLES:
+        raise ServiceError(404, "not_found", f"no label table as {fmt!r}; there are: {', '.join(_LABEL_TABLES)}")
+    media_type, text = _LABEL_TABLES[fmt]
+    return Response(text(), media_type=media_type, headers={"Cache-Control": "public, max-age=86400"})
+
+
+@v1_router.get(
+    "/results/{result_id}/labels.seg.nrrd",
+    tags=["results"],
+    responses=_ERRORS,
+    response_class=Response,
+    summary="MRI: the label volume as a 3D Slicer segmentation (.seg.nrrd; LPS space, 20 named and coded bones)",
+)
+async def get_seg_nrrd(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
+    return await _serve_artifact(
+        request, result_id, hand, "labels.seg.nrrd", results.seg_nrrd_name, "application/octet-stream", _make_seg_nrrd
+    )
+
+
+def _make_seg_nrrd(state: ServiceState, result_id: str, hand: int) -> bytes:
+    from service.seg_nrrd import seg_nrrd_from_nifti
+
+    side = _result_doc(state, result_id)["hands"][hand].get("side")
+    return seg_nrrd_from_nifti(_artifact(state, result_id, results.labels_name(hand, "mri"), None), side)
+
+
 @v1_router.get(
     "/results/{result_id}/seg.dcm",
     tags=["results"],
@@ -602,6 +684,17 @@ async def get_labels_png(request: Request, result_id: str, hand: HandIndex = 0) 
 )
 async def get_seg(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
     return await _serve_artifact(request, result_id, hand, "seg.dcm", results.seg_name, "application/dicom", None)
+
+
+@v1_router.get(
+    "/results/{result_id}/sr.dcm",
+    tags=["results"],
+    responses=_ERRORS,
+    response_class=Response,
+    summary="MRI from DICOM: the 25 joints as a DICOM Structured Report (TID 1500), referencing the series and SEG",
+)
+async def get_sr(request: Request, result_id: str, hand: HandIndex = 0) -> Response:
+    return await _serve_artifact(request, result_id, hand, "sr.dcm", results.sr_name, "application/dicom", None)
 
 
 @v1_router.get(

@@ -45,9 +45,18 @@ class Hand(BaseModel):
         description="4x4 applied after the right-hand PIANO layer: identity for right hands, x negated for left"
     )
     mesh_url: str = Field(description="GLB of the posed bones (metres, same frame)")
+    obj_url: str | None = Field(
+        None, description="OBJ of the posed bones, one object per bone (mm; MRI: tagged SPACE=RAS, ?space=lps)"
+    )
     labels_url: str | None = Field(None, description="label volume (.nii.gz, input grid) or label PNG (photo size)")
+    seg_nrrd_url: str | None = Field(
+        None, description="MRI: the label volume as a 3D Slicer segmentation (.seg.nrrd, 20 named and coded bones)"
+    )
     preview_url: str = Field(description="PNG to glance at: the bones rendered (MRI: with a labelled slice)")
     seg_url: str | None = Field(None, description="MRI from DICOM: DICOM Segmentation of the bones")
+    sr_url: str | None = Field(
+        None, description="MRI from DICOM: the 25 joints as a DICOM Structured Report (TID 1500, 3D points in LPS mm)"
+    )
     overlay_url: str | None = Field(None, description="photo: the bones drawn over the photo (PNG)")
     extras: dict[str, Any] | None = Field(
         None, description="pipeline details: photo keypoints (px), camera, fit errors; MRI side logit, crop"

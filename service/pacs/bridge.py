@@ -1,8 +1,8 @@
-"""The bridge loop: series from the PACS -> piano-serve -> DICOM SEG back to the PACS, one series at a time.
+"""The bridge loop: series from the PACS -> piano-serve -> DICOM SEG and SR back to the PACS, one series at a time.
 
 :class:`Bridge` holds what both modes share (claiming due series from the state store, running them through
 the service, recording success or a retryable / permanent failure); :class:`DicomWebBridge` and
-:class:`DimseBridge` add how series are found, fetched and how the SEG goes back.
+:class:`DimseBridge` add how series are found, fetched and how the SEG and SR go back.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ class Bridge:
     def fetch(self, record: SeriesRecord) -> list[bytes]:
         raise NotImplementedError
 
-    def deliver(self, record: SeriesRecord, segs: list[bytes]) -> None:
+    def deliver(self, record: SeriesRecord, objects: list[bytes]) -> None:
         raise NotImplementedError
 
     def finished(self, record: SeriesRecord) -> None:
@@ -64,8 +64,8 @@ class Bridge:
             if result is None:
                 result = self.service.infer_series(series_zip(self.fetch(record)), record.series_uid)
                 self.state.note_result(record.series_uid, result.result_id)
-            self.deliver(record, result.segs)
-            self.state.succeed(record.series_uid, result.result_id, [_sop_uid(s) for s in result.segs])
+            self.deliver(record, result.objects)
+            self.state.succeed(record.series_uid, result.result_id, [_sop_uid(s) for s in result.objects])
         except BridgeError as exc:
             status = self.state.fail(record.series_uid, str(exc), retryable=exc.retryable)
             log.warning("series %s: attempt %d failed, now %s: %s", record.tag, record.attempts, status, exc)
@@ -76,8 +76,8 @@ class Bridge:
             log.debug("internal error details", exc_info=True)
         else:
             status = "done"
-            log.info("series %s: done in %.1f s, %d SEG(s) stored", record.tag, time.monotonic() - start,
-                     len(result.segs))
+            log.info("series %s: done in %.1f s, %d SEG(s) and %d SR(s) stored", record.tag,
+                     time.monotonic() - start, len(result.segs), len(result.srs))
         if status in ("done", "failed"):
             self.finished(record)
         return status
@@ -137,8 +137,8 @@ class DicomWebBridge(Bridge):
     def fetch(self, record: SeriesRecord) -> list[bytes]:
         return self.pacs.retrieve_series(record.study_uid, record.series_uid)
 
-    def deliver(self, record: SeriesRecord, segs: list[bytes]) -> None:
-        self.pacs.store(segs)
+    def deliver(self, record: SeriesRecord, objects: list[bytes]) -> None:
+        self.pacs.store(objects)
 
     def close(self) -> None:
         self.pacs.close()
@@ -170,11 +170,11 @@ class DimseBridge(Bridge):
             raise BridgeError("DIMSE: no received instances on disk for the series", retryable=False)
         return [f.read_bytes() for f in files]
 
-    def deliver(self, record: SeriesRecord, segs: list[bytes]) -> None:
+    def deliver(self, record: SeriesRecord, objects: list[bytes]) -> None:
         from service.pacs.dimse import send_instances
 
         send_instances(
-            segs,
+            objects,
             host=self.settings.destination_host,
             port=self.settings.destination_port,
             ae_title=self.settings.destination_ae_title,
@@ -197,7 +197,8 @@ def make_bridge(settings: PacsSettings) -> Bridge:
     policy = RetryPolicy(settings.max_attempts, settings.backoff_base_s, settings.backoff_max_s)
     state = StateStore(settings.state_db, policy)
     key = settings.service_api_key.get_secret_value() if settings.service_api_key else None
-    service = ServiceClient(settings.service_url, api_key=key, timeout_s=settings.service_timeout_s)
+    service = ServiceClient(settings.service_url, api_key=key, timeout_s=settings.service_timeout_s,
+                            with_sr=settings.send_sr)
     if settings.mode == "dimse":
         return DimseBridge(settings, state, service)
     pacs = DicomWebClient(

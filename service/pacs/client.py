@@ -1,11 +1,11 @@
-"""The bridge's side of the piano-serve HTTP API: a series zip in, the DICOM SEG of each hand out."""
+"""The bridge's side of the piano-serve HTTP API: a series zip in, the DICOM SEG (and joints SR) of each hand out."""
 
 from __future__ import annotations
 
 import io
 import zipfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import httpx
 
@@ -49,15 +49,24 @@ def series_zip(instances: Sequence[bytes]) -> bytes:
 
 @dataclass(frozen=True)
 class InferenceResult:
+    """A result's DICOM objects: the SEG of each hand and, when asked for, each hand's joints SR."""
+
     result_id: str
     segs: list[bytes]
+    srs: list[bytes] = field(default_factory=list)
+
+    @property
+    def objects(self) -> list[bytes]:
+        """What goes back to the PACS: the SEGs, then the SRs."""
+        return [*self.segs, *self.srs]
 
 
 class ServiceClient:
-    """``POST /v1/mri`` with a zip, then ``GET`` every hand's ``seg_url``."""
+    """``POST /v1/mri`` with a zip, then ``GET`` every hand's ``seg_url`` (and ``sr_url`` with ``with_sr``)."""
 
     def __init__(self, base_url: str, *, api_key: str | None = None, timeout_s: float = 900.0,
-                 transport: httpx.BaseTransport | None = None) -> None:
+                 transport: httpx.BaseTransport | None = None, with_sr: bool = True) -> None:
+        self.with_sr = with_sr
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._http = httpx.Client(
             base_url=base_url.rstrip("/"), headers=headers, timeout=httpx.Timeout(timeout_s, connect=10.0),
@@ -106,16 +115,20 @@ class ServiceClient:
             hands = list(doc.get("hands") or [])
         except (ValueError, KeyError, TypeError):
             raise BridgeError(f"{step}: unexpected answer", retryable=False) from None
-        urls = [hand.get("seg_url") for hand in hands if isinstance(hand, dict)]
+        hands = [hand for hand in hands if isinstance(hand, dict)]
+        urls = [hand.get("seg_url") for hand in hands]
         if not hands or not all(urls):
             raise BridgeError("service: the result has no DICOM SEG", retryable=False)
-        segs = []
-        for url in urls:
-            try:
-                got = self._http.get(url)
-            except httpx.HTTPError as exc:
-                raise BridgeError(f"service GET seg.dcm: {type(exc).__name__}", retryable=True) from None
-            if got.status_code != 200:
-                raise http_error("service GET seg.dcm", got)
-            segs.append(got.content)
-        return InferenceResult(result_id, segs)
+        # An SR is fetched where the result has one (results made before the service served SRs have none).
+        sr_urls = [hand["sr_url"] for hand in hands if hand.get("sr_url")] if self.with_sr else []
+        return InferenceResult(result_id, [self._get(url, "seg.dcm") for url in urls],
+                               [self._get(url, "sr.dcm") for url in sr_urls])  # fmt: skip
+
+    def _get(self, url: str, artifact: str) -> bytes:
+        try:
+            got = self._http.get(url)
+        except httpx.HTTPError as exc:
+            raise BridgeError(f"service GET {artifact}: {type(exc).__name__}", retryable=True) from None
+        if got.status_code != 200:
+            raise http_error(f"service GET {artifact}", got)
+        return got.content

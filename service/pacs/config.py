@@ -32,6 +32,7 @@ class PacsSettings(BaseSettings):
         60.0, ge=0, description="a series is complete when no instance was added for this long"
     )
     max_series_bytes: int = Field(2 * 1024**3, ge=1, description="largest series fetched from the PACS")
+    send_sr: bool = Field(True, description="store each hand's joints SR (TID 1500) beside its SEG")
 
     # DICOMweb
     dicomweb_url: str = "http://127.0.0.1:8042/dicom-web"

@@ -3,7 +3,7 @@
 States of a series::
 
     collecting --(no new instance for series_stable_s)--> pending --(claimed)--> running
-    running --(SEG stored in the PACS)--> done
+    running --(SEG and SR stored in the PACS)--> done
     running --(retryable error, attempts left)--> pending (next_attempt_at = now + backoff)
     running --(permanent error, or no attempts left)--> failed
 

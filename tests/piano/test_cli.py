@@ -249,6 +249,7 @@ def test_labels_on_a_grid_around_the_hand(capsys, model, model_path, tmp_path):
     assert [e["name"] for e in table["labels"]] == [e.name for e in label_table(model)]
     assert [e["value"] for e in table["labels"]] == list(range(21))
     assert "carpal" in (tmp_path / "labels_itksnap.txt").read_text()
+    assert "1 carpal " in (tmp_path / "labels_labels.ctbl").read_text()
 
 
 def test_labels_on_a_reference_grid(capsys, tmp_path):

@@ -11,7 +11,7 @@ import trimesh
 
 import piano.labels as labels_module
 from piano.errors import InvalidInputError
-from piano.label_table import itksnap_label_text, official_bone_names
+from piano.label_table import itksnap_label_text, official_bone_names, write_slicer_colour_table
 from piano.labels import LABEL_TABLE, label_table, rasterize_bones, write_itksnap_labels, write_label_table_json
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
@@ -288,3 +288,14 @@ def test_itksnap_label_file_parses(tmp_path) -> None:
     assert [r[7] for r in rows] == [e.name for e in LABEL_TABLE]
     assert all(0 <= int(c) <= 255 for r in rows for c in r[1:4])
     assert rows[0][4:7] == ("0", "0", "0") and all(r[4:7] == ("1", "1", "1") for r in rows[1:])
+
+
+def test_slicer_colour_table_parses(tmp_path) -> None:
+    # Slicer's reader: '#' lines are comments; each other line is "value name R G B A", 0..255.
+    rows = [line.split() for line in write_slicer_colour_table(tmp_path / "bones.ctbl").read_text().splitlines()
+            if line.strip() and not line.startswith("#")]  # fmt: skip
+    assert all(len(r) == 6 for r in rows)
+    assert [(int(r[0]), r[1], tuple(int(c) for c in r[2:5])) for r in rows] == [
+        (e.value, e.name, e.rgb) for e in LABEL_TABLE
+    ]
+    assert rows[0][5] == "0" and all(r[5] == "255" for r in rows[1:])  # background transparent

@@ -377,3 +377,24 @@ def test_mirrored_left_hand_keeps_outward_faces(model, demo_poses, tmp_path):
     write_obj(model, left, path)
     loaded = trimesh.load(path, force="scene", process=False)
     assert all(g.volume > 0 for g in loaded.geometry.values())
+
+
+def test_obj_states_its_patient_frame(model, hand, tmp_path):
+    """RAS vertices written as RAS or as LPS land on the same bones once read in the frame the file states."""
+    written = {}
+    for space in ("RAS", "LPS"):
+        path = tmp_path / f"{space}.obj"
+        write_obj(model, hand[2], path, space=space)
+        assert f"# SPACE={space}" in path.read_text().splitlines()[:3]
+        loaded = trimesh.load(path, force="scene", process=False, split_objects=True)
+        to_ras = np.array([-1.0, -1.0, 1.0]) if space == "LPS" else np.ones(3)
+        written[space] = {name: g.vertices * to_ras for name, g in loaded.geometry.items()}
+        assert all(g.volume > 0 for g in loaded.geometry.values())
+    for b, name in enumerate(model.bone_names):
+        np.testing.assert_allclose(written["LPS"][name], _bone_vertices(model, hand[2], b), atol=1e-5)
+        np.testing.assert_allclose(written["RAS"][name], written["LPS"][name], atol=1e-5)
+    untagged = tmp_path / "model.obj"
+    write_obj(model, hand[2], untagged)
+    assert "SPACE=" not in untagged.read_text()
+    with pytest.raises(ValueError, match="space"):
+        write_obj(model, hand[2], untagged, space="RSA")

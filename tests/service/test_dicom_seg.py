@@ -29,8 +29,8 @@ from service.dicom_seg import (
     SOURCE_TYPE2_ATTRIBUTES,
     build_seg,
     labels_from_seg,
+    part10_bytes,
     read_seg,
-    seg_bytes,
 )
 from tests.service.dicom_series import ANONYMISED_AWAY, anonymised, encode, series_datasets, series_zip
 
@@ -61,7 +61,7 @@ def source(hand_grid, tmp_path_factory):
 @pytest.fixture(scope="module")
 def seg_file(source, hand_grid):
     labels, _ = hand_grid
-    return seg_bytes(build_seg(source, labels, side="left"))
+    return part10_bytes(build_seg(source, labels, side="left"))
 
 
 def test_masks_equal_the_label_volume(seg_file, source, hand_grid):
@@ -143,7 +143,7 @@ def test_dciodvfy_accepts_the_seg(seg_file, tmp_path):
 def test_source_without_type2_attributes(hand_grid, tmp_path):
     labels, image = hand_grid
     _, source = read_dicom_zip(series_zip(tmp_path / "anon.zip", anonymised(series_datasets(image))))
-    seg = read_seg(seg_bytes(build_seg(source, labels, side="right")))
+    seg = read_seg(part10_bytes(build_seg(source, labels, side="right")))
     assert set(ANONYMISED_AWAY) <= set(SOURCE_TYPE2_ATTRIBUTES)
     for name in ANONYMISED_AWAY:
         assert name in seg and seg.get(name) in ("", None), name  # present and empty (Type 2)
@@ -163,7 +163,7 @@ def test_multiframe_source(model, hand_grid, tmp_path):
     path.write_bytes(encode(multi))
     volume, source = read_dicom_file(path)
     np.testing.assert_array_equal(volume.data, image.data)
-    seg = read_seg(seg_bytes(build_seg(source, labels)))
+    seg = read_seg(part10_bytes(build_seg(source, labels)))
     np.testing.assert_array_equal(labels_from_seg(seg, source.shape, source.affine), labels)
     assert "AnatomicRegionModifierSequence" not in seg.SegmentSequence[0].AnatomicRegionSequence[0]
     frames = set()

@@ -29,7 +29,7 @@ from piano.lbs import NumpyPiano
 from piano.rotations import axis_angle_to_matrix
 from piano.volume import Volume
 from service.dicom_io import read_dicom_zip
-from service.dicom_seg import build_seg, labels_from_seg, read_seg, seg_bytes
+from service.dicom_seg import build_seg, labels_from_seg, part10_bytes, read_seg
 from service.pacs.bridge import DicomWebBridge, DimseBridge
 from service.pacs.client import ServiceClient, series_zip
 from service.pacs.config import PacsSettings
@@ -245,7 +245,7 @@ def test_dicomweb_round_trip_with_seg(orthanc, hand_series, tmp_path):
     assert sorted(map(_sop_uids, fetched)) == sorted(map(_sop_uids, instances))
     zipped = write_zip(tmp_path / "fetched.zip", [(f"{i}.dcm", d) for i, d in enumerate(fetched)])
     volume, source = read_dicom_zip(zipped)
-    seg = seg_bytes(build_seg(source, labels, side="right"))
+    seg = part10_bytes(build_seg(source, labels, side="right"))
     pacs.store([seg])
     ids = orthanc.find(Modality="SEG")
     assert len(ids) == 1
@@ -280,7 +280,7 @@ def test_dimse_receive_from_orthanc_and_send_back(orthanc, hand_series, tmp_path
         # No UID text in file or folder names.
         assert series_uid not in str(files[0])
         volume, source = read_dicom_zip(write_zip(tmp_path / "r.zip", [(f.name, f.read_bytes()) for f in files]))
-        seg = seg_bytes(build_seg(source, labels))
+        seg = part10_bytes(build_seg(source, labels))
         send_instances([seg], host="127.0.0.1", port=orthanc.dicom_port, ae_title="ORTHANC", calling_ae_title="PIANO")
         ids = orthanc.find(Modality="SEG")
         assert len(ids) == 1
@@ -327,6 +327,17 @@ def _check_seg_in_orthanc(orthanc: Orthanc, server, state: StateStore, series_ui
     label_volume = Volume.from_nifti(labels.content)
     np.testing.assert_array_equal(labels_from_seg(stored, label_volume.shape, label_volume.affine),
                                   np.asarray(label_volume.data))
+    # The joints SR went back beside the SEG, in the same study, with the result's joints.
+    from service.dicom_sr import joints_from_sr
+
+    (sr_id,) = orthanc.find(Modality="SR")
+    sr = pydicom.dcmread(io.BytesIO(orthanc.instance_file(sr_id)))
+    assert sr.StudyInstanceUID == stored.StudyInstanceUID
+    doc = httpx.get(f"{server.url}/v1/results/{record.result_id}", timeout=60.0).json()
+    joints = {j["name"]: j["position_mm"] for j in doc["hands"][0]["joints"]}
+    back = joints_from_sr(sr)
+    assert max(float(np.abs(back[n] - np.array(joints[n])).max()) for n in joints) < 1e-3
+    assert set(record.seg_uids.split()) == {stored.SOPInstanceUID, sr.SOPInstanceUID}
 
 
 def test_bridge_dicomweb_end_to_end(orthanc, server, readiness, tmp_path):

@@ -6,7 +6,8 @@ from __future__ import annotations
 def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
     doc = http.post("/v1/layer", json={}).json()
     base = doc["result_url"]
-    for artifact in ("labels.nii.gz", "seg.dcm", "labels.png", "overlay.png", "volume.nii.gz"):
+    for artifact in ("labels.nii.gz", "labels.seg.nrrd", "seg.dcm", "sr.dcm", "labels.png", "overlay.png",
+                     "volume.nii.gz"):  # fmt: skip
         response = http.get(f"{base}/{artifact}")
         assert response.status_code == 404, artifact
         body = response.json()
@@ -15,9 +16,26 @@ def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
         if artifact != "volume.nii.gz":
             assert "mesh.glb" in body["detail"] and "preview.png" in body["detail"]  # what it does have
     assert http.get(f"{base}/mesh.glb").content[:4] == b"glTF"
+    obj = http.get(f"{base}/mesh.obj")  # the layer's frame is no patient's: no SPACE tag, and none to ask for
+    assert obj.status_code == 200 and obj.text.count("\no ") == 20 and "SPACE=" not in obj.text
+    refused = http.get(f"{base}/mesh.obj", params={"space": "lps"})
+    assert refused.status_code == 400 and refused.json()["error"] == "bad_space"
     assert http.get(f"{base}/mesh.glb", params={"hand": 1}).json()["error"] == "not_found"
     gone = http.get("/v1/results/AAAAAAAAAAAAAAAAAAAAAA/seg.dcm")
     assert gone.status_code == 404 and gone.json()["error"] == "not_found"
+
+
+def test_label_table_in_every_format(http):
+    from piano.label_table import LABEL_TABLE
+
+    doc = http.get("/v1/label-table.json").json()
+    assert [(e["value"], e["name"]) for e in doc["labels"]] == [(e.value, e.name) for e in LABEL_TABLE]
+    ctbl = http.get("/v1/label-table.ctbl")
+    assert ctbl.status_code == 200 and ctbl.text.splitlines()[3].split()[:2] == ["1", "carpal"]
+    itksnap = http.get("/v1/label-table.txt")
+    assert itksnap.status_code == 200 and '"dis5"' in itksnap.text
+    unknown = http.get("/v1/label-table.xml")
+    assert unknown.status_code == 404 and unknown.json()["error"] == "not_found" and "ctbl" in unknown.json()["detail"]
 
 
 def test_readyz_is_503_for_a_route_whose_models_are_missing(tmp_path):
