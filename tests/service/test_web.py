@@ -162,6 +162,108 @@ def test_mri_upload_shows_bones_slices_and_downloads(server, readiness, page, mr
     assert _bone_pixels(_canvas_pixels(page, "#canvas3d")) < before
 
 
+def test_mri_panes_trust_and_measurements(server, readiness, page, mri_file):
+    """Panes carry orientation letters, window/level changes the pixels, the trust state, the research notice
+    and the measurement table (with units) are shown."""
+    if "mri_encoder" not in readiness["models"]:
+        pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")
+    _run_upload(page, server.url, mri_file, "web_mri_panes")
+    letters = [page.eval_on_selector(f"#markers-{a}", "b => ['left','right','top','bottom'].map(c => "
+                                     "b.querySelector('.' + c).textContent).join('')") for a in range(3)]  # fmt: skip
+    assert letters == ["RLAP", "RLSI", "APSI"]  # radiological: the patient's right on the screen's left
+    assert page.is_visible("#research-notice") and "not a medical device" in page.inner_text("#research-notice")
+    assert page.get_attribute("#trust", "data-trust") in {"trusted", "caution", "untrusted"}
+    page.click("#measurements summary")
+    assert page.eval_on_selector_all("#bone-table tbody tr", "rows => rows.length") == 20
+    assert "(mm)" in page.inner_text("#bone-table") and "(°)" in page.inner_text("#angle-table")
+    page.fill("#opacity", "0")
+    page.dispatch_event("#opacity", "input")
+    before = _canvas_pixels(page, "#slice-0")
+    page.select_option("#wl-preset", "soft")
+    after = _canvas_pixels(page, "#slice-0")
+    assert after.mean() > before.mean() + 5  # half the window: brighter
+    # right-drag to the left narrows the window further
+    page.locator("#slice-0").scroll_into_view_if_needed()
+    box = page.locator("#slice-0").bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(x, y)
+    page.mouse.down(button="right")
+    page.mouse.move(x - 60, y, steps=4)
+    page.mouse.up(button="right")
+    assert "width" in page.inner_text("#wl-readout")
+    assert not np.array_equal(_canvas_pixels(page, "#slice-0"), after)
+    assert page.errors == []
+
+
+def test_panes_follow_the_patient_not_the_voxel_order(server, readiness, page, mri_file, tmp_path):
+    """The same scan stored with its voxel axes reversed (another affine, the same world): the panes show the
+    same picture, in patient orientation."""
+    if "mri_encoder" not in readiness["models"]:
+        pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")
+    image = nib.load(mri_file)
+    data, affine = np.asarray(image.dataobj), image.affine.copy()
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])
+    flip[:3, 3] = [data.shape[0] - 1, 0, data.shape[2] - 1]
+    flipped = tmp_path / "flipped.nii.gz"
+    nib.save(nib.Nifti1Image(data[::-1, :, ::-1].copy(), affine @ flip), flipped)
+    centre = (affine[:3, :3] @ (np.array(data.shape) // 2) + affine[:3, 3]).tolist()  # a voxel centre of both
+    pictures = []
+    for name, path in (("web_orient_a", mri_file), ("web_orient_b", flipped)):
+        _run_upload(page, server.url, path, name)
+        page.fill("#opacity", "0")
+        page.dispatch_event("#opacity", "input")
+        page.select_option("#wl-preset", "full")  # the automatic window samples the voxels in file order
+        page.evaluate(f"window.pianoViewer.slices.setCursorWorld({centre})")
+        pictures.append([_canvas_pixels(page, f"#slice-{a}") for a in range(3)])
+    for a, b in zip(*pictures, strict=True):
+        assert a.shape == b.shape and np.array_equal(a, b)
+
+
+def test_untrusted_result_shows_its_warning(server, readiness, page, mri_file):
+    """A result that says its bone fit was not used (as the pipeline does when no fit is trusted) is shown as
+    not to be relied on: the result document is altered on its way to the page."""
+    if "mri_encoder" not in readiness["models"]:
+        pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")
+
+    def untrusted(route):
+        response = route.fetch()
+        if response.status != 200 or "application/json" not in response.headers.get("content-type", ""):
+            return route.fulfill(response=response)
+        doc = response.json()
+        for hand in doc.get("hands", []):
+            hand["extras"]["refinement"] = "joints"
+            hand["extras"]["fingers_uncertain"] = ["thumb", "index", "middle", "ring", "little"]
+            hand["beta"][0] = -1625.0
+        route.fulfill(response=response, json=doc)
+
+    page.route("**/v1/results/*", untrusted)
+    _run_upload(page, server.url, mri_file, "web_untrusted")
+    assert page.get_attribute("#trust", "data-trust") == "untrusted"
+    text = page.inner_text("#trust")
+    assert "Do not rely" in text and "bone fit was not used" in text and "β0 = -1625" in text
+
+
+def test_two_hand_photo_shows_each_hand_through_the_picker(server, readiness, page):
+    if "rgb_detector" not in readiness["models"]:
+        pytest.fail(f"the photo pipeline is not loaded: {readiness['models']['unavailable'].get('rgb')}")
+    _run_upload(page, server.url, PHOTOS / "photo1.jpg", "web_two_hands")
+    options = page.eval_on_selector_all("#hand-pick option", "os => os.map(o => o.textContent)")
+    assert len(options) >= 2 and page.is_visible("#hand-pick")
+    first = _canvas_pixels(page, "#canvas3d")
+    page.select_option("#hand-pick", "1")
+    page.wait_for_function("document.body.dataset.hand === '1'", timeout=60_000)
+    page.wait_for_timeout(600)
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / "web_two_hands_second.png"), full_page=True)
+    second = _canvas_pixels(page, "#canvas3d")
+    assert _bone_pixels(second) > 1000 and not np.array_equal(first, second)
+    assert page.get_attribute("#overlay", "src").endswith("overlay.png?hand=1")
+    assert page.inner_text("#dl-labels") == "Bone labels (PNG)" and page.get_attribute("#dl-labels", "href").endswith(
+        "labels.png?hand=1"
+    )
+    assert page.errors == []
+
+
 def test_dicom_zip_upload_shows_slices_from_the_service(server, readiness, page, mri_file, tmp_path):
     if "mri_encoder" not in readiness["models"]:
         pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")

@@ -24,6 +24,8 @@ const view = new BoneView($("canvas3d"), {
   onPick: (mm) => slices.setCursorWorld(mm),
 });
 const slices = new SliceView([0, 1, 2].map((a) => $(`slice-${a}`)), [0, 1, 2].map((a) => $(`idx-${a}`)), {
+  markers: [0, 1, 2].map((a) => $(`markers-${a}`)),
+  onWindow: ({ level, width }) => { $("wl-readout").textContent = `level ${level.toFixed(1)} · width ${width.toFixed(1)}`; },
   onCursor: ({ ijk, world, label }) => {
     view.setCursorMm(world);
     const bone = label > 0 ? BONES[label - 1] : "background";
@@ -35,6 +37,7 @@ $("reset").addEventListener("click", () => view.resetView());
 $("show-joints").addEventListener("change", (e) => view.setJointsVisible(e.target.checked));
 $("show-names").addEventListener("change", (e) => view.setNamesVisible(e.target.checked));
 $("opacity").addEventListener("input", (e) => slices.setOpacity(Number(e.target.value) / 100));
+$("wl-preset").addEventListener("change", (e) => slices.setPreset(e.target.value));
 
 // MRI results list the fingers not to rely on (extras.fingers_uncertain: outside the field of view, or not
 // sitting on the bone net's bones); the page says so beside the finger and in the summary.
@@ -83,6 +86,59 @@ function buildToggles(bones, uncertain) {
   box.disabled = false;
 }
 
+// How far to trust a result, from what it says about itself: "untrusted" (the MRI bone fit was not used, or
+// every finger is uncertain), "caution" (some fingers uncertain, a shape outside its usual range, a low
+// confidence) or "trusted".
+const BETA_USUAL = 1000; // |beta_k| beyond this: more than about 20 % from the mean hand (beta0 = 500 is 10 %)
+
+function trustOf(doc, hand) {
+  const reasons = [];
+  let level = 0;
+  const raise = (to, why) => { level = Math.max(level, to); reasons.push(why); };
+  const uncertain = uncertainFingers(hand);
+  if (doc.kind === "mri" && hand.extras?.refinement === "joints") {
+    raise(2, "the bone fit was not used: bones and joints are the encoder's rough estimate");
+  }
+  if (uncertain?.length === 5) raise(2, "every finger is uncertain");
+  else if (uncertain?.length) raise(1, `fingers not to rely on: ${uncertain.join(", ")}`);
+  const outside = (hand.beta || []).map((b, k) => [k, b]).filter(([, b]) => Math.abs(b) > BETA_USUAL);
+  if (outside.length) {
+    raise(1, `shape outside its usual range: ${outside.map(([k, b]) => `β${k} = ${Math.round(b)}`).join(", ")}`);
+  }
+  if (Number(hand.confidence) < 0.5) raise(1, `low confidence (${Number(hand.confidence).toFixed(2)})`);
+  return { state: ["trusted", "caution", "untrusted"][level], reasons };
+}
+
+function showTrust(doc, hand) {
+  const { state, reasons } = trustOf(doc, hand);
+  const box = $("trust");
+  box.hidden = false;
+  box.dataset.trust = state;
+  const title = { trusted: "No warning signs in this result", caution: "Check before use",
+    untrusted: "Do not rely on this fit" }[state];
+  box.replaceChildren(Object.assign(document.createElement("strong"), { textContent: title }));
+  if (reasons.length) {
+    const list = document.createElement("ul");
+    for (const why of reasons) list.append(Object.assign(document.createElement("li"), { textContent: why }));
+    box.append(list);
+  }
+}
+
+function showMeasurements(hand) {
+  const m = hand.measurements;
+  $("measurements").hidden = !m;
+  if (!m) return;
+  const row = (cells) => {
+    const tr = document.createElement("tr");
+    cells.forEach((c, i) => tr.append(Object.assign(document.createElement(i ? "td" : "th"), { textContent: c })));
+    return tr;
+  };
+  $("bone-table").tBodies[0].replaceChildren(
+    ...Object.entries(m.bone_lengths_mm || {}).map(([bone, mm]) => row([bone, mm.toFixed(1)])));
+  $("angle-table").tBodies[0].replaceChildren(...Object.entries(m.joint_angles_deg || {}).map(
+    ([joint, a]) => row([joint, a.flexion.toFixed(1), a.abduction.toFixed(1)])));
+}
+
 function showInfo(doc, hand) {
   const info = $("hand-info");
   info.replaceChildren();
@@ -107,7 +163,15 @@ function setDownloads(doc, hand) {
   labels.parentElement.hidden = !hand.labels_url;
   if (hand.labels_url) {
     labels.href = absolute(hand.labels_url);
-    labels.textContent = hand.labels_url.endsWith(".png") ? "Bone labels (PNG)" : "Label volume (NIfTI)";
+    labels.textContent = hand.labels_url.split("?")[0].endsWith(".png") ? "Bone labels (PNG)" : "Label volume (NIfTI)";
+  }
+  for (const [id, url, name] of [["dl-seg-nrrd", hand.seg_nrrd_url, "seg.nrrd"], ["dl-seg", hand.seg_url, "seg.dcm"],
+    ["dl-sr", hand.sr_url, "sr.dcm"]]) {
+    $(id).parentElement.hidden = !url;
+    if (url) {
+      $(id).href = absolute(url);
+      $(id).setAttribute("download", `${doc.id}.${name}`);
+    }
   }
   $("dl-json").href = absolute(doc.result_url || `/v1/results/${doc.id}`);
   $("dl-json").setAttribute("download", `${doc.id}.json`);
@@ -130,10 +194,57 @@ function hexToRgb(hex) {
   return [(n >> 16) & 255, (n >> 8) & 255, n & 255];
 }
 
+let current = null; // the result on show: {file, doc, kind, apiKey}
+
+function buildPicker(doc) {
+  const pick = $("hand-pick");
+  pick.replaceChildren(...doc.hands.map((h, i) => Object.assign(document.createElement("option"), {
+    value: String(i), textContent: `hand ${i + 1}: ${h.side}, confidence ${Number(h.confidence).toFixed(2)}`,
+  })));
+  $("hand-pick-row").hidden = doc.hands.length < 2;
+}
+
+$("hand-pick").addEventListener("change", async (e) => {
+  try {
+    await showHand(Number(e.target.value));
+  } catch (err) {
+    setProgress(0, `Error: ${err.message}`, true);
+  }
+});
+
+/** Show hand ``index`` of the current result: its bones, trust, measurements, downloads and slices. */
+async function showHand(index) {
+  const { file, doc, kind, apiKey } = current;
+  const hand = doc.hands[index];
+  $("hand-pick").value = String(index);
+  document.body.dataset.hand = "";
+  setProgress(1, `Loading the bones of hand ${index + 1} …`);
+  const bones = await view.load(await fetchBytes(hand.mesh_url, apiKey), hand.frame);
+  buildToggles(bones, uncertainFingers(hand));
+  showTrust(doc, hand);
+  showInfo(doc, hand);
+  showMeasurements(hand);
+  setDownloads(doc, hand);
+  $("slices-empty").hidden = true;
+  if (kind === "mri") {
+    await showMri(file, doc, hand, bones, apiKey);
+  } else {
+    const overlay = hand.overlay_url || doc.overlay_url || hand.preview_url;
+    $("overlay").src = absolute(overlay);
+    $("overlay-link").href = absolute(overlay);
+    $("photo-view").hidden = false;
+  }
+  setProgress(1, `Hand ${index + 1} of ${doc.hands.length} · ${hand.side} · result ${doc.id}`);
+  document.body.dataset.hand = String(index);
+}
+
 async function handle(file) {
   const apiKey = $("apikey").value.trim();
   $("mri-view").hidden = true;
   $("photo-view").hidden = true;
+  $("trust").hidden = true;
+  $("hand-pick-row").hidden = true;
+  delete document.body.dataset.result;
   $("slices-empty").hidden = false;
   const kind = kindOf(file);
   if (!kind) {
@@ -148,22 +259,10 @@ async function handle(file) {
       onProgress: (f, stage) => setProgress(f, `${stage} … ${Math.round(f * 100)}%`),
     });
     if (!doc.hands?.length) throw new Error("no hand found");
-    const hand = doc.hands[0];
-    setProgress(1, `Loading the bones …`);
-    const bones = await view.load(await fetchBytes(hand.mesh_url, apiKey), hand.frame);
-    buildToggles(bones, uncertainFingers(hand));
-    showInfo(doc, hand);
-    setDownloads(doc, hand);
-    $("slices-empty").hidden = true;
-    if (kind === "mri") {
-      await showMri(file, doc, hand, bones, apiKey);
-    } else {
-      const overlay = doc.overlay_url || hand.overlay_url || hand.preview_url;
-      $("overlay").src = absolute(overlay);
-      $("overlay-link").href = absolute(overlay);
-      $("photo-view").hidden = false;
-    }
-    setProgress(1, `Done: ${doc.hands.length} hand(s) · ${hand.side} · result ${doc.id}`);
+    current = { file, doc, kind, apiKey };
+    buildPicker(doc);
+    await showHand(0);
+    setProgress(1, `Done: ${doc.hands.length} hand(s) · ${doc.hands[0].side} · result ${doc.id}`);
     document.body.dataset.result = doc.id;
   } catch (err) {
     setProgress(0, `Error: ${err.message}`, true);
