@@ -1,25 +1,25 @@
 # syntax=docker/dockerfile:1.6
-# piano-serve runtime image: numpy + onnxruntime, no torch.
+# piano-serve runtime image: numpy + onnxruntime, no torch, and nothing derived from the PIANO model file.
 #
-# Build from the repository root, giving the folder that holds the official PIANO model file
-# (PIANO_RIGHT_dict.pkl, not redistributed here) as a named build context:
+#   docker build -f docker/Dockerfile -t piano-serve .
+#   docker run --rm -p 8000:8000 -v /path/to/piano_model:/models:ro piano-serve
+#   curl http://127.0.0.1:8000/readyz
 #
-#   docker build -f docker/Dockerfile --build-context piano_model=../shared/piano_model -t piano-serve .
-#   docker run --rm -p 8000:8000 piano-serve          # then: curl http://127.0.0.1:8000/readyz
-#
-# Stage 1 (builder) installs torch and runs the project's set-up step (scripts/setup.sh), which builds the
-# set-up-time artifacts into artifacts/ (the PIANO layer as ONNX, which embeds the model's template and is
-# therefore never committed, plus whatever else set-up converts). Stage 2 copies only those artifacts, the
-# committed trained models and the model file into a slim image and installs the runtime dependencies.
+# The official PIANO model file (PIANO_RIGHT_dict.pkl, from https://github.com/reyuwei/PIANO_model) is not
+# redistributable: it is mounted at run time (PIANO_MODEL, default /models/PIANO_RIGHT_dict.pkl), never copied
+# into the image, so the image can be pushed. The layer runs on its numpy backend (the ONNX layer would embed
+# the model's template and needs torch to export; both backends give the same numbers, tests/service/
+# test_layer_backends.py). Stage 1 (builder) converts the third-party MediaPipe hand models to ONNX (no torch)
+# and builds the wheel; stage 2 installs the runtime dependencies and copies the committed trained models.
+# tests/docker/test_recipe.py runs stage 2's steps in a clean virtual environment where docker cannot run.
 
 FROM python:3.11-slim AS builder
 WORKDIR /src
 COPY . .
-COPY --from=piano_model PIANO_RIGHT_dict.pkl /opt/piano_model/PIANO_RIGHT_dict.pkl
-ENV PIANO_MODEL=/opt/piano_model/PIANO_RIGHT_dict.pkl PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-RUN bash scripts/setup.sh \
- && test -f artifacts/piano_layer.onnx \
- && .venv/bin/pip wheel --no-deps --wheel-dir /wheels .
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN pip install ".[convert]" \
+ && python -m model_export.rgb.convert --out artifacts/rgb \
+ && pip wheel --no-deps --wheel-dir /wheels .
 
 FROM python:3.11-slim AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
@@ -29,15 +29,13 @@ COPY --from=builder /wheels /wheels
 # Runtime dependencies only (pyproject's `dependencies`: no torch, no training extras).
 RUN pip install /wheels/*.whl && rm -rf /wheels \
  && python -c "import service.app, sys; sys.exit('torch' in sys.modules)"
-COPY --from=builder /src/artifacts /app/artifacts
+COPY --from=builder /src/artifacts/rgb /app/artifacts/rgb
 COPY --from=builder /src/models /app/models
-COPY --from=builder /opt/piano_model /app/piano_model
-RUN mkdir -p /var/lib/piano && chown piano /var/lib/piano
-ENV PIANO_MODEL=/app/piano_model/PIANO_RIGHT_dict.pkl \
+RUN mkdir -p /var/lib/piano /models && chown piano /var/lib/piano
+ENV PIANO_MODEL=/models/PIANO_RIGHT_dict.pkl \
     PIANO_SERVE_HOST=0.0.0.0 \
     PIANO_SERVE_PORT=8000 \
-    PIANO_SERVE_LAYER_ONNX=/app/artifacts/piano_layer.onnx \
-    PIANO_SERVE_LAYER_BACKEND=onnx \
+    PIANO_SERVE_LAYER_BACKEND=numpy \
     PIANO_SERVE_MRI_MODEL_DIR=/app/models/mri \
     PIANO_SERVE_RGB_MODEL_DIR=/app/models/rgb \
     PIANO_SERVE_RGB_DETECTOR_DIR=/app/artifacts/rgb \
@@ -48,6 +46,7 @@ ENV PIANO_MODEL=/app/piano_model/PIANO_RIGHT_dict.pkl \
 USER piano
 EXPOSE 8000
 VOLUME ["/var/lib/piano"]
-HEALTHCHECK --interval=30s --timeout=5s --start-period=60s \
-  CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+# Ready, not only alive: every route's models loaded and its queue taking work (503 otherwise).
+HEALTHCHECK --interval=30s --timeout=5s --start-period=120s \
+  CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"
 CMD ["piano-serve"]
