@@ -5,7 +5,8 @@ The unknowns are the global rotation (axis-angle), the anatomical angles of bone
 posed joints (and, when asked for, vertices); the priors are
 
 * ``beta / beta_sigma``: PIANO's file has no shape variances, so the spread is a setting (hundreds: one unit
-  of beta moves a vertex by ~0.02 mm; see the model's SOURCE.md),
+  of beta moves a vertex by at most 0.02 mm for beta0 and 0.03 mm for the next nine, measured on the official
+  file in ``tests/piano/test_model.py``),
 * joint limits: a penalty on how far each anatomical angle leaves its range (per radian),
 * a weak pull of the anatomical angles toward the initial estimate (keeps poorly observed bones stable), and
   optionally of beta toward the initial beta (when that comes from a learned estimate),

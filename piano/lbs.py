@@ -63,11 +63,6 @@ class LbsArrays:
     bone_columns: tuple[tuple[int, int], ...]  # [20] column range [start, stop) of each bone in vertex_basis
     vertex_order: np.ndarray | None  # gather to the official vertex order; None when grouped by bone already
 
-    @property
-    def n_features(self) -> int:
-        """Features per bone, hand and output coordinate: ``3 (n_shape + 1) + 1``."""
-        return int(self.vertex_basis.shape[0])
-
 
 def build_lbs_arrays(model: PianoModel, n_shape: int = 10) -> LbsArrays:
     """Precompute the constants of :func:`piano_forward` from the model."""

@@ -31,7 +31,6 @@ MODEL_FILENAME = "PIANO_RIGHT_dict.pkl"
 MODEL_SHA256 = "e61737a84c1c9049730dd615673a29e3b1172ba9ca3340ecccaa9fbb8218de3e"
 MODEL_REPOSITORY = "https://github.com/reyuwei/PIANO_model"
 MODEL_URL = f"{MODEL_REPOSITORY}/raw/main/piano_model/{MODEL_FILENAME}"
-DEMO_POSE_URL = f"{MODEL_REPOSITORY}/raw/main/piano_model/demo_pose.pkl"
 
 N_JOINTS = 25
 N_BONES = 20

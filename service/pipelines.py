@@ -124,10 +124,6 @@ class Pipelines:
         self._mri_bonenet = self.make_batcher(session, "mri_bonenet")
         self.info["mri_bonenet"] = {"file": path.name, "sha256": _sha256(path)}
 
-    @property
-    def mri_available(self) -> bool:
-        return self._mri_encoder is not None
-
     def run_mri(self, volume: Volume, side: str, progress: Progress) -> list[HandResult]:
         """β, θ, joints (world RAS mm) of the hand in ``volume``."""
         if self._mri_encoder is None:
@@ -189,10 +185,6 @@ class Pipelines:
             **_describe(self.settings.rgb_model_dir / rgb.LIFT_FILE),
             **{k: v for k, v in _manifest(self.settings.rgb_model_dir).items() if k in ("version", "date", "metrics")},
         }
-
-    @property
-    def rgb_available(self) -> bool:
-        return self._rgb_models is not None
 
     def _rgb_context(self):
         """One fitting context per job thread (built once; the fitter is not shared between threads)."""

@@ -62,7 +62,6 @@ Arrays = dict[str, np.ndarray]
 
 ROOT = Path(__file__).resolve().parents[1]  # the directory holding service/ (the checkout or site-packages)
 DEFAULT_CONFIG = ROOT / "deploy" / "ray" / "serve_config.yaml"
-APP_NAME = "piano"
 INGRESS_NAME = "PianoIngress"
 LAYER = "piano_layer"
 PATH_FIELDS = ("model_path", "layer_onnx", "mri_model_dir", "rgb_model_dir", "rgb_detector_dir", "store_dir", "tmp_dir")

@@ -36,7 +36,6 @@ from piano.mri_bones import BoneFit
 
 # (first seed, shifted ranges of model_export.synth); None: the evaluation-only generator, model_export.evalsynth
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True), "independent": (9_000_000, None)}
-PAPER = {"joint_mm": 4.607, "pck_auc": 0.907, "dice": 0.717, "hausdorff_mm": 4.02}
 TARGETS = {
     "held-out": {"joint_mm": 2.5, "dice": 0.85, "hd95_mm": 2.5},
     "shifted": {"joint_mm": 4.0, "dice": 0.75},

@@ -136,14 +136,6 @@ def plan_acquisition(rng: np.random.Generator, points: np.ndarray, cfg: SynthCon
     return Acquisition(grid=grid, psf_fwhm_mm=psf, planned_cut=cut)
 
 
-def training_grid(
-    rng: np.random.Generator, points: np.ndarray, shape: tuple[int, int, int], spacing: float, jitter_mm: float
-) -> Grid:
-    """World-axis-aligned cubic grid centred on the hand's bounding box centre plus Gaussian jitter."""
-    centre = (points.min(axis=0) + points.max(axis=0)) / 2 + rng.normal(scale=jitter_mm, size=3)
-    return make_grid(np.eye(3), np.full(3, spacing), shape, centre)
-
-
 def box_factors(spacing: np.ndarray, target_mm: float) -> np.ndarray:
     """Voxels per axis that a box filter to ``target_mm`` averages (as :func:`piano.mri.resample` does)."""
     return np.maximum(1, np.floor(target_mm / np.asarray(spacing) + 1e-6)).astype(int)

@@ -108,3 +108,9 @@ def test_truncated_and_garbage_files(model_path, tmp_path):
 
 def test_demo_poses(demo_poses):
     assert demo_poses.shape == (10, 20, 3)
+
+
+def test_one_unit_of_beta_moves_a_vertex_by_hundredths_of_a_mm(model):
+    """The scale the README and the fitter's beta prior rely on (the file has no shape variances)."""
+    per_unit = np.linalg.norm(np.asarray(model.shape_basis[:10]), axis=2).max(axis=1)  # [10] mm per unit
+    assert per_unit[0] <= 0.02 and 0.01 < per_unit.max() <= 0.03
