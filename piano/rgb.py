@@ -122,6 +122,22 @@ def _check_image(image: np.ndarray) -> np.ndarray:
     return image
 
 
+# A photo whose 1st-99th percentile range of brightness spans less than this (of 255) is low in contrast.
+LOW_CONTRAST_RANGE = 160
+
+
+def stretch_contrast(image: np.ndarray) -> np.ndarray | None:
+    """``image`` with its brightness range (1st to 99th percentile of the channel mean) stretched to 0..255,
+    the same gain for every channel (hues kept); None when the photo already spans :data:`LOW_CONTRAST_RANGE`.
+    The detectors were trained on well exposed photos; under-exposed or washed-out ones lose hands to them."""
+    grey = image.mean(axis=2)
+    lo, hi = np.percentile(grey[:: max(1, grey.shape[0] // 256), :: max(1, grey.shape[1] // 256)], [1, 99])
+    if hi - lo >= LOW_CONTRAST_RANGE:
+        return None
+    gain = 255.0 / max(hi - lo, 1.0)
+    return np.clip((image.astype(np.float32) - lo) * gain, 0, 255).astype(np.uint8)
+
+
 def _prepare(hand: HandKeypoints, camera: Camera, side: str) -> tuple[np.ndarray, np.ndarray]:
     """(2D keypoints px, metric keypoints mm in camera axes) of the hand as a right hand."""
     kp = hand.keypoints_px.copy()
@@ -189,6 +205,9 @@ def predict(
     height, width = image.shape[:2]
     camera = camera_for_image(width, height, focal_px=focal_px, exif=exif)
     hands = detect_hands(image, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi)
+    stretched = None if hands else stretch_contrast(image)
+    if stretched is not None:  # a dark or washed-out capture: the detectors see it with its range stretched
+        hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi)
     if not hands:
         raise NoHandFoundError("no hand detected in the photo", code="no_hand_detected", confidence=0.0)
 
@@ -234,6 +253,7 @@ def predict(
                 "beta_over_sigma_max": float(np.max(np.abs(fit.beta) / ctx.fitter.beta_sigma)),
             },
             "fit_iterations": fit.iterations,
+            "contrast_stretched": stretched is not None,
         }
         result = HandResult(
             side=hand_side,

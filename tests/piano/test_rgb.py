@@ -91,6 +91,19 @@ def test_photo3_hand_fitted(models, model, context):
     assert len(hands) >= 1
     for hand in hands:
         _check_hand(hand, image, model)
+        assert hand.extras["contrast_stretched"] is False  # a well exposed photo goes to the detectors as it is
+
+
+def test_underexposed_photo_is_stretched_for_the_detectors(models, model, context):
+    image, exif = _photo("photo3.jpg")
+    dark = (image.astype(np.float32) * 0.25).astype(np.uint8)  # two stops under: the palm detector misses it
+    assert rgb.stretch_contrast(image) is None and rgb.stretch_contrast(dark) is not None
+    hands = rgb.predict(dark, models, model, exif=exif, context=context)
+    assert len(hands) >= 1 and all(h.extras["contrast_stretched"] for h in hands)
+    well_exposed = rgb.predict(image, models, model, exif=exif, context=context)
+    # the same hand: the fit's keypoints land within a few pixels of the well exposed photo's
+    offset = np.linalg.norm(hands[0].extras["keypoints_2d_px"] - well_exposed[0].extras["keypoints_2d_px"], axis=1)
+    assert np.median(offset) < 0.05 * well_exposed[0].extras["hand_box_px"], offset
 
 
 def test_result_reproduces_through_the_layer(photo1_hands, model):
