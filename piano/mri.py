@@ -43,8 +43,19 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano, PianoOutput
-from piano.model import FINGER_NAMES, N_BONES, PianoModel
-from piano.mri_bones import MARGIN_MM, N_PARTS, BoneFit, BoneFitResult, BoneMap, layer_sign, map_grid, prior_channels
+from piano.model import FINGER_NAMES, N_BONES, N_JOINTS, PianoModel
+from piano.mri_bones import (
+    MARGIN_MM,
+    N_PARTS,
+    BoneFit,
+    BoneFitResult,
+    BoneMap,
+    binned_sigma,
+    joint_surface_mm,
+    layer_sign,
+    map_grid,
+    prior_channels,
+)  # fmt: skip
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri_geometry import principal_axes_of
 from piano.result import HandResult, result_record
@@ -408,7 +419,8 @@ def predict(
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
         ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit,
-        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`).
+        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`); ``joint_sigma_mm
+        [25, 3]`` each joint's standard deviation per world axis (:data:`JOINT_SIGMA_MM`).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -466,6 +478,7 @@ def predict(
                 "foreground_ml": location.volume_ml,
                 "refinement": est.refinement,
                 "side_source": side_source,
+                "joint_sigma_mm": np.full((N_JOINTS, 3), ENCODER_JOINT_SIGMA_MM),  # replaced by a bone fit's
                 **est.bone_quality,
             },
         )
@@ -530,6 +543,9 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     quality |= finger_quality(fitted, trusted)
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
+    quality["joint_sigma_mm"] = binned_sigma(
+        joint_surface_mm(bone_fit.model, fitted), JOINT_SIGMA_EDGES_MM, JOINT_SIGMA_MM
+    )
     theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
     out = layer(theta[None], beta[None], trans[None])
     return dataclasses.replace(est, theta=theta, beta=beta, trans=trans, out=out, refinement="bones",
@@ -548,6 +564,15 @@ BONE_SURFACE_MAX_MM = 2.27
 # --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
 # the others, Youden's J) and stores it in bonenet.json.
 FINGER_SURFACE_TRUST_MM = 1.64
+# Each joint's standard deviation per world axis (mm), ``extras["joint_sigma_mm"]``: for a trusted bone fit,
+# binned by how far the joint's finger sits from the mask's boundaries (JOINT_SIGMA_EDGES_MM; the carpal
+# joint by the whole hand's distance, a finger outside the field of view in the last bin); for the encoder's
+# estimate, one value. `python -m model_export.mri.evaluate --calibrate-bones 32` chooses them on the tuning
+# scans (the root mean square error per axis of the joints in each bin) and stores them in bonenet.json.
+# For the committed bone net (48 tuning scans, 35 fits trusted; 875 joints, about 220 per bin):
+JOINT_SIGMA_EDGES_MM = (1.4, 1.69, 2.0)
+JOINT_SIGMA_MM = (2.05, 3.84, 9.13, 13.3)
+ENCODER_JOINT_SIGMA_MM = 20.92
 
 
 def finger_quality(fitted: BoneFitResult, trusted: bool) -> dict:
@@ -731,9 +756,11 @@ def result_to_json(result: HandResult, model: PianoModel) -> dict:
     Besides :func:`piano.result.result_record`'s fields: how the estimate was made, ``refinement`` ("bones":
     fitted to the bone net's mask, or "joints": the encoder's), the side's source (``side_source``: encoder /
     bone_fit / request) and how far the fitted bones lie from the mask (``bone_surface_mm``, when fitted), per
-    finger too, with the fingers not to rely on (``finger_surface_mm``, ``fingers_uncertain``: :func:`finger_quality`).
+    finger too, with the fingers not to rely on (``finger_surface_mm``, ``fingers_uncertain``: :func:`finger_quality`),
+    and each joint's standard deviation per world axis (``joint_sigma_mm [25, 3]``, mm).
     """
-    extras = ("refinement", "side_source", "bone_surface_mm", "finger_surface_mm", "fingers_uncertain")
+    extras = ("refinement", "side_source", "bone_surface_mm", "finger_surface_mm", "fingers_uncertain",
+              "joint_sigma_mm")  # fmt: skip
     return result_record(result, model, extras)
 
 

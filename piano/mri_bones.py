@@ -555,3 +555,19 @@ def _correspondences(
     if not out[0]:
         return np.zeros((0, 3)), np.zeros(0, int), np.zeros(0)
     return tuple(np.concatenate(acc) for acc in out)  # type: ignore[return-value]
+
+
+def joint_surface_mm(model: PianoModel, fitted: BoneFitResult) -> np.ndarray:
+    """``[25]`` the surface distance (mm) that speaks for each joint: its finger's (the carpal joint: the
+    whole hand's); a finger outside the field of view counts as far off (inf)."""
+    finger = np.array([model.finger_of_joint(j) for j in range(len(model.joint_names))])
+    per_finger = np.nan_to_num(np.asarray(fitted.finger_surface_mm, np.float64), nan=np.inf)
+    return np.where(finger > 0, per_finger[np.maximum(finger, 1) - 1], fitted.surface_mm)
+
+
+def binned_sigma(surface_mm: np.ndarray, edges_mm: tuple[float, ...], sigma_mm: tuple[float, ...]) -> np.ndarray:
+    """``[J, 3]`` a standard deviation per joint and world axis: ``sigma_mm[k]`` for the joints whose surface
+    distance falls in bin ``k`` of ``edges_mm`` (``len(sigma_mm) == len(edges_mm) + 1``; the last bin takes
+    what lies beyond the last edge, inf included)."""
+    bins = np.digitize(np.asarray(surface_mm, np.float64), edges_mm)
+    return np.repeat(np.asarray(sigma_mm, np.float64)[bins][:, None], 3, axis=1)

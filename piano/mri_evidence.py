@@ -41,7 +41,7 @@ from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, PianoModel
 from piano.mri import MIRROR, encoder_resolution, find_hand, label_volume, load_bonenet, map_image, write_files
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
-from piano.mri_bones import BoneFit, BoneFitResult, BoneMap, layer_sign
+from piano.mri_bones import BoneFit, BoneFitResult, BoneMap, binned_sigma, joint_surface_mm, layer_sign
 from piano.mri_geometry import MIN_VISIBLE_SHARE, CentroidFit, bone_centroids, hand_map, identify, region_grid
 from piano.result import HandResult, result_record
 from piano.runtime import Infer, OnnxModel
@@ -236,19 +236,10 @@ def finger_quality(fitted: BoneFitResult, limits: MriLimits) -> dict:
     return {"finger_surface_mm": surface, "fingers_uncertain": uncertain}
 
 
-def joint_surface_mm(model: PianoModel, fitted: BoneFitResult) -> np.ndarray:
-    """``[25]`` the surface distance (mm) that speaks for each joint: its finger's (the carpal joint: the
-    whole hand's); a finger outside the field of view counts as far off (inf)."""
-    finger = np.array([model.finger_of_joint(j) for j in range(len(model.joint_names))])
-    per_finger = np.nan_to_num(np.asarray(fitted.finger_surface_mm, np.float64), nan=np.inf)
-    return np.where(finger > 0, per_finger[np.maximum(finger, 1) - 1], fitted.surface_mm)
-
-
 def joint_sigma(model: PianoModel, fitted: BoneFitResult, limits: MriLimits) -> np.ndarray:
     """``[25, 3]`` each joint's standard deviation per world axis (mm): the calibrated spread of joints whose
     finger sits as far from its bones (:attr:`MriLimits.sigma_mm`, binned by :attr:`MriLimits.sigma_edges_mm`)."""
-    bins = np.digitize(joint_surface_mm(model, fitted), limits.sigma_edges_mm)
-    return np.repeat(np.asarray(limits.sigma_mm, np.float64)[bins][:, None], 3, axis=1)
+    return binned_sigma(joint_surface_mm(model, fitted), limits.sigma_edges_mm, limits.sigma_mm)
 
 
 def default_model_dir() -> Path:

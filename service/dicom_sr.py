@@ -9,8 +9,9 @@ geometric purpose DCM ``111010`` "Center"), with:
 * Finding Site: the anatomic region of the bone that starts at the joint (the codes of
   :mod:`service.dicom_seg`; fingertips: their digit), with laterality SCT ``24028007`` / ``7771000``.
 
-The groups carry no measurements: the positions are the content. Evidence: the source series (and the SEG
-when given).
+With the joints' uncertainty (an MRI result's ``joint_sigma_mm``), each group carries one measurement: SCT
+``386136009`` "Standard Deviation" of the joint's position per axis, in mm (UCUM ``mm``; the root mean square of
+the three axes' standard deviations). Evidence: the source series (and the SEG when given).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ def build_joints_sr(
     *,
     side: str | None = None,
     seg: Dataset | None = None,
+    sigma_mm: np.ndarray | None = None,
     series_number: int = SR_SERIES_NUMBER,
 ) -> Dataset:
     """A TID 1500 SR with the joints as 3D points.
@@ -58,6 +60,7 @@ def build_joints_sr(
         joint_names: the 25 PIANO joint names, in the same order.
         side: "left" / "right" for the laterality of the finding sites.
         seg: the SEG of the same result, added to the evidence.
+        sigma_mm: ``[25, 3]`` each joint's standard deviation per world axis (mm), if known.
 
     Raises:
         InvalidInputError: ``bad_joints`` for a wrong shape, non-finite values or names.
@@ -67,8 +70,9 @@ def build_joints_sr(
     if joints.ndim != 2 or joints.shape[1] != 3 or joints.shape[0] != len(names) or not np.all(np.isfinite(joints)):
         raise InvalidInputError("joints must be finite [N, 3] positions with one name each", code="bad_joints")
     frame = source.frame_of_reference_uid
+    spread = _joint_spread(sigma_mm, len(names))
     groups = []
-    for name, position in zip(names, joints @ RAS_TO_LPS.T, strict=True):
+    for j, (name, position) in enumerate(zip(names, joints @ RAS_TO_LPS.T, strict=True)):
         if name.removesuffix("_end") not in {c.tracking_id for c in BONE_CODINGS}:
             raise InvalidInputError(f"unknown joint name {name!r}", code="bad_joints")
         groups.append(
@@ -82,6 +86,7 @@ def build_joints_sr(
                 finding_type=codes.SCT.AnatomicalPoint,
                 finding_sites=[_finding_site(name, side)],
                 geometric_purpose=codes.DCM.Center,
+                measurements=None if spread is None else [_spread_measurement(spread[j])],
             )
         )
     observer = hd.sr.ObserverContext(
@@ -112,21 +117,50 @@ def build_joints_sr(
     )
 
 
+def _spread_measurement(value: float) -> hd.sr.Measurement:
+    return hd.sr.Measurement(name=codes.SCT.StandardDeviation, value=float(value), unit=codes.UCUM.Millimeter)
+
+
+def _joint_spread(sigma_mm: np.ndarray | None, n: int) -> np.ndarray | None:
+    """``[n]`` the root mean square of each joint's per-axis standard deviations, or None."""
+    if sigma_mm is None:
+        return None
+    sigma = np.asarray(sigma_mm, dtype=np.float64)
+    if sigma.shape != (n, 3) or not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+        raise InvalidInputError("joint sigmas must be finite, non-negative [N, 3] values", code="bad_joints")
+    return np.sqrt(np.mean(sigma**2, axis=1))
+
+
+def sigmas_from_sr(sr: Dataset) -> dict[str, float]:
+    """Joint name -> the standard deviation (mm) an SR made by :func:`build_joints_sr` gives it (joints
+    without one are left out)."""
+    out = {}
+    for item in _measurement_groups(sr):
+        name = _tracking_id(item)
+        for child in item.ContentSequence:
+            if child.ValueType == "NUM" and child.ConceptNameCodeSequence[0].CodeValue == "386136009":
+                out[name] = float(child.MeasuredValueSequence[0].NumericValue)
+    return out
+
+
+def _measurement_groups(sr: Dataset) -> list[Dataset]:
+    return [item for group in sr.ContentSequence if group.ConceptNameCodeSequence[0].CodeValue == "126010"
+            for item in group.ContentSequence]  # fmt: skip
+
+
+def _tracking_id(item: Dataset) -> str | None:
+    for child in item.ContentSequence:
+        if child.ConceptNameCodeSequence[0].CodeValue == "112039":  # Tracking Identifier
+            return str(child.TextValue)
+    return None
+
+
 def joints_from_sr(sr: Dataset) -> dict[str, np.ndarray]:
     """Joint name -> world RAS mm position, read back from an SR made by :func:`build_joints_sr`."""
     out = {}
-    for group in sr.ContentSequence:
-        if group.ConceptNameCodeSequence[0].CodeValue != "126010":  # "Imaging Measurements"
-            continue
-        for item in group.ContentSequence:
-            name = None
-            position = None
-            for child in item.ContentSequence:
-                code = child.ConceptNameCodeSequence[0].CodeValue
-                if code == "112039":  # Tracking Identifier
-                    name = str(child.TextValue)
-                elif child.ValueType == "SCOORD3D":
-                    position = np.asarray(child.GraphicData, dtype=np.float64).reshape(-1, 3)[0]
-            if name is not None and position is not None:
-                out[name] = RAS_TO_LPS @ position
+    for item in _measurement_groups(sr):  # "Imaging Measurements"
+        name = _tracking_id(item)
+        for child in item.ContentSequence:
+            if child.ValueType == "SCOORD3D" and name is not None:
+                out[name] = RAS_TO_LPS @ np.asarray(child.GraphicData, dtype=np.float64).reshape(-1, 3)[0]
     return out

@@ -279,7 +279,9 @@ def _dicom_objects(source: object, labels: np.ndarray, hand: HandResult, model: 
     from service import dicom_seg, dicom_sr
 
     seg = dicom_seg.build_seg(source, labels, side=hand.side)  # type: ignore[arg-type]
-    sr = dicom_sr.build_joints_sr(source, hand.joints, model.joint_names, side=hand.side, seg=seg)  # type: ignore[arg-type]
+    sigma = hand.extras.get("joint_sigma_mm")
+    sr = dicom_sr.build_joints_sr(source, hand.joints, model.joint_names, side=hand.side, seg=seg,  # type: ignore[arg-type]
+                                  sigma_mm=None if sigma is None else np.asarray(sigma))  # fmt: skip
     return dicom_seg.part10_bytes(seg), dicom_seg.part10_bytes(sr)
 
 

@@ -136,6 +136,8 @@ def evaluate_set(
                 "bone_surface_mm": hand.extras.get("bone_surface_mm"),
                 "side_checked": mri.side_was_checked(hand),
                 "joint_uncertain": joint_uncertain(model, hand),
+                "joint_sigma_mm": np.asarray(hand.extras["joint_sigma_mm"]).tolist()
+                if "joint_sigma_mm" in hand.extras else None,
             }
         )  # fmt: skip
         if len(shown) < examples:
@@ -217,10 +219,12 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
                 volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
             )
             err = metrics.per_joint_error(fitted.joints, s["joints"])
+            plain_err = metrics.per_joint_error(plain.joints, s["joints"])
             rows.append(
                 {"seed": seed, "surface_mm": fitted.extras["bone_surface_mm"],
-                 "encoder_mm": float(metrics.per_joint_error(plain.joints, s["joints"]).mean()),
-                 "bones_mm": float(err.mean()),
+                 "encoder_mm": float(plain_err.mean()), "encoder_errors": plain_err.tolist(),
+                 "bones_mm": float(err.mean()), "bones_errors": err.tolist(),
+                 "joint_surface_mm": joint_surface_of(model, fitted).tolist(),
                  "finger_surface_mm": list(fitted.extras["finger_surface_mm"].values()),
                  "finger_mm": [float(err[joint_finger == f].mean()) for f in range(1, 6)]}
             )  # fmt: skip
@@ -246,6 +250,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
 
     finger_limit = max(sorted(set(surface.tolist())), key=youden) if len(surface) else float("nan")
     return {
+        **joint_sigma_calibration(rows, best),
         "scans": len(rows),
         "encoder_joint_mm": mean_error(0.0),
         "bones_everywhere_joint_mm": mean_error(float("inf")),
@@ -297,6 +302,42 @@ def joint_uncertain(model: PianoModel, hand) -> list[bool] | None:
     return [bool(FINGER_NAMES[f - 1] in uncertain if f else all_five) for f in _joint_fingers(model)]
 
 
+def joint_surface_of(model: PianoModel, hand) -> np.ndarray:
+    """``[25]`` the surface distance that speaks for each joint of a bone-refined result (its finger's; the
+    carpal joint: the whole hand's; a finger outside the field of view: inf), from its extras."""
+    per_finger = [np.inf if mm is None else mm for mm in hand.extras["finger_surface_mm"].values()]
+    finger = _joint_fingers(model)
+    return np.where(finger > 0, np.asarray(per_finger)[np.maximum(finger, 1) - 1], hand.extras["bone_surface_mm"])
+
+
+def joint_sigma_calibration(rows: list[dict], limit: float, n_bins: int = 4) -> dict:
+    """:data:`piano.mri.JOINT_SIGMA_EDGES_MM`, :data:`piano.mri.JOINT_SIGMA_MM` and
+    :data:`piano.mri.ENCODER_JOINT_SIGMA_MM` from calibration rows: the joints of the fits trusted at ``limit``
+    split into ``n_bins`` equally full bins by their surface distance, each bin's sigma the root mean square
+    joint error per axis (``sqrt(mean |e|^2 / 3)``); the encoder's sigma from the joints of the fits not trusted."""
+    trusted = [r for r in rows if r["surface_mm"] <= limit]
+    surface = np.concatenate([r["joint_surface_mm"] for r in trusted]) if trusted else np.zeros(0)
+    errors = np.concatenate([r["bones_errors"] for r in trusted]) if trusted else np.zeros(0)
+    finite = surface[np.isfinite(surface)]
+    edges = [round(float(q), 2) for q in np.quantile(finite, np.arange(1, n_bins) / n_bins)] if finite.size else []
+    edges = sorted(set(edges))
+    bins = np.digitize(surface, edges)
+    sigma = [round(float(np.sqrt(np.mean(errors[bins == k] ** 2) / 3)), 2) if np.any(bins == k) else float("nan")
+             for k in range(len(edges) + 1)]  # fmt: skip
+    rest = [r for r in rows if r["surface_mm"] > limit] or rows
+    encoder = np.concatenate([r["encoder_errors"] for r in rest]) if rest else np.zeros(1)
+    return {"joint_sigma_edges_mm": edges, "joint_sigma_mm": sigma,
+            "encoder_joint_sigma_mm": round(float(np.sqrt(np.mean(encoder**2) / 3)), 2),
+            "joints_per_sigma_bin": np.bincount(bins, minlength=len(edges) + 1).tolist()}  # fmt: skip
+
+
+def sigma_z_rms(errors: np.ndarray, sigma: np.ndarray) -> float:
+    """Root mean square of each joint's error over its predicted spread (``|e| / (sqrt(3) sigma)``): 1 for
+    errors as large as the sigmas say, below 1 for sigmas that are too wide."""
+    sigma = np.asarray(sigma, np.float64).reshape(len(errors), -1).mean(axis=1)
+    return float(np.sqrt(np.mean((np.asarray(errors) / (np.sqrt(3) * sigma)) ** 2)))
+
+
 def _joint_fingers(model: PianoModel) -> np.ndarray:
     """``[25]`` :meth:`PianoModel.finger_of_joint` of each joint."""
     return np.array([model.finger_of_joint(j) for j in range(N_JOINTS)])
@@ -323,7 +364,22 @@ def summarise(rows: list[dict]) -> dict:
         "side_from_bone_fit": sum(r.get("side_source") == "bone_fit" for r in found),
         "side_checked": sum(bool(r.get("side_checked")) for r in found),
         **_trust_summary(found),
+        **_sigma_summary(found),
     }
+
+
+def _sigma_summary(found: list[dict]) -> dict:
+    """How well ``joint_sigma_mm`` predicts the errors (:func:`sigma_z_rms`; target 0.7-1.4), overall and for
+    the bone-refined results."""
+    with_sigma = [r for r in found if r.get("joint_sigma_mm") is not None]
+    if not with_sigma:
+        return {}
+    z = {name: sigma_z_rms(np.concatenate([r["joint_errors"] for r in rs]),
+                           np.concatenate([r["joint_sigma_mm"] for r in rs]))
+         for name, rs in (("sigma_z_rms", with_sigma),
+                          ("sigma_z_rms_bones", [r for r in with_sigma if r.get("refinement") == "bones"]))
+         if rs}  # fmt: skip
+    return z
 
 
 def _trust_summary(found: list[dict]) -> dict:
@@ -493,6 +549,14 @@ def write_report(
             if "trusted_joint_share" in ho and "trusted_joint_share" in sh
             else []
         ),
+        *(
+            [
+                f"| joint sigma calibration: RMS of error / (sqrt(3) sigma) | {_fmt(ho['sigma_z_rms'])} |"
+                f" {_fmt(sh['sigma_z_rms'])} | | 0.7-1.4 / |",
+            ]
+            if "sigma_z_rms" in ho and "sigma_z_rms" in sh
+            else []
+        ),
         f"| pipeline time per scan, p50 (s) | {_fmt(ho['seconds_p50'])} | {_fmt(sh['seconds_p50'])} | | |",
         "",
         *independent_section(results),
@@ -558,6 +622,11 @@ def independent_section(results: dict) -> list[str]:
         if "trusted_joint_share" in s
         else []
     )  # fmt: skip
+    sigma = (
+        [f"| joint sigma calibration: RMS of error / (sqrt(3) sigma) | {_fmt(s['sigma_z_rms'])} | 0.7-1.4 |"]
+        if "sigma_z_rms" in s
+        else []
+    )
     return [
         f"Evaluation-only generator (`independent`, {', '.join(s['generator_versions'])}, first seed"
         f" {SETS['independent'][0]}): `model_export/evalsynth`, written apart from the training generator and"
@@ -578,6 +647,7 @@ def independent_section(results: dict) -> list[str]:
         f"| HD95, mean over bones (mm) | {_fmt(s['hd95_mm'])} | |",
         f"| side (left/right) accuracy | {_fmt(s['side_accuracy'], 3)} | |",
         *trust,
+        *sigma,
         f"| pipeline time per scan, p50 (s) | {_fmt(s['seconds_p50'])} | |",
         "",
         f"By contrast (mean joint error / mean Dice (scans)): {by_contrast}.",

@@ -67,8 +67,12 @@ def calibration_differences(export: Path) -> list[str]:
         for key, name in (
             ("bone_surface_max_mm", "BONE_SURFACE_MAX_MM"),
             ("finger_surface_trust_mm", "FINGER_SURFACE_TRUST_MM"),
+            ("joint_sigma_edges_mm", "JOINT_SIGMA_EDGES_MM"),
+            ("joint_sigma_mm", "JOINT_SIGMA_MM"),
+            ("encoder_joint_sigma_mm", "ENCODER_JOINT_SIGMA_MM"),
         ):
             limit, now = calibration.get(key), getattr(mri, name)
+            limit = tuple(limit) if isinstance(limit, list) else limit
             if limit is not None and limit != now:
                 out.append(f"piano.mri.{name} = {limit} (now {now})")
     return out

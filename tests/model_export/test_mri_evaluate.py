@@ -47,6 +47,30 @@ def test_summary_compares_joints_on_trusted_and_uncertain_fingers() -> None:
     assert "trusted_joint_share" not in evaluate.summarise([rows[2]])
 
 
+def test_joint_sigma_calibration_and_its_check() -> None:
+    """Sigmas chosen per surface-distance bin make errors drawn with those spreads score z = 1; sigmas twice
+    too wide score 0.5."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(40):
+        surface = rng.uniform(0.8, 3.0, size=25)
+        spread = np.where(surface < 1.5, 1.0, 4.0)  # per axis
+        errors = np.linalg.norm(rng.normal(size=(25, 3)) * spread[:, None], axis=1)
+        rows.append({"surface_mm": 1.0 if i < 30 else 9.0, "joint_surface_mm": surface.tolist(),
+                     "bones_errors": errors.tolist(), "encoder_errors": (errors + 20).tolist()})  # fmt: skip
+    cal = evaluate.joint_sigma_calibration(rows, limit=2.0)
+    assert len(cal["joint_sigma_mm"]) == len(cal["joint_sigma_edges_mm"]) + 1 == 4
+    assert cal["joint_sigma_mm"][0] == pytest.approx(1.0, abs=0.15) and cal["joint_sigma_mm"][-1] > 3.0
+    assert cal["encoder_joint_sigma_mm"] > 10.0  # from the 10 scans not trusted at the limit
+    from piano.mri_bones import binned_sigma
+
+    errors = np.concatenate([r["bones_errors"] for r in rows[:30]])
+    sigma = np.concatenate([binned_sigma(r["joint_surface_mm"], cal["joint_sigma_edges_mm"], cal["joint_sigma_mm"])
+                            for r in rows[:30]])  # fmt: skip
+    assert evaluate.sigma_z_rms(errors, sigma) == pytest.approx(1.0, abs=0.1)
+    assert evaluate.sigma_z_rms(errors, 2 * sigma) == pytest.approx(0.5, abs=0.05)
+
+
 def test_independent_set_comes_from_the_evaluation_only_generator(tmp_path):
     if not mri.default_encoder_path().is_file() or not mri.default_bonenet_path().is_file():
         pytest.skip("no committed MRI models")

@@ -380,5 +380,9 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert list(record["finger_surface_mm"]) == ["thumb", "index", "middle", "ring", "little"]
     assert max(record["finger_surface_mm"].values()) < mri.FINGER_SURFACE_TRUST_MM
     assert record["fingers_uncertain"] == []
+    # Fingers on their bones get the tightest calibrated spread; the encoder's estimate the encoder's.
+    sigma = np.asarray(record["joint_sigma_mm"])
+    assert sigma.shape == (25, 3) and sigma.max() <= mri.JOINT_SIGMA_MM[1] and sigma.min() > 0
+    np.testing.assert_allclose(before.extras["joint_sigma_mm"], mri.ENCODER_JOINT_SIGMA_MM)
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)

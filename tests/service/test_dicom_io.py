@@ -463,7 +463,7 @@ def test_service_answers_dicom_like_its_nifti_twin(server, readiness, tmp_path):
 def _check_dicom_objects(server, from_dicom: dict, from_nifti: dict, tmp_path) -> None:
     """A DICOM result serves each hand's SEG and joints SR (the JSON's joints, in the source's study, with the
     SEG as evidence); a NIfTI result has neither and says so."""
-    from service.dicom_sr import joints_from_sr
+    from service.dicom_sr import joints_from_sr, sigmas_from_sr
 
     hand = from_dicom["hands"][0]
     with httpx.Client(base_url=server.url, timeout=60.0) as client:
@@ -476,6 +476,9 @@ def _check_dicom_objects(server, from_dicom: dict, from_nifti: dict, tmp_path) -
     joints = {j["name"]: np.array(j["position_mm"]) for j in hand["joints"]}
     assert list(back) == list(joints)
     assert max(float(np.abs(back[n] - joints[n]).max()) for n in joints) < 1e-3
+    # each joint's uncertainty as the result states it (the root mean square of its per-axis sigmas)
+    sigma = np.sqrt(np.mean(np.asarray(hand["extras"]["joint_sigma_mm"]) ** 2, axis=1))
+    np.testing.assert_allclose(list(sigmas_from_sr(sr).values()), sigma, rtol=1e-5)
     assert sr.StudyInstanceUID == seg.StudyInstanceUID and sr.SeriesInstanceUID != seg.SeriesInstanceUID
     evidence = {item.ReferencedSOPInstanceUID for study in sr.CurrentRequestedProcedureEvidenceSequence
                 for series in study.ReferencedSeriesSequence for item in series.ReferencedSOPSequence}  # fmt: skip

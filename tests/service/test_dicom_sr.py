@@ -17,7 +17,7 @@ from piano.rotations import axis_angle_to_matrix
 from piano.volume import Volume
 from service.dicom_io import read_dicom_zip
 from service.dicom_seg import build_seg
-from service.dicom_sr import build_joints_sr, joints_from_sr
+from service.dicom_sr import build_joints_sr, joints_from_sr, sigmas_from_sr
 from tests.service.dicom_series import encode, series_datasets, series_zip
 
 
@@ -32,8 +32,16 @@ def case(model, demo_poses, tmp_path_factory):
     path = series_zip(tmp_path_factory.mktemp("sr") / "s.zip", series_datasets(image))
     _, source = read_dicom_zip(path)
     seg = build_seg(source, np.zeros(source.shape, np.uint8))
-    sr = build_joints_sr(source, joints, model.joint_names, side="right", seg=seg)
+    sigma = np.repeat(np.linspace(1.0, 5.0, 25)[:, None], 3, axis=1)  # mm per axis
+    sr = build_joints_sr(source, joints, model.joint_names, side="right", seg=seg, sigma_mm=sigma)
     return joints, source, seg, pydicom.dcmread(io.BytesIO(encode(sr)))
+
+
+def test_joint_uncertainty_round_trips(case, model):
+    *_, sr = case
+    back = sigmas_from_sr(sr)
+    assert list(back) == list(model.joint_names)
+    np.testing.assert_allclose(list(back.values()), np.linspace(1.0, 5.0, 25), atol=1e-6)
 
 
 def test_joint_positions_round_trip(case, model):
