@@ -63,6 +63,11 @@ LM_INPUT, LM_SCREEN, LM_PRESENCE, LM_HANDEDNESS, LM_WORLD = (
 )
 
 _MIN_SCORE = 0.5
+# Photos with a longer side of at least this many pixels (the detector sees them at 1/7 or less) are also
+# searched tile by tile (2x2 and 3x3 grids, neighbours overlapping by a quarter): small hands in large scenes.
+TILE_MIN_SIDE_PX = 1280
+TILE_GRIDS = (2, 3)
+TILE_OVERLAP = 0.25
 _NMS_IOU = 0.3
 # Palm crops whose centres lie closer than this fraction of the crop size find the same hand (two distinct
 # hands' crops lie at least ~0.7 crop sizes apart in the sample photos; duplicates 0.03-0.05).
@@ -291,10 +296,40 @@ def _check_image(image: np.ndarray) -> np.ndarray:
 
 
 def detect_palms(
-    image: np.ndarray, palm_model: Infer, min_score: float = _MIN_SCORE, pil_image: Image.Image | None = None
+    image: np.ndarray, palm_model: Infer, min_score: float = _MIN_SCORE, pil_image: Image.Image | None = None,
+    tile_grids: tuple[int, ...] = (),
 ) -> list[PalmDetection]:
-    """Run the palm detector on one photo; palms in image pixels, best first."""
+    """Run the palm detector on one photo; palms in image pixels, best first.
+
+    ``tile_grids``: also run it on each tile of an ``n x n`` grid of overlapping tiles (:func:`tiles`) for each
+    ``n``, and merge every palm found by MediaPipe's weighted NMS: the detector sees the whole photo at 192 px,
+    where a hand smaller than about a tenth of the photo's longer side has too few pixels to be found."""
     image = _check_image(image)
+    palms = _palms_in(image, palm_model, min_score, pil_image)
+    for n in tile_grids:
+        for y, x, h, w in tiles(image.shape[0], image.shape[1], n):
+            found = _palms_in(np.ascontiguousarray(image[y : y + h, x : x + w]), palm_model, min_score)
+            shift = np.array([x, y], dtype=np.float64)
+            palms += [PalmDetection(p.score, np.concatenate([p.box[:2] + shift, p.box[2:]]), p.keypoints + shift)
+                      for p in found]  # fmt: skip
+    if not tile_grids or not palms:
+        return palms
+    return _weighted_nms(np.array([p.score for p in palms]), np.stack([p.box for p in palms]),
+                         np.stack([p.keypoints for p in palms]))  # fmt: skip
+
+
+def tiles(height: int, width: int, n: int, overlap: float = TILE_OVERLAP) -> list[tuple[int, int, int, int]]:
+    """``(y, x, h, w)`` of an ``n x n`` grid of tiles covering the photo, neighbours overlapping by
+    ``overlap`` of a tile (so that a hand on a tile border lies whole in one of them)."""
+    th = int(np.ceil(height / (n - (n - 1) * overlap)))
+    tw = int(np.ceil(width / (n - (n - 1) * overlap)))
+    ys = np.linspace(0, height - th, n).round().astype(int)
+    xs = np.linspace(0, width - tw, n).round().astype(int)
+    return [(int(y), int(x), th, tw) for y in ys for x in xs]
+
+
+def _palms_in(image: np.ndarray, palm_model: Infer, min_score: float, pil_image: Image.Image | None = None
+              ) -> list[PalmDetection]:  # fmt: skip
     tensor, scale, offset = palm_input(image, pil_image)
     out = palm_model({PALM_INPUT: tensor[None]})
     palms = decode_palms(out[PALM_BOXES][0], out[PALM_SCORES][0], min_score)
@@ -335,8 +370,13 @@ def detect_hands(
     min_palm_score: float = _MIN_SCORE,
     min_presence: float = 0.5,
     refine_roi: bool = True,
+    tile_grids: tuple[int, ...] | None = None,
 ) -> list[HandKeypoints]:
     """Every hand in the photo with its 21 keypoints, best palm score first (may be empty).
+
+    ``tile_grids``: the tilings :func:`detect_palms` also searches; None: :data:`TILE_GRIDS` for photos whose
+    longer side is at least :data:`TILE_MIN_SIDE_PX`, none for smaller ones. Palms found only in a tile are
+    kept when the landmark model finds a hand in their crop (``min_presence``), as every palm is.
 
     ``refine_roi`` runs the landmark model a second time on the crop centred on the first pass's keypoints.
     Hands whose keypoint boxes overlap by more than half (the same hand found from two palms) are merged
@@ -344,7 +384,11 @@ def detect_hands(
     """
     image = _check_image(image)
     pil_image = Image.fromarray(image)  # converted once for all crops
-    palms = detect_palms(image, palm_model, min_palm_score, pil_image)[:max_hands]
+    if tile_grids is None:
+        tile_grids = TILE_GRIDS if max(image.shape[:2]) >= TILE_MIN_SIDE_PX else ()
+    # Tiles find more palms, some of them not hands: more candidates go to the landmark model, which decides.
+    candidates = max_hands * (2 if tile_grids else 1)
+    palms = detect_palms(image, palm_model, min_palm_score, pil_image, tile_grids)[:candidates]
     rois = [roi_from_palm(p) for p in palms]
     # A hand is often found twice: a weaker palm at the same place, turned half round, whose crop gives no
     # hand. Such a duplicate gets its landmark pass only when the stronger palm's crop gives no hand either.
@@ -379,7 +423,7 @@ def detect_hands(
         )
         for palm, roi, (px, depth, world, presence, right) in zip(palms, rois, results, strict=True)
     ]
-    return _dedupe(hands)
+    return _dedupe(hands)[:max_hands]
 
 
 def _duplicate_of(rois: list[HandRoi]) -> list[int | None]:

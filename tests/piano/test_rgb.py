@@ -187,3 +187,37 @@ def test_16bit_greyscale_is_scaled_not_clipped(tmp_path):
     assert pixels.shape == (16, 16, 3) and pixels.dtype == np.uint8
     np.testing.assert_array_equal(pixels[:, :, 0], np.arange(256).reshape(16, 16))
     np.testing.assert_array_equal(pixels[:, :, 0], pixels[:, :, 2])
+
+
+def test_small_hand_in_a_large_scene_is_found_through_tiles(models):
+    """photo3 at half size pasted into a 2048 x 1366 scene (photo2 enlarged): the whole-photo pass sees the
+    hand at about 25 px and misses it; the tiled passes find it, where it was pasted, and nothing else."""
+    from PIL import Image
+
+    from piano import hand_detect as hd
+
+    hand = Image.open(PHOTOS / "photo3.jpg").convert("RGB")
+    hand = hand.resize((hand.width // 2, hand.height // 2))
+    scene = Image.open(PHOTOS / "photo2.jpg").convert("RGB").resize((2048, 1366))
+    corner = np.array([2048 - hand.width - 20, 1366 - hand.height - 20])
+    scene.paste(hand, tuple(int(c) for c in corner))
+    image = np.asarray(scene)
+    assert hd.detect_hands(image, models.palm, models.landmarks, tile_grids=()) == []
+    (found,) = hd.detect_hands(image, models.palm, models.landmarks)  # tiles: the photo is large
+    centre = found.keypoints_px.mean(axis=0)
+    assert np.all(centre > corner) and np.all(centre < corner + [hand.width, hand.height])
+
+
+def test_tiles_cover_the_photo_with_overlap():
+    from piano import hand_detect as hd
+
+    for n in (2, 3):
+        grid = hd.tiles(1366, 2048, n)
+        assert len(grid) == n * n
+        covered = np.zeros((1366, 2048), bool)
+        for y, x, h, w in grid:
+            assert y >= 0 and x >= 0 and y + h <= 1366 and x + w <= 2048
+            covered[y : y + h, x : x + w] = True
+        assert covered.all()
+        (_, x0, _, w0), (_, x1, _, _) = grid[0], grid[1]
+        assert x0 + w0 - x1 >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
