@@ -205,7 +205,7 @@ def test_small_hand_in_a_large_scene_is_found_through_tiles(models):
     assert hd.detect_hands(image, models.palm, models.landmarks, tile_grids=()) == []
     (found,) = hd.detect_hands(image, models.palm, models.landmarks)  # tiles: the photo is large
     centre = found.keypoints_px.mean(axis=0)
-    assert np.all(centre > corner) and np.all(centre < corner + [hand.width, hand.height])
+    assert np.all(centre > corner) and np.all(centre < corner + np.array([hand.width, hand.height]))
 
 
 def test_tiles_cover_the_photo_with_overlap():
