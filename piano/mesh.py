@@ -39,6 +39,7 @@ import json
 import os
 import struct
 import weakref
+import zipfile
 from dataclasses import dataclass, replace
 from typing import IO, TYPE_CHECKING
 
@@ -378,11 +379,7 @@ def write_obj(
             given, tagged ``# SPACE=RAS``) or ``"LPS"`` (x and y negated, tagged ``# SPACE=LPS``): the comment
             3D Slicer reads to place a mesh file (without one it assumes LPS).
     """
-    if space not in (None, "RAS", "LPS"):
-        raise ValueError(f"space must be None, 'RAS' or 'LPS', got {space!r}")
-    vertices, _ = _check_inputs(vertices, None)
-    if space == "LPS":
-        vertices = vertices * np.array([-1.0, -1.0, 1.0])  # a rotation: faces keep their outward winding
+    vertices = _in_space(vertices, space)
     topo = _topology(model)
     v_mm = vertices[topo.order]
     topo = _oriented(v_mm, topo)
@@ -408,3 +405,38 @@ def write_obj(
     else:
         with open(path_or_file, "w", encoding="utf-8") as f:
             f.write(text)
+
+
+def _in_space(vertices: np.ndarray, space: str | None) -> np.ndarray:
+    """Checked RAS (or frameless) vertices as a mesh file of ``space`` stores them: LPS negates x and y."""
+    if space not in (None, "RAS", "LPS"):
+        raise ValueError(f"space must be None, 'RAS' or 'LPS', got {space!r}")
+    vertices, _ = _check_inputs(vertices, None)
+    if space == "LPS":
+        vertices = vertices * np.array([-1.0, -1.0, 1.0])  # a rotation: faces keep their outward winding
+    return vertices
+
+
+_STL_TRIANGLE = np.dtype([("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
+
+
+def bones_to_stl_zip(model: PianoModel, vertices: np.ndarray, *, space: str | None = None) -> bytes:
+    """Posed bones as a zip of 20 binary STL files in millimetres, ``<bone>.stl`` (STL holds one surface per
+    file, so one per bone). ``space`` as in :func:`write_obj`: each file's 80-byte header ends in ``SPACE=RAS``
+    or ``SPACE=LPS``, as 3D Slicer writes and reads it."""
+    vertices = _in_space(vertices, space)
+    topo = _topology(model)
+    v_mm = vertices[topo.order]
+    topo = _oriented(v_mm, topo)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for b, bone in enumerate(model.bone_names):
+            tri = v_mm[topo.faces[topo.face_start[b] : topo.face_start[b + 1]]]
+            normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+            records = np.zeros(len(tri), dtype=_STL_TRIANGLE)
+            records["normal"], records["corners"] = normal, tri
+            header = f"PIANO bone {bone}, mm, piano-serve {_version()}" + (f" SPACE={space}" if space else "")
+            zf.writestr(f"{bone}.stl", header.encode("ascii")[:80].ljust(80, b" ")
+                        + np.uint32(len(tri)).tobytes() + records.tobytes())  # fmt: skip
+    return buffer.getvalue()

@@ -33,8 +33,10 @@ def mesh_name(index: int) -> str:
     return f"hand{index}_mesh.glb"
 
 
-def obj_name(index: int, space: str | None) -> str:
-    return f"hand{index}_mesh{'_' + space if space else ''}.obj"
+def mesh_file_name(index: int, artifact: str, space: str | None) -> str:
+    """The stored name of a mesh file made on request (``mesh.obj``, ``bones.stl.zip``) in ``space``."""
+    stem, _, suffix = artifact.partition(".")
+    return f"hand{index}_{stem}{'_' + space if space else ''}.{suffix}"
 
 
 def preview_name(index: int) -> str:
@@ -76,7 +78,8 @@ def hand_urls(result_id: str, index: int, kind: str, has_labels: bool) -> dict[s
     if has_labels:
         labels = f"{base}/labels.nii.gz{q}" if kind == "mri" else f"{base}/labels.png{q}"
         seg_nrrd = f"{base}/labels.seg.nrrd{q}" if kind == "mri" else None
-    return {"mesh_url": f"{base}/mesh.glb{q}", "obj_url": f"{base}/mesh.obj{q}", "labels_url": labels,
+    return {"mesh_url": f"{base}/mesh.glb{q}", "obj_url": f"{base}/mesh.obj{q}", "stl_url": f"{base}/bones.stl.zip{q}",
+            "labels_url": labels,
             "seg_nrrd_url": seg_nrrd, "preview_url": f"{base}/preview.png{q}"}  # fmt: skip
 
 

@@ -440,7 +440,9 @@ def _result_doc(state: ServiceState, result_id: str) -> dict[str, Any]:
     return json.loads(data)
 
 
-_URL_FIELDS = ("mesh_url", "obj_url", "preview_url", "labels_url", "seg_nrrd_url", "seg_url", "sr_url", "overlay_url")
+_URL_FIELDS = (
+    "mesh_url", "obj_url", "stl_url", "preview_url", "labels_url", "seg_nrrd_url", "seg_url", "sr_url", "overlay_url",
+)  # fmt: skip
 
 
 def _artifacts_of(doc: dict[str, Any], hand: int | None) -> list[str]:
@@ -521,6 +523,10 @@ def _make_preview(state: ServiceState, result_id: str, hand: int) -> bytes:
 
 
 HandIndex = Annotated[int, Query(ge=0, le=63, description="which hand (0 = first)")]
+MeshSpace = Annotated[
+    Literal["ras", "lps"] | None,
+    Query(description="MRI: the patient frame to write (default ras; the file says which, as 3D Slicer reads)"),
+]
 
 
 @v1_router.get(
@@ -543,15 +549,25 @@ async def get_mesh(request: Request, result_id: str, hand: HandIndex = 0) -> Res
     response_class=Response,
     summary="The posed bones as Wavefront OBJ in mm, one object per bone (MRI: in the patient frame it states)",
 )
-async def get_obj(
-    request: Request,
-    result_id: str,
-    hand: HandIndex = 0,
-    space: Annotated[
-        Literal["ras", "lps"] | None,
-        Query(description="MRI: the patient frame to write (default ras; the file says which, as 3D Slicer reads)"),
-    ] = None,
-) -> Response:
+async def get_obj(request: Request, result_id: str, hand: HandIndex = 0, space: MeshSpace = None) -> Response:
+    return await _serve_mesh_file(request, result_id, hand, space, "mesh.obj", "text/plain; charset=utf-8")
+
+
+@v1_router.get(
+    "/results/{result_id}/bones.stl.zip",
+    tags=["results"],
+    responses=_ERRORS,
+    response_class=Response,
+    summary="The posed bones as 20 binary STL files in mm, one per bone, zipped (MRI: in the frame they state)",
+)
+async def get_stl_zip(request: Request, result_id: str, hand: HandIndex = 0, space: MeshSpace = None) -> Response:
+    return await _serve_mesh_file(request, result_id, hand, space, "bones.stl.zip", "application/zip")
+
+
+async def _serve_mesh_file(request: Request, result_id: str, hand: int, space: str | None, artifact: str,
+                           media_type: str) -> Response:  # fmt: skip
+    """A mesh file in millimetres: an MRI result's in the patient frame ``space`` (default RAS), stated in the
+    file; a photo's or the layer's in its own frame, with no space to ask for."""
     state = get_state(request)
     if valid_id(result_id) and state.job(result_id) is None:
         kind = await asyncio.get_running_loop().run_in_executor(
@@ -561,17 +577,20 @@ async def get_obj(
             raise ServiceError(400, "bad_space", f"a {kind} result has no patient frame; leave out space")
         space = (space or "ras") if kind == "mri" else None
     return await _serve_artifact(
-        request, result_id, hand, "mesh.obj", lambda i: results.obj_name(i, space), "text/plain; charset=utf-8",
-        lambda st, rid, i: _make_obj(st, rid, i, space),
+        request, result_id, hand, artifact, lambda i: results.mesh_file_name(i, artifact, space), media_type,
+        lambda st, rid, i: _make_mesh_file(st, rid, i, artifact, space),
     )  # fmt: skip
 
 
-def _make_obj(state: ServiceState, result_id: str, hand: int, space: str | None) -> bytes:
-    from piano.mesh import write_obj
+def _make_mesh_file(state: ServiceState, result_id: str, hand: int, artifact: str, space: str | None) -> bytes:
+    from piano.mesh import bones_to_stl_zip, write_obj
 
-    arrays = results.load_npz(_artifact(state, result_id, results.hand_npz_name(hand), None))
+    vertices = results.load_npz(_artifact(state, result_id, results.hand_npz_name(hand), None))["vertices"]
+    space = space.upper() if space else None
+    if artifact == "bones.stl.zip":
+        return bones_to_stl_zip(state.require_model(), vertices, space=space)
     out = io.BytesIO()
-    write_obj(state.require_model(), arrays["vertices"], out, space=space.upper() if space else None)
+    write_obj(state.require_model(), vertices, out, space=space)
     return out.getvalue()
 
 

@@ -48,6 +48,9 @@ class Hand(BaseModel):
     obj_url: str | None = Field(
         None, description="OBJ of the posed bones, one object per bone (mm; MRI: tagged SPACE=RAS, ?space=lps)"
     )
+    stl_url: str | None = Field(
+        None, description="zip of 20 binary STL files, one per bone (mm; MRI: headers say SPACE=RAS, ?space=lps)"
+    )
     labels_url: str | None = Field(None, description="label volume (.nii.gz, input grid) or label PNG (photo size)")
     seg_nrrd_url: str | None = Field(
         None, description="MRI: the label volume as a 3D Slicer segmentation (.seg.nrrd, 20 named and coded bones)"

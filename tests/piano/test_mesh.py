@@ -398,3 +398,24 @@ def test_obj_states_its_patient_frame(model, hand, tmp_path):
     assert "SPACE=" not in untagged.read_text()
     with pytest.raises(ValueError, match="space"):
         write_obj(model, hand[2], untagged, space="RSA")
+
+
+def test_stl_archive_holds_each_bone_in_its_stated_frame(model, hand):
+    import zipfile
+
+    from piano.mesh import bones_to_stl_zip
+
+    archives = {space: zipfile.ZipFile(io.BytesIO(bones_to_stl_zip(model, hand[2], space=space)))
+                for space in ("RAS", "LPS", None)}  # fmt: skip
+    assert sorted(archives["RAS"].namelist()) == sorted(f"{name}.stl" for name in model.bone_names)
+    for b, name in enumerate(model.bone_names):
+        meshes = {}
+        for space, archive in archives.items():
+            data = archive.read(f"{name}.stl")
+            assert (f"SPACE={space}".encode() in data[:80]) == (space is not None)
+            meshes[space] = trimesh.load(io.BytesIO(data), file_type="stl", process=True)
+        want = _bone_vertices(model, hand[2], b)
+        for space, to_ras in (("RAS", [1.0, 1.0, 1.0]), ("LPS", [-1.0, -1.0, 1.0]), (None, [1.0, 1.0, 1.0])):
+            got = np.unique(np.round(meshes[space].vertices * to_ras, 3), axis=0)
+            np.testing.assert_allclose(got, np.unique(np.round(want, 3), axis=0), atol=2e-3)  # float32 mm
+            assert meshes[space].is_watertight and meshes[space].volume > 0  # outward, closed

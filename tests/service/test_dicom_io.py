@@ -517,6 +517,9 @@ def _check_obj(server, hand: dict) -> None:
         ras, lps = (client.get(hand["obj_url"], params=p) for p in ({}, {"space": "lps"}))
     assert ras.status_code == lps.status_code == 200
     assert "# SPACE=RAS" in ras.text and "# SPACE=LPS" in lps.text
+    with httpx.Client(base_url=server.url, timeout=60.0) as client:
+        stl = zipfile.ZipFile(io.BytesIO(client.get(hand["stl_url"], params={"space": "lps"}).content))
+    assert len(stl.namelist()) == 20 and b"SPACE=LPS" in stl.read("carpal.stl")[:80]
     np.testing.assert_allclose(_vertices_of_obj(lps.text) * [-1.0, -1.0, 1.0], _vertices_of_obj(ras.text), atol=1e-4)
     # RAS mm, the frame of the JSON's joints: the carpal joint lies among the bones' vertices.
     vertices, carpal = _vertices_of_obj(ras.text), np.array(hand["joints"][0]["position_mm"])

@@ -20,6 +20,11 @@ def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
     assert obj.status_code == 200 and obj.text.count("\no ") == 20 and "SPACE=" not in obj.text
     refused = http.get(f"{base}/mesh.obj", params={"space": "lps"})
     assert refused.status_code == 400 and refused.json()["error"] == "bad_space"
+    import io
+    import zipfile
+
+    stl = zipfile.ZipFile(io.BytesIO(http.get(f"{base}/bones.stl.zip").content))
+    assert len(stl.namelist()) == 20 and b"SPACE=" not in stl.read("carpal.stl")[:80]
     assert http.get(f"{base}/mesh.glb", params={"hand": 1}).json()["error"] == "not_found"
     gone = http.get("/v1/results/AAAAAAAAAAAAAAAAAAAAAA/seg.dcm")
     assert gone.status_code == 404 and gone.json()["error"] == "not_found"

@@ -21,6 +21,7 @@ OPERATIONS = [
     ("DELETE", "/v1/results/{result_id}"),
     ("GET", "/v1/results/{result_id}/mesh.glb"),
     ("GET", "/v1/results/{result_id}/mesh.obj"),
+    ("GET", "/v1/results/{result_id}/bones.stl.zip"),
     ("GET", "/v1/results/{result_id}/preview.png"),
     ("GET", "/v1/results/{result_id}/labels.nii.gz"),
     ("GET", "/v1/results/{result_id}/labels.png"),
