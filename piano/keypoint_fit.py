@@ -31,6 +31,11 @@ from piano.fitting import FitResult, Fitter, Residual
 from piano.keypoint_map import KeypointMap
 
 MAX_ITER = 12  # from the regressor's estimate the fit settles within this (on 200 synthetic hands 12 = 30)
+# A joint a person placed by hand (a refit's constraint) counts as a measurement this precise (mm per axis).
+JOINT_TARGET_SIGMA_MM = 0.2
+# ... and joints it did not move are held near where they were this loosely (the photo barely fixes depth:
+# without it, a correction could slide the whole hand along the viewing ray).
+JOINT_ANCHOR_SIGMA_MM = 2.0
 
 
 @dataclass(frozen=True)
@@ -100,15 +105,41 @@ def fit_keypoints(
     noise: DetectorNoise | None = None,
     keypoint_weights: np.ndarray | None = None,
     max_iter: int = MAX_ITER,
+    trans: np.ndarray | None = None,
+    joint_targets: dict[int, np.ndarray] | None = None,
+    joint_anchors: dict[int, np.ndarray] | None = None,
 ) -> FitResult:
     """Fit a right hand to ``keypoints_px [21, 2]`` and camera-aligned ``world_mm [21, 3]`` from ``theta``/``beta``.
 
-    ``keypoint_weights [21]`` scale each keypoint's residuals (0 ignores one).
+    ``keypoint_weights [21]`` scale each keypoint's residuals (0 ignores one). ``trans``: the start's root
+    position (default: placed on the keypoints). ``joint_targets``: joint index -> position (mm, the fit's
+    frame) that the joint is held to within :data:`JOINT_TARGET_SIGMA_MM` (a person's correction);
+    ``joint_anchors`` the same within :data:`JOINT_ANCHOR_SIGMA_MM` (where a joint was before the correction).
     """
     kp = np.asarray(keypoints_px, dtype=np.float64)
     residual = keypoint_residual(kmap, camera, kp, world_mm, noise or DetectorNoise(), keypoint_weights)
-    trans = initial_translation(fitter, kmap, theta, beta, kp, camera)
+    if joint_targets:
+        residual = with_joint_targets(residual, joint_targets)
+    if joint_anchors:
+        residual = with_joint_targets(residual, joint_anchors, JOINT_ANCHOR_SIGMA_MM)
+    if trans is None:
+        trans = initial_translation(fitter, kmap, theta, beta, kp, camera)
     return fitter.fit(residual, theta=theta, beta=beta, trans=trans, max_iter=max_iter)
+
+
+def with_joint_targets(
+    residual: Residual, targets: dict[int, np.ndarray], sigma_mm: float = JOINT_TARGET_SIGMA_MM
+) -> Residual:
+    """``residual`` plus, for each ``joint index -> position`` of ``targets``, the joint's offset from it over
+    ``sigma_mm``."""
+    index = np.array(sorted(targets), dtype=int)
+    where = np.stack([np.asarray(targets[j], dtype=np.float64) for j in index])
+
+    def combined(joints: np.ndarray, vertices: np.ndarray | None) -> np.ndarray:
+        held = ((joints[:, index] - where) / sigma_mm).reshape(len(joints), -1)
+        return np.concatenate([residual(joints, vertices), held], axis=1)
+
+    return combined
 
 
 def joint_sigma_mm(fitter: Fitter, kmap: KeypointMap, camera: Camera, keypoints_px: np.ndarray,

@@ -55,6 +55,7 @@ from piano.mri_bones import (
     layer_sign,
     map_grid,
     prior_channels,
+    world_result,
 )  # fmt: skip
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri_geometry import principal_axes_of
@@ -449,6 +450,7 @@ def predict(
         bone_fit = bone_fit or BoneFit(model, fitter)
         bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer)
+        kept_bones = bones
         if est.surface_mm > SIDE_CHECK_SURFACE_MM and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
@@ -459,7 +461,8 @@ def predict(
             alt = _bone_refined(alt, bones, bone_fit, layer)
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
             if trusted and alt.surface_mm < est.surface_mm:
-                est, side_source = alt, "bone_fit"
+                est, side_source, kept_bones = alt, "bone_fit", bones
+        est = dataclasses.replace(est, bone_quality={**est.bone_quality, "_bone_map": kept_bones})
     pred = est.pred
     return [
         HandResult(
@@ -595,6 +598,68 @@ def finger_quality(fitted: BoneFitResult, trusted: bool) -> dict:
 # 36 of the 102 scans get a second bone fit (~0.8 s). Checking only untrusted fits (above BONE_SURFACE_MAX_MM):
 # 6 put right, 1 made wrong (10.86 mm).
 SIDE_CHECK_SURFACE_MM = 2.0
+
+
+# A finger a person rejects ("not this one") loses the bone voxels this close (mm) to its bones as fitted.
+REJECT_RADIUS_MM = 4.0
+
+
+def refit(
+    bones: BoneMap,
+    result: HandResult,
+    model: PianoModel,
+    *,
+    joints: dict[int, np.ndarray] | None = None,
+    reject_fingers: tuple[str, ...] = (),
+    bone_fit: BoneFit | None = None,
+) -> HandResult:
+    """``result`` fitted again to the bone map it was refined on (``extras["_bone_map"]`` of :func:`predict`,
+    kept by the service) with a person's corrections: ``joints`` (joint index -> where it is, world RAS mm)
+    held with :data:`piano.mri_bones.JOINT_TARGET_WEIGHT`, and for each of ``reject_fingers`` the bone voxels
+    within :data:`REJECT_RADIUS_MM` of that finger's bones set aside, then the finger searched for again.
+    Starts from the result's own parameters; the side stays.
+
+    Raises:
+        InvalidInputError: ``bad_refit`` for an unknown finger.
+    """
+    unknown = [f for f in reject_fingers if f not in FINGER_NAMES]
+    if unknown:
+        raise InvalidInputError(f"unknown finger(s) {unknown}; fingers are {list(FINGER_NAMES)}", code="bad_refit")
+    bone_fit = bone_fit or BoneFit(model, Fitter(model, 10))
+    mirrored = result.side == "left"
+    sign = layer_sign(mirrored)
+    if reject_fingers:
+        bones = _without_fingers(bones, model, np.asarray(result.vertices), reject_fingers)
+    targets = {int(j): np.asarray(p, dtype=np.float64) * sign for j, p in (joints or {}).items()}
+    fitted = bone_fit.fit(bones, np.asarray(result.theta), np.asarray(result.beta), np.asarray(result.translation_mm),
+                          mirrored, joint_targets=targets, search=bool(reject_fingers))  # fmt: skip
+    return world_result(
+        fitted.fit,
+        mirrored,
+        result.confidence,
+        {
+            "refinement": "bones",
+            "side_source": result.extras.get("side_source", "request"),
+            "bone_surface_mm": fitted.surface_mm,
+            "bone_coverage": fitted.coverage,
+            **finger_quality(fitted, True),
+            "joint_sigma_mm": binned_sigma(joint_surface_mm(model, fitted), JOINT_SIGMA_EDGES_MM, JOINT_SIGMA_MM),
+            "_bone_map": bones,
+        },
+    )
+
+
+def _without_fingers(bones: BoneMap, model: PianoModel, vertices: np.ndarray, fingers: tuple[str, ...]) -> BoneMap:
+    from scipy.spatial import cKDTree
+
+    finger_of_vertex = np.array([model.finger_of_bone(b) for b in range(N_BONES)])[np.asarray(model.vertex_bone)]
+    chosen = np.isin(finger_of_vertex, [FINGER_NAMES.index(f) + 1 for f in fingers])
+    idx = np.argwhere(bones.prob > 0.5)
+    world = idx * np.diag(bones.affine)[:3] + bones.affine[:3, 3]
+    near = cKDTree(vertices[chosen]).query(world, distance_upper_bound=REJECT_RADIUS_MM)[0] <= REJECT_RADIUS_MM
+    prob = bones.prob.copy()
+    prob[tuple(idx[near].T)] = 0.0
+    return dataclasses.replace(bones, prob=prob)
 
 
 def side_was_checked(result: HandResult) -> bool:

@@ -40,6 +40,7 @@ from piano.anatomy import angles_to_theta, theta_to_angles
 from piano.fitting import FitResult, Fitter, ParamDerivative, ParamResidual
 from piano.labels import rasterize_bones
 from piano.model import N_BONES, PianoModel
+from piano.result import HandResult
 from piano.rotations import axis_angle_to_matrix
 from piano.volume import Volume
 
@@ -61,6 +62,8 @@ DATA_WEIGHT = 50.0
 BEAM = 3
 # The rounds (after the first, which settles the palm) that start with a finger search.
 SEARCH_ROUNDS = (1, 2)
+# A joint placed by hand (a refit's constraint) weighs this many times the mean squared surface distance.
+JOINT_TARGET_WEIGHT = 25.0
 # A finger found by the search replaces the fitted one only when its cost is this much lower.
 SEARCH_GAIN = 0.8
 # How far (voxels) around the other bones the search treats bone as theirs. A finger should not lie along a
@@ -197,6 +200,21 @@ class BoneMap:
         idx = (np.asarray(world) - self.origin) / SPACING_MM
         inner = margin_mm / SPACING_MM
         return bool(np.all(idx >= inner) and np.all(idx <= np.array(self.prob.shape) - 1 - inner))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The map as small arrays to store, for :meth:`from_arrays`: the fit reads only which voxels are bone
+        (``prob > 0.5``), so the bone voxels and the field of view go bit-packed (a few tens of kB)."""
+        return {"bone_bits": np.packbits(self.prob > 0.5), "fov_bits": np.packbits(self.fov),
+                "shape": np.array(self.prob.shape), "affine": np.asarray(self.affine)}  # fmt: skip
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> BoneMap:
+        """A map (without parts; probability 1 on bone, 0 elsewhere) from :meth:`arrays`."""
+        shape = tuple(int(s) for s in arrays["shape"])
+        n = int(np.prod(shape))
+        bone = np.unpackbits(arrays["bone_bits"])[:n].reshape(shape).astype(np.float32)
+        fov = np.unpackbits(arrays["fov_bits"])[:n].reshape(shape).astype(bool)
+        return cls(bone, np.asarray(arrays["affine"], np.float64), fov)
 
     @property
     def mask(self) -> np.ndarray:
@@ -415,10 +433,12 @@ class BoneFit:
         return bones.bone_parts(self.model)[self.points.bone]
 
     def fit(
-        self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool
-    ) -> BoneFitResult:
+        self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool,
+        joint_targets: dict[int, np.ndarray] | None = None, search: bool = True,
+    ) -> BoneFitResult:  # fmt: skip
         """Fit from ``theta, beta, trans`` (layer frame; ``mirrored``: the layer frame is the world with x
-        negated)."""
+        negated). ``joint_targets``: joint index -> position (layer frame, mm) the joint is held to, with the
+        weight of :data:`JOINT_TARGET_WEIGHT` (a person's correction); ``search``: the finger search rounds."""
         sign = layer_sign(mirrored)
         mask = bones.mask
         fields = bones.fields()
@@ -427,7 +447,7 @@ class BoneFit:
         rng = np.random.default_rng(0)
         fit = None
         for round_, radius in enumerate(COVERAGE_RADIUS_MM):
-            if round_ in SEARCH_ROUNDS:
+            if search and round_ in SEARCH_ROUNDS:
                 theta = self.search_fingers(bones, mask, fields, theta, beta, trans, sign)
             world = self.points(theta[None], beta[None], trans[None])[0] * sign
             edge, nearest, dist = _correspondences(world, parts, fields.edges)
@@ -435,6 +455,8 @@ class BoneFit:
             if len(keep) > MAX_COVERAGE_POINTS:
                 keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
             residual, derivative = self._data_term(bones, fields.sdf, edge[keep], nearest[keep], sign, parts)
+            if joint_targets:
+                residual, derivative = self._held(residual, derivative, joint_targets)
             fit = self.fitter.fit_parameters(
                 residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS, derivative=derivative
             )
@@ -467,6 +489,27 @@ class BoneFit:
             return np.concatenate([w_surface * surface, w_cover * dv[:, corr].reshape(len(dv), -1)], axis=1)
 
         return residual, derivative
+
+    def _held(self, residual: ParamResidual, derivative: ParamDerivative, targets: dict[int, np.ndarray]
+              ) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
+        """The data term and its linearisation with the joints of ``targets`` held to their positions."""
+        index = np.array(sorted(targets), dtype=int)
+        where = np.stack([np.asarray(targets[j], dtype=np.float64) for j in index])
+        w = np.sqrt(DATA_WEIGHT * JOINT_TARGET_WEIGHT)
+
+        def joints(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+            return self.layer(theta, beta, trans, with_vertices=False).joints[:, index]
+
+        def held_residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+            rows = w * (joints(theta, beta, trans) - where).reshape(len(theta), -1)
+            return np.concatenate([residual(theta, beta, trans), rows], axis=1)
+
+        def held_derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+            j = joints(theta, beta, trans)
+            rows = w * (j[1:] - j[0]).reshape(len(theta) - 1, -1)
+            return np.concatenate([derivative(theta, beta, trans), rows], axis=1)
+
+        return held_residual, held_derivative
 
     def _quality(self, bones: BoneMap, fields: MaskFields, fit: FitResult, sign: np.ndarray) -> BoneFitResult:
         world = fit.vertices * sign
@@ -571,3 +614,21 @@ def binned_sigma(surface_mm: np.ndarray, edges_mm: tuple[float, ...], sigma_mm: 
     what lies beyond the last edge, inf included)."""
     bins = np.digitize(np.asarray(surface_mm, np.float64), edges_mm)
     return np.repeat(np.asarray(sigma_mm, np.float64)[bins][:, None], 3, axis=1)
+
+
+def world_result(fit: FitResult, mirrored: bool, confidence: float, extras: dict) -> HandResult:
+    """A layer-frame fit as the :class:`HandResult` of an MRI scan: joints and vertices in world RAS mm, a left
+    hand (``mirrored``) with x negated and its ``mirror``."""
+    sign = layer_sign(mirrored)
+    return HandResult(
+        side="left" if mirrored else "right",
+        confidence=confidence,
+        beta=fit.beta,
+        theta=fit.theta,
+        translation_mm=fit.trans,
+        joints=fit.joints * sign,
+        vertices=fit.vertices * sign,
+        frame="world_ras_mm",
+        mirror=np.diag([-1.0, 1.0, 1.0, 1.0]) if mirrored else np.eye(4),
+        extras=extras,
+    )

@@ -39,9 +39,9 @@ from piano.errors import InvalidInputError, NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, PianoModel
-from piano.mri import MIRROR, encoder_resolution, find_hand, label_volume, load_bonenet, map_image, write_files
+from piano.mri import encoder_resolution, find_hand, label_volume, load_bonenet, map_image, write_files
 from piano.mri_bones import SPACING_MM as BONE_SPACING_MM
-from piano.mri_bones import BoneFit, BoneFitResult, BoneMap, binned_sigma, joint_surface_mm, layer_sign
+from piano.mri_bones import BoneFit, BoneFitResult, BoneMap, binned_sigma, joint_surface_mm, world_result
 from piano.mri_geometry import MIN_VISIBLE_SHARE, CentroidFit, bone_centroids, hand_map, identify, region_grid
 from piano.result import HandResult, result_record
 from piano.runtime import Infer, OnnxModel
@@ -181,22 +181,14 @@ def predict(
             f"(at most {limits.bone_surface_max_mm:.1f})",
             confidence=0.0,
         )
-    sign = layer_sign(mirrored)
-    fit = fitted.fit
     quality = finger_quality(fitted, limits)
     source = "request" if forced else ("bone_fit" if both and mirrored != order[0] else "centroids")
     return [
-        HandResult(
-            side="left" if mirrored else "right",
-            confidence=hand_confidence(fitted.surface_mm, limits),
-            beta=fit.beta,
-            theta=fit.theta,
-            translation_mm=fit.trans,
-            joints=fit.joints * sign,
-            vertices=fit.vertices * sign,
-            frame="world_ras_mm",
-            mirror=MIRROR.copy() if mirrored else np.eye(4),
-            extras={
+        world_result(
+            fitted.fit,
+            mirrored,
+            hand_confidence(fitted.surface_mm, limits),
+            {
                 "refinement": "bones",
                 "side_source": source,
                 "bone_surface_mm": fitted.surface_mm,

@@ -33,12 +33,12 @@ import numpy as np
 from piano.anatomy import SHAPE_LIMIT, limit_excess, theta_to_angles
 from piano.camera import Camera, camera_for_image, exif_tags
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
-from piano.fitting import Fitter, Priors
+from piano.fitting import FitResult, Fitter, Priors
 from piano.hand_detect import HandKeypoints, detect_hands
 from piano.keypoint_fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.keypoint_lift import lift
 from piano.keypoint_map import KeypointMap
-from piano.model import PianoModel
+from piano.model import FINGER_NAMES, PianoModel
 from piano.render import composite, overlay, rasterize
 from piano.result import HandResult, result_record
 from piano.runtime import Infer, OnnxModel
@@ -217,66 +217,154 @@ def predict(
         np.stack([w for _, w in prepared]), np.stack([kp for kp, _ in prepared]), camera, models.lift, ctx.fitter.frames
     )
 
-    results = []
     kmap = models.keypoint_map
+    results = []
     for k, (hand, hand_side, (kp, world)) in enumerate(zip(hands, sides, prepared, strict=True)):
         fit = fit_keypoints(ctx.fitter, kmap, camera, kp, world, init.theta[k], init.beta[k], ctx.noise)
-        sigma = joint_sigma_mm(ctx.fitter, kmap, camera, kp, world, fit, ctx.noise)  # mirroring keeps it
-        flip = _FLIP if hand_side == "left" else np.ones(3)
-        joints = fit.joints * flip
-        vertices = fit.vertices * flip
-        errors = reprojection_error_px(kmap, camera, joints, hand.keypoints_px)
-        box = hand.box_size()
-        excess = limit_excess(theta_to_angles(ctx.fitter.frames, fit.theta), ctx.fitter.limits)
-        extras: dict[str, Any] = {
-            "keypoints_2d_px": hand.keypoints_px,
-            "fitted_keypoints_2d_px": camera.project(kmap(joints)),
-            "joints_2d_px": camera.project(joints),
-            "world_keypoints_mm": world * flip - (world * flip).mean(axis=0),
-            "joint_sigma_mm": sigma,
-            "reprojection_error_px": float(errors.mean()),
-            "reprojection_error_px_at_256": float(errors.mean() * REFERENCE_BOX_PX / box),
-            "hand_box_px": box,
-            "right_score": hand.right_score,
-            "palm_score": hand.palm_score,
-            "camera": {
-                "fx": camera.fx,
-                "fy": camera.fy,
-                "cx": camera.cx,
-                "cy": camera.cy,
-                "width": width,
-                "height": height,
-                "focal_source": camera.focal_source,
-            },
-            "anatomy": {
-                "joint_limit_excess_deg_max": float(np.degrees(excess.max())),
-                "beta_over_sigma_max": float(np.max(np.abs(fit.beta) / ctx.fitter.beta_sigma)),
-            },
-            "fit_iterations": fit.iterations,
-            "contrast_stretched": stretched is not None,
-        }
-        result = HandResult(
-            side=hand_side,
-            confidence=float(hand.presence),
-            beta=fit.beta,
-            theta=fit.theta,
-            translation_mm=fit.trans,
-            joints=joints,
-            vertices=vertices,
-            frame="camera_mm",
-            mirror=MIRROR.copy() if hand_side == "left" else np.eye(4),
-            extras=extras,
-        )
-        if render:
-            # the mirrored mesh of a left hand has its winding reversed
-            labels, depth = rasterize(
-                vertices, model.faces, ctx.face_values, camera, cull=-1 if hand_side == "left" else 1
-            )
-            extras["label_image"] = labels
-            extras["inverse_depth_image"] = depth
-            extras["overlay"] = draw_overlay(image, [result], model, ctx, labels=labels)
-        results.append(result)
+        evidence = _Evidence(hand.keypoints_px, hand.box_size(), hand.right_score, hand.palm_score, hand.presence,
+                             stretched is not None)  # fmt: skip
+        results.append(_hand_result(image, model, ctx, kmap, camera, fit, kp, world, hand_side, evidence, render))
     return results
+
+
+@dataclass(frozen=True)
+class _Evidence:
+    """What the detector said of one hand, kept in the result (and read back by :func:`refit`)."""
+
+    keypoints_px: np.ndarray  # [21, 2] in the photo
+    box: float  # the keypoints' box size (px)
+    right_score: float
+    palm_score: float
+    presence: float
+    contrast_stretched: bool
+
+
+def _hand_result(
+    image: np.ndarray, model: PianoModel, ctx: RgbContext, kmap: KeypointMap, camera: Camera, fit: FitResult,
+    kp: np.ndarray, world: np.ndarray, hand_side: str, evidence: _Evidence, render: bool,
+) -> HandResult:  # fmt: skip
+    """The :class:`HandResult` of a fit to one hand's keypoints (``kp``, ``world``: as a right hand)."""
+    sigma = joint_sigma_mm(ctx.fitter, kmap, camera, kp, world, fit, ctx.noise)  # mirroring keeps it
+    flip = _FLIP if hand_side == "left" else np.ones(3)
+    joints = fit.joints * flip
+    vertices = fit.vertices * flip
+    errors = reprojection_error_px(kmap, camera, joints, evidence.keypoints_px)
+    box = evidence.box
+    excess = limit_excess(theta_to_angles(ctx.fitter.frames, fit.theta), ctx.fitter.limits)
+    height, width = image.shape[:2]
+    extras: dict[str, Any] = {
+        "keypoints_2d_px": evidence.keypoints_px,
+        "fitted_keypoints_2d_px": camera.project(kmap(joints)),
+        "joints_2d_px": camera.project(joints),
+        "world_keypoints_mm": world * flip - (world * flip).mean(axis=0),
+        "joint_sigma_mm": sigma,
+        "reprojection_error_px": float(errors.mean()),
+        "reprojection_error_px_at_256": float(errors.mean() * REFERENCE_BOX_PX / box),
+        "hand_box_px": box,
+        "right_score": evidence.right_score,
+        "palm_score": evidence.palm_score,
+        "camera": {
+            "fx": camera.fx,
+            "fy": camera.fy,
+            "cx": camera.cx,
+            "cy": camera.cy,
+            "width": width,
+            "height": height,
+            "focal_source": camera.focal_source,
+        },
+        "anatomy": {
+            "joint_limit_excess_deg_max": float(np.degrees(excess.max())),
+            "beta_over_sigma_max": float(np.max(np.abs(fit.beta) / ctx.fitter.beta_sigma)),
+        },
+        "fit_iterations": fit.iterations,
+        "contrast_stretched": evidence.contrast_stretched,
+    }
+    result = HandResult(
+        side=hand_side,
+        confidence=float(evidence.presence),
+        beta=fit.beta,
+        theta=fit.theta,
+        translation_mm=fit.trans,
+        joints=joints,
+        vertices=vertices,
+        frame="camera_mm",
+        mirror=MIRROR.copy() if hand_side == "left" else np.eye(4),
+        extras=extras,
+    )
+    if render:
+        # the mirrored mesh of a left hand has its winding reversed
+        labels, depth = rasterize(vertices, model.faces, ctx.face_values, camera, cull=-1 if hand_side == "left" else 1)
+        extras["label_image"] = labels
+        extras["inverse_depth_image"] = depth
+        extras["overlay"] = draw_overlay(image, [result], model, ctx, labels=labels)
+    return result
+
+
+def _anchors(model: PianoModel, result: HandResult, flip: np.ndarray, targets: dict, reject_fingers: tuple[str, ...]
+             ) -> dict[int, np.ndarray] | None:  # fmt: skip
+    """The joints a correction leaves alone, where they were (layer frame): those of the fingers neither dragged
+    nor rejected, and the carpal joint."""
+    if not targets:
+        return None
+    finger = np.array([model.finger_of_joint(j) for j in range(len(model.joint_names))])
+    moved = {int(finger[j]) for j in targets} | {FINGER_NAMES.index(f) + 1 for f in reject_fingers}
+    return {j: np.asarray(result.joints[j]) * flip for j in range(len(finger))
+            if j not in targets and (finger[j] not in moved or finger[j] == 0)}  # fmt: skip
+
+
+REFIT_MAX_ITER = 30  # a correction can move a finger far from where the first fit left it
+# The detector's keypoints of each finger (MediaPipe order: 0 the wrist, then four per finger, thumb first).
+FINGER_KEYPOINTS = {name: range(1 + 4 * k, 5 + 4 * k) for k, name in enumerate(FINGER_NAMES)}
+
+
+def refit(
+    image: np.ndarray,
+    result: HandResult,
+    models: RgbModels,
+    model: PianoModel,
+    *,
+    joints: dict[int, np.ndarray] | None = None,
+    reject_fingers: tuple[str, ...] = (),
+    context: RgbContext | None = None,
+    render: bool = True,
+) -> HandResult:
+    """``result`` (a hand of :func:`predict` on ``image``) fitted again to its own detector keypoints (kept in
+    its ``extras``) with a person's corrections: ``joints`` (joint index -> where it is, ``camera_mm``) held to
+    :data:`piano.keypoint_fit.JOINT_TARGET_SIGMA_MM` (the detector's keypoint at each is set aside, and the
+    joints of the other fingers are anchored where they were, :func:`_anchors`), and the keypoints of
+    ``reject_fingers`` (finger names,
+    :data:`piano.model.FINGER_NAMES`) ignored. Starts from the result's own parameters.
+
+    Raises:
+        InvalidInputError: ``bad_refit`` for an unknown finger or joint, or a result without keypoints.
+    """
+    e = result.extras
+    if "keypoints_2d_px" not in e or "camera" not in e:
+        raise InvalidInputError("this hand has no detector keypoints to refit to", code="bad_refit")
+    unknown = [f for f in reject_fingers if f not in FINGER_KEYPOINTS]
+    if unknown:
+        raise InvalidInputError(f"unknown finger(s) {unknown}; fingers are {list(FINGER_NAMES)}", code="bad_refit")
+    ctx = context or RgbContext(model)
+    camera = _camera_of(result)
+    flip = _FLIP if result.side == "left" else np.ones(3)
+    keypoints_px = np.asarray(e["keypoints_2d_px"], dtype=np.float64)
+    kp = camera.mirrored_pixels(keypoints_px) if result.side == "left" else keypoints_px
+    world = np.asarray(e["world_keypoints_mm"], dtype=np.float64) * flip
+    weights = np.ones(len(kp))
+    for finger in reject_fingers:
+        weights[list(FINGER_KEYPOINTS[finger])] = 0.0
+    targets = {int(j): np.asarray(p, dtype=np.float64) * flip for j, p in (joints or {}).items()}
+    # A joint placed by hand overrules the detector's keypoint there (the keypoint it weighs most in).
+    keypoint_of_joint = np.argmax(np.abs(models.keypoint_map.matrix), axis=0)
+    for j in targets:
+        weights[keypoint_of_joint[j]] = 0.0
+    fit = fit_keypoints(ctx.fitter, models.keypoint_map, camera, kp, world, np.asarray(result.theta),
+                        np.asarray(result.beta), ctx.noise, keypoint_weights=weights, max_iter=REFIT_MAX_ITER,
+                        trans=np.asarray(result.translation_mm), joint_targets=targets,
+                        joint_anchors=_anchors(model, result, flip, targets, reject_fingers))  # fmt: skip
+    evidence = _Evidence(keypoints_px, float(e["hand_box_px"]), float(e["right_score"]), float(e["palm_score"]),
+                         float(result.confidence), bool(e.get("contrast_stretched", False)))  # fmt: skip
+    return _hand_result(image, model, ctx, models.keypoint_map, camera, fit, kp, world, result.side, evidence, render)
 
 
 def label_image(results: list[HandResult], model: PianoModel, camera: Camera | None = None) -> np.ndarray:

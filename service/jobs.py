@@ -243,7 +243,10 @@ def compute_mri(
     slices: dict[int, bytes] = {}
     segs: dict[int, bytes] = {}
     srs: dict[int, bytes] = {}
+    extra: dict[str, bytes] = {}
     for i, hand in enumerate(hands):
+        if (bones := hand.extras.get("_bone_map")) is not None:
+            extra[results.bones_name(i)] = results.npz_bytes(**bones.arrays())
         label_volume = pipelines.mri_labels(hand, volume)
         labels[i] = Volume(label_volume, volume.affine).to_nifti_bytes(dtype=np.uint8)
         picked = preview.extract_slice(volume.data, label_volume, volume.spacing)
@@ -253,7 +256,6 @@ def compute_mri(
     timings["labels"] = _ms(t)
     progress("encoding", 0.9)
     info = volume_info(volume, decoded.source_format)
-    extra: dict[str, bytes] = {}
     if decoded.dicom_source is not None:
         extra[results.INPUT_VOLUME] = volume.to_nifti_bytes()
         info["volume_url"] = results.volume_url(result_id)
@@ -294,6 +296,7 @@ def compute_rgb(ctx: PipelineContext, result_id: str, path: Path, side: str, pro
     progress("decoding", 0.05)
     try:
         image = decode_image(path, ctx.settings)
+        photo = path.read_bytes()  # kept with the result: a refit draws its overlay on it
     finally:
         path.unlink(missing_ok=True)
     timings = {"decode": _ms(started)}
@@ -317,9 +320,103 @@ def compute_rgb(ctx: PipelineContext, result_id: str, path: Path, side: str, pro
         timings=timings,
         label_blobs=labels,
         overlay_blobs=overlays,
+        extra_blobs={results.INPUT_PHOTO: photo},
         started=started,
     )
 
 
-# What a worker process can run, by route: ``(ctx, result_id, *args, progress) -> Outcome``.
-PIPELINE_JOBS: dict[str, Callable[..., Outcome]] = {"mri": compute_mri, "rgb": compute_rgb}
+# -- refits -----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Refit:
+    """A person's corrections to one hand of a result: joint index -> position (the result's frame, mm) and
+    the fingers that sit on evidence not their own."""
+
+    source_id: str
+    hand: int
+    joints: dict[int, list[float]]
+    reject_fingers: tuple[str, ...]
+
+    def joints_array(self) -> dict[int, np.ndarray]:
+        return {j: np.asarray(p, dtype=np.float64) for j, p in self.joints.items()}
+
+    def record(self, model: PianoModel) -> dict[str, Any]:
+        """What the new result says it was made from (``refit_of``)."""
+        return {"id": self.source_id, "hand": self.hand, "reject_fingers": list(self.reject_fingers),
+                "joints": {model.joint_names[j]: p for j, p in self.joints.items()}}  # fmt: skip
+
+
+def hand_from_doc(doc: dict[str, Any], vertices: np.ndarray) -> HandResult:
+    """A hand of a stored result document back as a :class:`HandResult` (its vertices from the result's npz)."""
+    extras = {k: np.asarray(v) if isinstance(v, list) else v for k, v in (doc.get("extras") or {}).items()}
+    return HandResult(
+        side=doc["side"], confidence=float(doc["confidence"]), beta=np.asarray(doc["beta"], np.float64),
+        theta=np.asarray(doc["theta"], np.float64), translation_mm=np.asarray(doc["translation_mm"], np.float64),
+        joints=np.asarray([j["position_mm"] for j in doc["joints"]], np.float64),
+        vertices=np.asarray(vertices, np.float64), frame=doc["frame"], mirror=np.asarray(doc["mirror"], np.float64),
+        extras=extras,
+    )  # fmt: skip
+
+
+def refit_mri(ctx: PipelineContext, result_id: str, path: Path, hand_doc: dict, vertices: np.ndarray,
+              refit: Refit, input_info: dict, progress: Progress) -> Outcome:  # fmt: skip
+    """Fit one hand of an MRI result again to its stored bone map (``path``, removed once read) with a
+    person's corrections; its labels in the input's grid."""
+    from piano import mri
+    from piano.mri_bones import BoneMap
+
+    started = time.perf_counter()
+    try:
+        bones = BoneMap.from_arrays(results.load_npz(path.read_bytes()))
+    finally:
+        path.unlink(missing_ok=True)
+    pipelines = _pipelines(ctx)
+    progress("refit", 0.3)
+    t = time.perf_counter()
+    hand = pipelines.refit_mri(bones, hand_from_doc(hand_doc, vertices), refit.joints_array(), refit.reject_fingers)
+    timings = {"refit": _ms(t)}
+    shape, affine = tuple(input_info["shape"]), np.asarray(input_info["affine"], np.float64)
+    labels = mri.label_volume(ctx.require_model(), hand, shape, affine)
+    outcome = build_result(
+        ctx, result_id, "mri", [hand], input_info=input_info, timings=timings,
+        label_blobs={0: Volume(labels, affine).to_nifti_bytes(dtype=np.uint8)},
+        extra_blobs={results.bones_name(0): results.npz_bytes(**bones.arrays())}, started=started,
+    )  # fmt: skip
+    outcome.doc["refit_of"] = refit.record(ctx.require_model())
+    return outcome
+
+
+def refit_rgb(ctx: PipelineContext, result_id: str, path: Path, hand_doc: dict, vertices: np.ndarray,
+              refit: Refit, input_info: dict, progress: Progress) -> Outcome:  # fmt: skip
+    """Fit one hand of a photo result again to its detector keypoints with a person's corrections; its
+    overlay and labels drawn on the stored photo (``path``, removed once read)."""
+    started = time.perf_counter()
+    try:
+        image = decode_image(path, ctx.settings)
+        photo = path.read_bytes()
+    finally:
+        path.unlink(missing_ok=True)
+    pipelines = _pipelines(ctx)
+    progress("refit", 0.3)
+    t = time.perf_counter()
+    hand = pipelines.refit_rgb(image.rgb, hand_from_doc(hand_doc, vertices), refit.joints_array(),
+                               refit.reject_fingers)  # fmt: skip
+    timings = {"refit": _ms(t)}
+    labels = pipelines.rgb_labels_png(hand, image.rgb)
+    overlay = pipelines.rgb_overlay_raw(hand)
+    outcome = build_result(
+        ctx, result_id, "rgb", [hand], input_info=input_info, timings=timings,
+        label_blobs={0: labels} if labels is not None else {},
+        overlay_blobs={0: overlay} if overlay is not None else None,
+        extra_blobs={results.INPUT_PHOTO: photo}, started=started,
+    )  # fmt: skip
+    outcome.doc["refit_of"] = refit.record(ctx.require_model())
+    return outcome
+
+
+# What a worker process can run, by name (the route's own job has the route's name):
+# ``(ctx, result_id, *args, progress) -> Outcome``.
+PIPELINE_JOBS: dict[str, Callable[..., Outcome]] = {
+    "mri": compute_mri, "rgb": compute_rgb, "mri_refit": refit_mri, "rgb_refit": refit_rgb,
+}  # fmt: skip

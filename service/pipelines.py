@@ -131,11 +131,7 @@ class Pipelines:
         from piano import mri
 
         progress("inference", 0.3)
-        bone_fit = getattr(self._local, "mri_bone_fit", None)
-        if bone_fit is None:  # one per job thread, built once (layer tables, anatomical frames, vertex subsets)
-            from piano.mri_bones import BoneFit
-
-            bone_fit = self._local.mri_bone_fit = BoneFit(self.model)
+        bone_fit = self._bone_fit()
         return mri.predict(
             volume,
             self._mri_encoder,
@@ -146,6 +142,24 @@ class Pipelines:
             bonenet=self._mri_bonenet,
             bone_fit=bone_fit,
         )
+
+    def _bone_fit(self):
+        """One bone fit per job thread, built once (layer tables, anatomical frames, vertex subsets)."""
+        bone_fit = getattr(self._local, "mri_bone_fit", None)
+        if bone_fit is None:
+            from piano.mri_bones import BoneFit
+
+            bone_fit = self._local.mri_bone_fit = BoneFit(self.model)
+        return bone_fit
+
+    def refit_mri(self, bones, hand: HandResult, joints: dict, reject_fingers: tuple[str, ...]) -> HandResult:
+        """``hand`` fitted again to its bone map with a person's corrections (:func:`piano.mri.refit`)."""
+        if self._mri_encoder is None:
+            raise model_unavailable(self.errors.get("mri", "the MRI pipeline is not available"))
+        from piano import mri
+
+        return mri.refit(bones, hand, self.model, joints=joints, reject_fingers=reject_fingers,
+                         bone_fit=self._bone_fit())  # fmt: skip
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:
         """The hand's bones as a uint8 label volume in the input's own grid."""
@@ -203,6 +217,16 @@ class Pipelines:
 
         progress("inference", 0.2)
         return rgb.predict(rgb_image, self._rgb_models, self.model, exif=exif, context=self._rgb_context(), side=side)
+
+    def refit_rgb(self, rgb_image: np.ndarray, hand: HandResult, joints: dict, reject_fingers: tuple[str, ...]
+                  ) -> HandResult:  # fmt: skip
+        """``hand`` fitted again to its keypoints with a person's corrections (:func:`piano.rgb.refit`)."""
+        if self._rgb_models is None:
+            raise model_unavailable(self.errors.get("rgb", "the photo pipeline is not available"))
+        from piano import rgb
+
+        return rgb.refit(rgb_image, hand, self._rgb_models, self.model, joints=joints, reject_fingers=reject_fingers,
+                         context=self._rgb_context())  # fmt: skip
 
     def rgb_overlay_raw(self, hand: HandResult) -> bytes | None:
         """The photo with this hand's bones drawn over it as a raw ``.npy`` (PNG-encoded on first GET: encoding

@@ -23,6 +23,7 @@ RESULT_JSON = "result.json"
 ERROR_JSON = "error.json"
 # DICOM input decoded to NIfTI, so that web viewers can show the slices they cannot decode themselves.
 INPUT_VOLUME = "input.nii.gz"
+INPUT_PHOTO = "input_photo"  # the photo as uploaded: what a refit draws its overlay on
 
 
 def hand_npz_name(index: int) -> str:
@@ -49,6 +50,11 @@ def slice_name(index: int) -> str:
 
 def seg_name(index: int) -> str:
     return f"hand{index}_seg.dcm"
+
+
+def bones_name(index: int) -> str:
+    """The bone map a hand of an MRI result was fitted to (what a refit fits to again; bit-packed, tens of kB)."""
+    return f"hand{index}_bones.npz"
 
 
 def seg_nrrd_name(index: int) -> str:

@@ -22,10 +22,10 @@ from service.batcher import QueueFullError
 from service.errors import ServiceError, as_service_error, error_body
 from service.layer import layer_inputs
 from service.runtime.admission import Ticket
-from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, ResultDoc
+from service.schemas import ErrorBody, Health, JobStatus, LayerBatch, LayerRequest, Ready, RefitRequest, ResultDoc
 from service.state import ROUTES, Job, ServiceState
 from service.store import JOB_MARKER, StoreFullError, new_result_id, valid_id
-from service.uploads import Upload, receive_upload
+from service.uploads import Upload, receive_upload, spool_bytes
 
 log = logging.getLogger("piano_serve")
 
@@ -246,9 +246,10 @@ def _job_done(state: ServiceState, task: asyncio.Task) -> None:
         log.error("unexpected %s in an asynchronous job", type(exc).__name__, exc_info=exc)
 
 
-async def _pipeline(state: ServiceState, route: str, job: Job, args: tuple) -> bytes:
-    """The route's pipeline on ``args`` where it runs (a worker process), then the outcome into the store."""
-    outcome = await asyncio.wrap_future(state.run_pipeline(route, job, args))
+async def _pipeline(state: ServiceState, route: str, job: Job, args: tuple, name: str | None = None) -> bytes:
+    """The route's pipeline (or its job ``name``) on ``args`` where it runs (a worker process), then the outcome
+    into the store."""
+    outcome = await asyncio.wrap_future(state.run_pipeline(route, job, args, name))
     return await asyncio.get_running_loop().run_in_executor(
         state.executor, jobs.save_result, state.store, outcome, state.models_info()
     )
@@ -384,6 +385,68 @@ async def post_rgb(
     return await _run_job(
         state, "rgb", ticket, lambda job: _pipeline(state, "rgb", job, args), run_async, upload.cleanup
     )
+
+
+@v1_router.post(
+    "/results/{result_id}/refit",
+    tags=["inference"],
+    response_model=ResultDoc,
+    responses={**_ERRORS, 202: {"model": JobStatus}},
+    summary="Fit one hand again with a person's corrections (dragged joints, rejected fingers): a new result",
+)
+async def post_refit(
+    request: Request,
+    result_id: str,
+    body: Annotated[RefitRequest, Body()],
+    run_async: Annotated[bool, Query(alias="async")] = False,
+) -> Response:
+    """The hand ``hand`` of result ``result_id`` fitted again to the same evidence (an MRI result's bone map,
+    a photo's detector keypoints) with ``joints`` held where a person put them and the ``reject_fingers`` freed
+    from the evidence they sat on. Answers a new result (``refit_of`` names the source); the source stays."""
+    state = get_state(request)
+    if not valid_id(result_id) or state.job(result_id) is not None:
+        raise _not_found()
+    model = state.require_model()
+    refit, hand_doc, evidence, vertices, info, kind = await asyncio.get_running_loop().run_in_executor(
+        state.executor, _refit_inputs, state, model, result_id, body
+    )
+    state.require_route(kind)
+    ticket = state.admission[kind].admit()
+    try:
+        path = await asyncio.to_thread(spool_bytes, state.settings, evidence)
+    except BaseException:
+        ticket.release()
+        raise
+    args = (path, hand_doc, vertices, refit, info)
+    return await _run_job(
+        state, kind, ticket, lambda job: _pipeline(state, kind, job, args, f"{kind}_refit"), run_async,
+        lambda: path.unlink(missing_ok=True),
+    )  # fmt: skip
+
+
+def _refit_inputs(state: ServiceState, model: Any, result_id: str, body: RefitRequest) -> tuple:
+    """What a refit job needs from the stored result, checked: 404/422 before any admission."""
+    doc = _result_doc(state, result_id)
+    kind = doc.get("kind")
+    if kind not in ("mri", "rgb"):
+        raise ServiceError(422, "refit_not_available", f"a {kind} result has no image evidence to fit again to")
+    if body.hand >= len(doc["hands"]):
+        raise ServiceError(404, "not_found", f"the result has no hand {body.hand}")
+    names = list(model.joint_names)
+    unknown = sorted(set(body.joints) - set(names))
+    if unknown:
+        raise ServiceError(422, "bad_refit", f"unknown joint(s) {unknown}; joints are {names}")
+    if not body.joints and not body.reject_fingers:
+        raise ServiceError(422, "bad_refit", "nothing to correct: give joints and/or reject_fingers")
+    evidence = state.store.get(result_id, results.bones_name(body.hand) if kind == "mri" else results.INPUT_PHOTO)
+    if evidence is None:
+        raise ServiceError(422, "refit_not_available",
+                           "this result kept no evidence to fit again to (no bone map or photo: made without a"
+                           " bone net, or before the service kept them)")  # fmt: skip
+    vertices = results.load_npz(_artifact(state, result_id, results.hand_npz_name(body.hand), None))["vertices"]
+    refit = jobs.Refit(result_id, body.hand, {names.index(n): list(p) for n, p in body.joints.items()},
+                       tuple(body.reject_fingers))  # fmt: skip
+    return refit, doc["hands"][body.hand], evidence, vertices, doc["input"], kind
 
 
 # -- results -------------------------------------------------------------------------------------------------

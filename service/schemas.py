@@ -131,6 +131,25 @@ class LayerBatch(BaseModel):
 LayerRequest = LayerHand | LayerBatch
 
 
+FingerName = Literal["thumb", "index", "middle", "ring", "little"]
+Position = Annotated[list[MmValue], Field(min_length=3, max_length=3)]
+
+
+class RefitRequest(BaseModel):
+    """A person's corrections to one hand of a result, for POST /v1/results/{id}/refit."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hand: int = Field(0, ge=0, le=63, description="which hand of the result (0 = first)")
+    joints: dict[str, Position] = Field(
+        default_factory=dict, max_length=25,
+        description="joint name -> where it is (mm, in the result's frame: world_ras_mm for MRI, camera_mm for photos)",
+    )  # fmt: skip
+    reject_fingers: list[FingerName] = Field(
+        default_factory=list, max_length=5, description="fingers fitted to evidence not their own ('not this one')"
+    )
+
+
 class Health(BaseModel):
     status: str
 

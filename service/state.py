@@ -196,16 +196,18 @@ class ServiceState:
         if route != "layer" and route in self.load_errors:
             raise model_unavailable(self.load_errors[route])
 
-    def run_pipeline(self, route: str, job: Job, args: tuple) -> Future:
-        """Start ``route``'s job on ``args`` (the input file's path first); a future of its
-        :class:`service.jobs.Outcome`. Process mode: in a worker; thread mode: in the job thread pool."""
+    def run_pipeline(self, route: str, job: Job, args: tuple, name: str | None = None) -> Future:
+        """Start the job ``name`` (:data:`service.jobs.PIPELINE_JOBS`; default: the route's own) on ``args`` (the
+        input file's path first) where ``route``'s pipeline runs; a future of its :class:`service.jobs.Outcome`.
+        Process mode: in one of the route's workers; thread mode: in the job thread pool."""
+        name = name or route
         pool = self.pools.get(route)
         if pool is not None:
-            return pool.submit(job.id, args, job.update)
+            return pool.submit(job.id, (name, *args), job.update)
         from service.jobs import PIPELINE_JOBS
 
         assert self.job_pool is not None, "start() first"
-        return self.job_pool.submit(PIPELINE_JOBS[route], self, job.id, *args, job.update)
+        return self.job_pool.submit(PIPELINE_JOBS[name], self, job.id, *args, job.update)
 
     def require_model(self) -> PianoModel:
         if self.model is None:

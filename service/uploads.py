@@ -56,6 +56,16 @@ class Upload:
             self.lock = None
 
 
+def spool_bytes(settings: Settings, data: bytes) -> Path:
+    """``data`` in a file of the upload folder (named as uploads are, so a crash's leftovers are swept alike),
+    for a job that takes its input by path; the caller removes it."""
+    settings.upload_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=settings.upload_dir, prefix=UPLOAD_PREFIX, suffix=UPLOAD_SUFFIX,
+                                     delete=False) as out:  # fmt: skip
+        out.write(data)
+    return Path(out.name)
+
+
 def sweep_orphan_uploads(upload_dir: Path) -> int:
     """Remove spooled uploads that no live process holds (left by a crash); returns how many went."""
     removed = 0

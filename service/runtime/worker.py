@@ -1,8 +1,9 @@
 """The pipeline worker process: loads one route's models and runs that route's jobs, one at a time.
 
 Started by :class:`service.runtime.workers.WorkerPool` (``spawn``: a fresh interpreter, no state shared with
-the API process). It gets jobs as ``(result_id, args)`` over its pipe, where ``args`` name the input by file
-path (uploads are on disk already; a scan is never pickled), and answers ``progress``, then ``done`` with the
+the API process). It gets jobs as ``(result_id, (job name, *args))`` over its pipe (the job one of
+:data:`service.jobs.PIPELINE_JOBS`: the route's own, or its refit), where ``args`` name the input by file path
+(uploads are on disk already; a scan is never pickled), and answers ``progress``, then ``done`` with the
 :class:`service.jobs.Outcome` or ``failed`` with the HTTP error, mapped here by the one mapping
 (:func:`service.errors.as_service_error`). Its own onnxruntime sessions sit behind its own dynamic batchers.
 It exits when the pipe closes (the API process went away) or on a ``None`` message.
@@ -110,8 +111,8 @@ def worker_main(conn: Connection, settings: Settings, route: str, name: str) -> 
                 return
             if message is None:
                 return
-            result_id, args = message
-            send(("done", result_id, _run(PIPELINE_JOBS[route], context, result_id, args, send)))
+            result_id, (name, *args) = message
+            send(("done", result_id, _run(PIPELINE_JOBS[name], context, result_id, tuple(args), send)))
     finally:
         context.close()
 

@@ -384,5 +384,15 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     sigma = np.asarray(record["joint_sigma_mm"])
     assert sigma.shape == (25, 3) and sigma.max() <= mri.JOINT_SIGMA_MM[1] and sigma.min() > 0
     np.testing.assert_allclose(before.extras["joint_sigma_mm"], mri.ENCODER_JOINT_SIGMA_MM)
+    # A person drags the index fingertip 8 mm: the refit on the same bone map holds it there, the rest stays.
+    tip = model.joint_names.index("dis2_end")
+    target = result.joints[tip] + np.array([0.0, 6.0, -5.0])
+    again = mri.refit(result.extras["_bone_map"], result, model, joints={tip: target})
+    assert np.linalg.norm(again.joints[tip] - target) < 2.0
+    thumb = [j for j in range(25) if model.finger_of_joint(j) == 1]
+    assert np.abs(again.joints[thumb] - result.joints[thumb]).max() < 2.0
+    assert again.side == result.side and again.extras["refinement"] == "bones"
+    with pytest.raises(InvalidInputError, match="unknown finger"):
+        mri.refit(result.extras["_bone_map"], result, model, reject_fingers=("toe",))
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)

@@ -221,3 +221,23 @@ def test_tiles_cover_the_photo_with_overlap():
         assert covered.all()
         (_, x0, _, w0), (_, x1, _, _) = grid[0], grid[1]
         assert x0 + w0 - x1 >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
+
+
+def test_refit_holds_a_dragged_joint_and_keeps_the_rest(models, model, context):
+    """A person drags the index fingertip 12 mm: the refit puts it within 2 mm of the drop and keeps the hand
+    on the photo; rejecting the thumb frees it from its keypoints."""
+    image, exif = _photo("photo3.jpg")
+    (hand,) = rgb.predict(image, models, model, exif=exif, context=context)[:1]
+    tip = model.joint_names.index("dis2_end")
+    target = hand.joints[tip] + np.array([12.0, -6.0, 0.0])
+    again = rgb.refit(image, hand, models, model, joints={tip: target}, context=context)
+    assert np.linalg.norm(again.joints[tip] - target) < 2.0
+    others = [j for j, name in enumerate(model.joint_names) if not name.endswith("2") and "2_" not in name]
+    assert np.median(np.linalg.norm(again.joints[others] - hand.joints[others], axis=1)) < 3.0
+    _check_hand(again, image, model)
+    unchanged = rgb.refit(image, hand, models, model, context=context)  # no correction: the same hand
+    assert np.abs(unchanged.joints - hand.joints).max() < 1.0
+    freed = rgb.refit(image, hand, models, model, reject_fingers=("thumb",), context=context)
+    assert freed.extras["reprojection_error_px"] >= 0
+    with pytest.raises(InvalidInputError, match="unknown finger"):
+        rgb.refit(image, hand, models, model, reject_fingers=("toe",), context=context)

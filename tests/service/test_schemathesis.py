@@ -19,6 +19,7 @@ OPERATIONS = [
     ("POST", "/v1/rgb"),
     ("GET", "/v1/results/{result_id}"),
     ("DELETE", "/v1/results/{result_id}"),
+    ("POST", "/v1/results/{result_id}/refit"),
     ("GET", "/v1/results/{result_id}/mesh.glb"),
     ("GET", "/v1/results/{result_id}/mesh.obj"),
     ("GET", "/v1/results/{result_id}/bones.stl.zip"),

@@ -264,6 +264,35 @@ def test_two_hand_photo_shows_each_hand_through_the_picker(server, readiness, pa
     assert page.errors == []
 
 
+def test_dragging_a_joint_refits_the_hand(server, readiness, page):
+    """Drag the index fingertip in the 3D view: the page posts a refit, shows the new result, and the
+    fingertip lands within 2 mm of where it was dropped."""
+    if "rgb_detector" not in readiness["models"]:
+        pytest.fail(f"the photo pipeline is not loaded: {readiness['models']['unavailable'].get('rgb')}")
+    first = _run_upload(page, server.url, PHOTOS / "photo3.jpg", "web_refit_before")
+    page.check("#edit-joints")
+    page.locator("#canvas3d").scroll_into_view_if_needed()
+    x, y = page.evaluate("window.pianoViewer.view.screenOfJoint('dis2_end')")
+    page.mouse.move(x, y)
+    page.mouse.down()
+    page.mouse.move(x + 25, y + 10, steps=5)
+    page.mouse.up()
+    page.wait_for_function(f"document.body.dataset.result && document.body.dataset.result !== '{first}'",
+                           timeout=60_000)  # fmt: skip
+    page.wait_for_function("document.body.dataset.hand === '0'", timeout=60_000)
+    page.wait_for_timeout(600)
+    page.screenshot(path=str(SHOTS / "web_refit_after.png"), full_page=True)
+    dropped = np.array(page.evaluate("window.pianoViewer.lastDrop()")["dis2_end"])
+    doc = httpx.get(f"{server.url}/v1/results/{page.evaluate('document.body.dataset.result')}", timeout=30).json()
+    assert doc["refit_of"]["id"] == first
+    tip = next(j for j in doc["hands"][0]["joints"] if j["name"] == "dis2_end")
+    before = httpx.get(f"{server.url}/v1/results/{first}", timeout=30).json()
+    old_tip = next(j for j in before["hands"][0]["joints"] if j["name"] == "dis2_end")
+    assert np.linalg.norm(dropped - np.array(old_tip["position_mm"])) > 3.0  # the drag moved it
+    assert np.linalg.norm(np.array(tip["position_mm"]) - dropped) < 2.0
+    assert "Refit done" in page.inner_text("#status") and page.errors == []
+
+
 def test_dicom_zip_upload_shows_slices_from_the_service(server, readiness, page, mri_file, tmp_path):
     if "mri_encoder" not in readiness["models"]:
         pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")

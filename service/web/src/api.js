@@ -63,3 +63,14 @@ export async function fetchBytes(url, apiKey = "") {
   if (!response.ok) throw new Error(await errorMessage(response));
   return new Uint8Array(await response.arrayBuffer());
 }
+
+/** POST a refit of hand ``hand`` of result ``id`` (``joints``: name -> mm; ``rejectFingers``); the new result. */
+export async function refitResult(id, { hand = 0, joints = {}, rejectFingers = [] }, apiKey = "") {
+  const response = await fetch(`${apiBase()}/v1/results/${id}/refit`, {
+    method: "POST",
+    headers: { ...headers(apiKey), "Content-Type": "application/json" },
+    body: JSON.stringify({ hand, joints, reject_fingers: rejectFingers }),
+  });
+  if (!response.ok) throw new Error(await errorMessage(response));
+  return response.json();
+}

@@ -1,6 +1,6 @@
 // The piano-serve web page: pick or drop an input, run it through the async API with progress, then show
 // the bones in 3D, the slices with labels (MRI) or the overlay (photo), and offer the downloads.
-import { absolute, fetchBytes, kindOf, runInference } from "./api.js";
+import { absolute, fetchBytes, kindOf, refitResult, runInference } from "./api.js";
 import { BONES, FINGERS, fingerOf } from "./bones.js";
 import { readNifti } from "./nifti.js";
 import { BoneView } from "./scene.js";
@@ -22,6 +22,33 @@ const view = new BoneView($("canvas3d"), {
   tooltip: $("tooltip"),
   labelLayer: $("joint-labels"),
   onPick: (mm) => slices.setCursorWorld(mm),
+  onJointMoved: (name, mm) => refit({ joints: { [name]: mm } }, `${name} moved`),
+});
+
+// A person's corrections: a dragged joint, or a finger that sits on the wrong evidence. The service fits the
+// hand again to the same evidence and answers a new result (the old one stays); the page shows it.
+let lastDrop = null;
+async function refit(corrections, what) {
+  if (!current) return;
+  const index = Number($("hand-pick").value || 0);
+  lastDrop = corrections.joints ? { ...corrections.joints } : null;
+  try {
+    setProgress(0.5, `Refitting (${what}) …`);
+    const doc = await refitResult(current.doc.id, { hand: index, ...corrections }, current.apiKey);
+    current = { ...current, doc };
+    buildPicker(doc);
+    await showHand(0);
+    document.body.dataset.result = doc.id;
+    setProgress(1, `Refit done (${what}): result ${doc.id}, from ${doc.refit_of.id}`);
+  } catch (err) {
+    setProgress(0, `Error: ${err.message}`, true);
+    if (current) await showHand(index); // put the dragged marker back where the fit has it
+  }
+}
+$("edit-joints").addEventListener("change", (e) => view.setEditing(e.target.checked));
+$("reject-finger").addEventListener("click", () => {
+  const finger = $("reject-which").value;
+  refit({ rejectFingers: [finger] }, `${finger} finger set aside`);
 });
 const slices = new SliceView([0, 1, 2].map((a) => $(`slice-${a}`)), [0, 1, 2].map((a) => $(`idx-${a}`)), {
   markers: [0, 1, 2].map((a) => $(`markers-${a}`)),
@@ -285,5 +312,5 @@ drop.addEventListener("drop", (e) => {
 });
 $("key-form").addEventListener("submit", (e) => e.preventDefault());
 // For tests and for people poking around in the console.
-window.pianoViewer = { view, slices };
+window.pianoViewer = { view, slices, lastDrop: () => lastDrop };
 document.querySelectorAll("[data-api-link]").forEach((a) => { a.href = absolute(a.dataset.apiLink); });

@@ -7,11 +7,14 @@ import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
 import { BONES, FINGERS, JOINT_PREFIX, fingerOf } from "./bones.js";
 
 export class BoneView {
-  constructor(canvas, { tooltip, labelLayer, onPick }) {
+  constructor(canvas, { tooltip, labelLayer, onPick, onJointMoved }) {
     this.canvas = canvas;
     this.tooltip = tooltip;
     this.labelLayer = labelLayer;
     this.onPick = onPick;
+    this.onJointMoved = onJointMoved;
+    this.editing = false; // joints can be dragged (in the plane through the joint facing the viewer)
+    this.drag = null;
     this.renderer = new THREE.WebGLRenderer({ canvas, antialias: true, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     this.scene = new THREE.Scene();
@@ -34,7 +37,9 @@ export class BoneView {
     this.raycaster = new THREE.Raycaster();
     this.showNames = false;
     this.labels = [];
-    canvas.addEventListener("pointermove", (e) => this.hover(e));
+    canvas.addEventListener("pointerdown", (e) => this.startDrag(e));
+    canvas.addEventListener("pointermove", (e) => (this.drag ? this.moveDrag(e) : this.hover(e)));
+    canvas.addEventListener("pointerup", (e) => this.endDrag(e));
     canvas.addEventListener("pointerleave", () => { this.tooltip.hidden = true; });
     canvas.addEventListener("dblclick", (e) => this.pick(e));
     new ResizeObserver(() => this.resize()).observe(canvas);
@@ -142,6 +147,44 @@ export class BoneView {
     this.tooltip.style.left = `${event.clientX - r.left + 12}px`;
     this.tooltip.style.top = `${event.clientY - r.top + 12}px`;
     this.tooltip.hidden = false;
+  }
+
+  setEditing(on) { this.editing = on; }
+
+  /** The page position (client px) of a joint marker, or null: for tests and tools. */
+  screenOfJoint(name) {
+    const marker = this.jointMarkers.children.find((m) => m.name === name);
+    if (!marker) return null;
+    const p = marker.position.clone().project(this.camera);
+    const r = this.canvas.getBoundingClientRect();
+    return [r.left + ((p.x + 1) / 2) * r.width, r.top + ((1 - p.y) / 2) * r.height];
+  }
+
+  startDrag(event) {
+    if (!this.editing || event.button !== 0 || !this.jointMarkers.visible) return;
+    const hit = this.intersect(event);
+    if (!hit || hit.object.parent !== this.jointMarkers) return;
+    const normal = this.camera.getWorldDirection(new THREE.Vector3());
+    this.drag = { marker: hit.object, plane: new THREE.Plane().setFromNormalAndCoplanarPoint(normal, hit.object.position) };
+    this.controls.enabled = false;
+    this.canvas.setPointerCapture(event.pointerId);
+    event.preventDefault();
+  }
+
+  moveDrag(event) {
+    const r = this.canvas.getBoundingClientRect();
+    const ndc = new THREE.Vector2(((event.clientX - r.left) / r.width) * 2 - 1, -((event.clientY - r.top) / r.height) * 2 + 1);
+    this.raycaster.setFromCamera(ndc, this.camera);
+    const point = this.raycaster.ray.intersectPlane(this.drag.plane, new THREE.Vector3());
+    if (point) this.drag.marker.position.copy(point);
+  }
+
+  endDrag() {
+    if (!this.drag) return;
+    const { marker } = this.drag;
+    this.drag = null;
+    this.controls.enabled = true;
+    this.onJointMoved?.(marker.name, marker.position.toArray().map((v) => v * 1000));
   }
 
   pick(event) {
