@@ -3,11 +3,13 @@
 #
 #   docker build -f docker/Dockerfile -t piano-serve .
 #   docker run --rm -p 8000:8000 -v /path/to/piano_model:/models:ro piano-serve
+#   docker run --rm -p 8000:8000 -v piano-data:/var/lib/piano -e PIANO_FETCH_MODEL=1 piano-serve   # or fetch it
 #   curl http://127.0.0.1:8000/readyz
 #
 # The official PIANO model file (PIANO_RIGHT_dict.pkl, from https://github.com/reyuwei/PIANO_model) is not
-# redistributable: it is mounted at run time (PIANO_MODEL, default /models/PIANO_RIGHT_dict.pkl), never copied
-# into the image, so the image can be pushed. The layer runs on its numpy backend (the ONNX layer would embed
+# redistributable: it is mounted at run time (PIANO_MODEL, default /models/PIANO_RIGHT_dict.pkl) or, with
+# PIANO_FETCH_MODEL=1, downloaded at first start into the volume (docker/entrypoint.sh); never copied into the
+# image, so the image can be pushed. The layer runs on its numpy backend (the ONNX layer would embed
 # the model's template and needs torch to export; both backends give the same numbers, tests/service/
 # test_layer_backends.py). Stage 1 (builder) converts the third-party MediaPipe hand models to ONNX (no torch)
 # and builds the wheel; stage 2 installs the runtime dependencies and copies the committed trained models.
@@ -31,8 +33,10 @@ RUN pip install /wheels/*.whl && rm -rf /wheels \
  && python -c "import service.app, sys; sys.exit('torch' in sys.modules)"
 COPY --from=builder /src/artifacts/rgb /app/artifacts/rgb
 COPY --from=builder /src/models /app/models
+COPY docker/entrypoint.sh /usr/local/bin/piano-entrypoint
 RUN mkdir -p /var/lib/piano /models && chown piano /var/lib/piano
 ENV PIANO_MODEL=/models/PIANO_RIGHT_dict.pkl \
+    XDG_CACHE_HOME=/var/lib/piano/cache \
     PIANO_SERVE_HOST=0.0.0.0 \
     PIANO_SERVE_PORT=8000 \
     PIANO_SERVE_LAYER_BACKEND=numpy \
@@ -49,4 +53,5 @@ VOLUME ["/var/lib/piano"]
 # Ready, not only alive: every route's models loaded and its queue taking work (503 otherwise).
 HEALTHCHECK --interval=30s --timeout=5s --start-period=120s \
   CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"
+ENTRYPOINT ["piano-entrypoint"]
 CMD ["piano-serve"]

@@ -8,6 +8,7 @@ the stage's HEALTHCHECK command passes. The compose file is checked against the 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -75,15 +76,25 @@ def test_runtime_stage_in_a_clean_venv(tmp_path):
     subprocess.run([python, "-m", "pip", "install", "-q", *wheels.glob("*.whl")], check=True)
     check = shlex.split(runs[0].split("&&")[-1])
     subprocess.run([python, *check[1:]], check=True, cwd=tmp_path)  # the stage's own check: no torch
-    mapped = {"/app/": f"{ROOT}/", "/var/lib/piano/": f"{tmp_path}/var/", "/models/PIANO_RIGHT_dict.pkl": model}
+    mapped = {"/app/": f"{ROOT}/", "/var/lib/piano": f"{tmp_path}/var"}
     env = dict(os.environ)
     for key, value in _env("runtime").items():
         for prefix, here in mapped.items():
             value = value.replace(prefix, here)
         env[key] = value
     env["PIANO_SERVE_HOST"], env["PIANO_SERVE_PORT"] = "127.0.0.1", "18431"
+    env["PATH"] = f"{venv / 'bin'}:{env['PATH']}"
+    # Nothing mounted at /models: the entry point takes the copy in the volume's cache (as PIANO_FETCH_MODEL=1
+    # leaves it there; here a link to the test's model file, no network).
+    assert env["PIANO_MODEL"] == "/models/PIANO_RIGHT_dict.pkl" and not Path(env["PIANO_MODEL"]).exists()
+    cached = Path(env["XDG_CACHE_HOME"]) / "piano" / "PIANO_RIGHT_dict.pkl"
+    cached.parent.mkdir(parents=True)
+    cached.symlink_to(model)
+    entrypoint = next(json.loads(a) for w, a in _instructions("runtime") if w == "ENTRYPOINT")
+    assert entrypoint == ["piano-entrypoint"]
     log = (tmp_path / "serve.log").open("wb")
-    server = subprocess.Popen([venv / "bin" / "piano-serve"], env=env, cwd=tmp_path, stdout=log, stderr=log)
+    server = subprocess.Popen(["sh", ROOT / "docker" / "entrypoint.sh", "piano-serve"], env=env, cwd=tmp_path,
+                              stdout=log, stderr=log)  # fmt: skip
     health = next(a for w, a in _instructions("runtime") if w == "HEALTHCHECK").split(" CMD ", 1)[1]
     probe = shlex.split(health.replace("127.0.0.1:8000", "127.0.0.1:18431"))
     try:
@@ -117,3 +128,10 @@ def test_compose_sets_only_real_settings(monkeypatch):
     pacs = PacsSettings(_env_file=None)  # read as the bridge reads them
     assert pacs.dicomweb_url.startswith("http://orthanc:8042") and pacs.service_url == "http://piano-serve:8000"
     assert any(v.endswith(":/models:ro") for v in services["piano-serve"]["volumes"])  # the model file, mounted
+
+
+def test_entrypoint_says_what_to_do_without_a_model(tmp_path):
+    env = {"PATH": os.environ["PATH"], "PIANO_MODEL": str(tmp_path / "none.pkl"), "XDG_CACHE_HOME": str(tmp_path)}
+    done = subprocess.run(["sh", ROOT / "docker" / "entrypoint.sh", "true"], env=env, capture_output=True, text=True)
+    assert done.returncode == 2
+    assert "/models" in done.stderr and "PIANO_FETCH_MODEL=1" in done.stderr and "reyuwei/PIANO_model" in done.stderr
