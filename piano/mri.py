@@ -358,11 +358,12 @@ def fit_to_joints(pred: CropPrediction, fitter: Fitter, max_iter: int = 25) -> C
     return CropPrediction(fit.theta, fit.beta, fit.trans, pred.p_hand, pred.p_right, target, rms)
 
 
-def hand_confidence(pred: CropPrediction) -> float:
-    """Encoder's "hand present" probability times its skeleton's plausibility (:data:`FIT_RMS_PLAUSIBLE_MM`)."""
+def hand_confidence(pred: CropPrediction, trust: MriTrust | None = None) -> float:
+    """Encoder's "hand present" probability times its skeleton's plausibility
+    (:attr:`MriTrust.fit_rms_plausible_mm`)."""
     if pred.fit_rms is None:
         return pred.p_hand
-    lo, hi = FIT_RMS_PLAUSIBLE_MM
+    lo, hi = (trust or MriTrust()).fit_rms_plausible_mm
     plausible = float(np.clip((hi - pred.fit_rms) / (hi - lo), 0.0, 1.0))
     return pred.p_hand * plausible
 
@@ -395,6 +396,7 @@ def predict(
     refine: bool = True,
     bonenet: Infer | None = None,
     bone_fit: BoneFit | None = None,
+    trust: MriTrust | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -415,6 +417,7 @@ def predict(
         bonenet: the bone net (``{"volume": [1,1,X,Y,Z]} -> logits``, see :func:`bone_map`). With it, the
             estimate is finally fitted to the image's bones on a 2 mm grid (:mod:`piano.mri_bones`).
         bone_fit: a prebuilt :class:`piano.mri_bones.BoneFit` for ``bonenet``.
+        trust: the calibrated limits (:class:`MriTrust`; default: the committed models').
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
@@ -436,8 +439,9 @@ def predict(
     location = find_hand(coarse)
     crop, affine = encoder_input(coarse, location.center)
     mirrored, first, other = _run(encoder, crop, side, fitter if refine else None)
-    confidence = hand_confidence(first)
-    if confidence < _MIN_CONFIDENCE:
+    trust = trust or MriTrust()
+    confidence = hand_confidence(first, trust)
+    if confidence < trust.min_confidence:
         raise NoHandFoundError(
             f"no hand found (confidence {confidence:.2f}: encoder {first.p_hand:.2f}, skeleton fit "
             f"{first.fit_rms if first.fit_rms is not None else float('nan'):.1f} mm)",
@@ -449,17 +453,17 @@ def predict(
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
         bones = bone_map(bonenet, volume, est.world_vertices, model)
-        est = _bone_refined(est, bones, bone_fit, layer)
+        est = _bone_refined(est, bones, bone_fit, layer, trust)
         kept_bones = bones
-        if est.surface_mm > SIDE_CHECK_SURFACE_MM and other is not None:
+        if est.surface_mm > trust.side_check_surface_mm and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
             # is trusted and better. Both estimates cover the same tissue, so the bone map is usually reused.
             alt = _estimate(other, not mirrored, *args)
             if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
                 bones = bone_map(bonenet, volume, alt.world_vertices, model)
-            alt = _bone_refined(alt, bones, bone_fit, layer)
-            trusted = alt.refinement == "bones" and hand_confidence(alt.pred) >= _MIN_CONFIDENCE
+            alt = _bone_refined(alt, bones, bone_fit, layer, trust)
+            trusted = alt.refinement == "bones" and hand_confidence(alt.pred, trust) >= trust.min_confidence
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source, kept_bones = alt, "bone_fit", bones
         est = dataclasses.replace(est, bone_quality={**est.bone_quality, "_bone_map": kept_bones})
@@ -467,7 +471,7 @@ def predict(
     return [
         HandResult(
             side="left" if est.mirrored else "right",
-            confidence=hand_confidence(pred),
+            confidence=hand_confidence(pred, trust),
             beta=est.beta,
             theta=est.theta,
             translation_mm=est.trans,
@@ -481,7 +485,7 @@ def predict(
                 "foreground_ml": location.volume_ml,
                 "refinement": est.refinement,
                 "side_source": side_source,
-                "joint_sigma_mm": np.full((N_JOINTS, 3), ENCODER_JOINT_SIGMA_MM),  # replaced by a bone fit's
+                "joint_sigma_mm": np.full((N_JOINTS, 3), trust.encoder_joint_sigma_mm),  # replaced by a bone fit's
                 **est.bone_quality,
             },
         )
@@ -537,18 +541,16 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
 
 
-def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano) -> _Estimate:
+def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano, trust: MriTrust) -> _Estimate:
     """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri_bones`); the fit replaces it only if
-    trusted (:data:`BONE_SURFACE_MAX_MM`), and its quality is recorded either way."""
+    trusted (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
     fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
-    trusted = fitted.surface_mm <= BONE_SURFACE_MAX_MM
+    trusted = fitted.surface_mm <= trust.bone_surface_max_mm
     quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
-    quality |= finger_quality(fitted, trusted)
+    quality |= finger_quality(fitted, trusted, trust)
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
-    quality["joint_sigma_mm"] = binned_sigma(
-        joint_surface_mm(bone_fit.model, fitted), JOINT_SIGMA_EDGES_MM, JOINT_SIGMA_MM
-    )
+    quality["joint_sigma_mm"] = trust.joint_sigma(bone_fit.model, fitted)
     theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
     out = layer(theta[None], beta[None], trans[None])
     return dataclasses.replace(est, theta=theta, beta=beta, trans=trans, out=out, refinement="bones",
@@ -578,16 +580,17 @@ JOINT_SIGMA_MM = (2.05, 3.84, 9.13, 13.3)
 ENCODER_JOINT_SIGMA_MM = 20.92
 
 
-def finger_quality(fitted: BoneFitResult, trusted: bool) -> dict:
+def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None = None) -> dict:
     """``finger_surface_mm`` (finger name -> mean mm of its visible bones from the mask's boundaries, ``None``
     outside the field of view) and ``fingers_uncertain``: the fingers a reader should not rely on. Those
-    outside the field of view, those above :data:`FINGER_SURFACE_TRUST_MM`, and all five when the fit as a
+    outside the field of view, those above :attr:`MriTrust.finger_surface_trust_mm`, and all five when the fit as a
     whole is not ``trusted`` (the result is then the encoder's estimate)."""
     surface = {
         name: None if np.isnan(mm) else float(mm)
         for name, mm in zip(FINGER_NAMES, fitted.finger_surface_mm, strict=True)
     }
-    uncertain = [n for n, mm in surface.items() if not trusted or mm is None or mm > FINGER_SURFACE_TRUST_MM]
+    limit = (trust or MriTrust()).finger_surface_trust_mm
+    uncertain = [n for n, mm in surface.items() if not trusted or mm is None or mm > limit]
     return {"finger_surface_mm": surface, "fingers_uncertain": uncertain}
 
 
@@ -643,7 +646,7 @@ def refit(
             "bone_surface_mm": fitted.surface_mm,
             "bone_coverage": fitted.coverage,
             **finger_quality(fitted, True),
-            "joint_sigma_mm": binned_sigma(joint_surface_mm(model, fitted), JOINT_SIGMA_EDGES_MM, JOINT_SIGMA_MM),
+            "joint_sigma_mm": MriTrust().joint_sigma(model, fitted),
             "_bone_map": bones,
         },
     )
@@ -660,6 +663,27 @@ def _without_fingers(bones: BoneMap, model: PianoModel, vertices: np.ndarray, fi
     prob = bones.prob.copy()
     prob[tuple(idx[near].T)] = 0.0
     return dataclasses.replace(bones, prob=prob)
+
+
+@dataclass(frozen=True)
+class MriTrust:
+    """The pipeline's calibrated limits, passed to :func:`predict` (a calibration run passes its own instead of
+    changing any module value). The defaults are the committed models' values, the module constants above,
+    chosen by ``python -m model_export.mri.evaluate --calibrate`` and ``--calibrate-bones`` and stored in the
+    models' manifests."""
+
+    fit_rms_plausible_mm: tuple[float, float] = FIT_RMS_PLAUSIBLE_MM
+    min_confidence: float = _MIN_CONFIDENCE
+    bone_surface_max_mm: float = BONE_SURFACE_MAX_MM
+    finger_surface_trust_mm: float = FINGER_SURFACE_TRUST_MM
+    side_check_surface_mm: float = SIDE_CHECK_SURFACE_MM
+    joint_sigma_edges_mm: tuple[float, ...] = JOINT_SIGMA_EDGES_MM
+    joint_sigma_mm: tuple[float, ...] = JOINT_SIGMA_MM
+    encoder_joint_sigma_mm: float = ENCODER_JOINT_SIGMA_MM
+
+    def joint_sigma(self, model: PianoModel, fitted: BoneFitResult) -> np.ndarray:
+        """``[25, 3]`` the joints' standard deviations of a trusted bone fit (:func:`piano.mri_bones.binned_sigma`)."""
+        return binned_sigma(joint_surface_mm(model, fitted), self.joint_sigma_edges_mm, self.joint_sigma_mm)
 
 
 def side_was_checked(result: HandResult) -> bool:

@@ -18,6 +18,7 @@ mean, symmetric Hausdorff max and HD95 per bone (mm, averaged over bones). Write
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -202,34 +203,30 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     joint_finger = _joint_fingers(model)
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
     # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
-    saved = mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM
-    mri.BONE_SURFACE_MAX_MM = mri.SIDE_CHECK_SURFACE_MM = float("inf")
+    trust = dataclasses.replace(mri.MriTrust(), bone_surface_max_mm=float("inf"), side_check_surface_mm=float("inf"))
     rows = []
-    try:
-        seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
-        seeds += [(TUNING_SEEDS[True] + i, True) for i in range(n // 2)]
-        for seed, shifted in tqdm(seeds, desc="calibrate bones", mininterval=5):
-            s = _sample(seed, shifted, cache)
-            volume = Volume(s["data"], s["affine"])
-            try:
-                (plain,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter)
-            except NoHandFoundError:
-                continue
-            (fitted,) = mri.predict(
-                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
-            )
-            err = metrics.per_joint_error(fitted.joints, s["joints"])
-            plain_err = metrics.per_joint_error(plain.joints, s["joints"])
-            rows.append(
-                {"seed": seed, "surface_mm": fitted.extras["bone_surface_mm"],
-                 "encoder_mm": float(plain_err.mean()), "encoder_errors": plain_err.tolist(),
-                 "bones_mm": float(err.mean()), "bones_errors": err.tolist(),
-                 "joint_surface_mm": joint_surface_of(model, fitted).tolist(),
-                 "finger_surface_mm": list(fitted.extras["finger_surface_mm"].values()),
-                 "finger_mm": [float(err[joint_finger == f].mean()) for f in range(1, 6)]}
-            )  # fmt: skip
-    finally:
-        mri.BONE_SURFACE_MAX_MM, mri.SIDE_CHECK_SURFACE_MM = saved
+    seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
+    seeds += [(TUNING_SEEDS[True] + i, True) for i in range(n // 2)]
+    for seed, shifted in tqdm(seeds, desc="calibrate bones", mininterval=5):
+        s = _sample(seed, shifted, cache)
+        volume = Volume(s["data"], s["affine"])
+        try:
+            (plain,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter)
+        except NoHandFoundError:
+            continue
+        (fitted,) = mri.predict(
+            volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust
+        )
+        err = metrics.per_joint_error(fitted.joints, s["joints"])
+        plain_err = metrics.per_joint_error(plain.joints, s["joints"])
+        rows.append(
+            {"seed": seed, "surface_mm": fitted.extras["bone_surface_mm"],
+             "encoder_mm": float(plain_err.mean()), "encoder_errors": plain_err.tolist(),
+             "bones_mm": float(err.mean()), "bones_errors": err.tolist(),
+             "joint_surface_mm": joint_surface_of(model, fitted).tolist(),
+             "finger_surface_mm": list(fitted.extras["finger_surface_mm"].values()),
+             "finger_mm": [float(err[joint_finger == f].mean()) for f in range(1, 6)]}
+        )  # fmt: skip
 
     def mean_error(limit: float) -> float:
         return float(np.mean([r["bones_mm"] if r["surface_mm"] <= limit else r["encoder_mm"] for r in rows]))

@@ -394,5 +394,11 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert again.side == result.side and again.extras["refinement"] == "bones"
     with pytest.raises(InvalidInputError, match="unknown finger"):
         mri.refit(result.extras["_bone_map"], result, model, reject_fingers=("toe",))
+    # Limits are passed, never patched: a stricter trust limit keeps the encoder's estimate.
+    centres.clear()
+    encoder.calls = 0
+    strict = mri.MriTrust(bone_surface_max_mm=0.0, side_check_surface_mm=float("inf"))
+    (kept,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids), trust=strict)
+    assert kept.extras["refinement"] == "joints" and len(kept.extras["fingers_uncertain"]) == 5
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)
