@@ -685,6 +685,29 @@ class MriTrust:
         """``[25, 3]`` the joints' standard deviations of a trusted bone fit (:func:`piano.mri_bones.binned_sigma`)."""
         return binned_sigma(joint_surface_mm(model, fitted), self.joint_sigma_edges_mm, self.joint_sigma_mm)
 
+    @classmethod
+    def from_manifests(cls, encoder: str | Path | None = None, bonenet: str | Path | None = None) -> MriTrust:
+        """The limits the calibrations stored beside the models: ``no_hand_calibration`` of the encoder's
+        manifest, ``surface_calibration`` of the bone net's (``<model>.json`` / ``manifest.json`` next to the
+        ``.onnx`` files given, default the committed ones); the defaults where a manifest lacks a value."""
+        encoder = Path(encoder) if encoder is not None else default_encoder_path()
+        bonenet = Path(bonenet) if bonenet is not None else default_bonenet_path()
+        found: dict = {}
+        no_hand = _json_of(encoder.with_name("manifest.json")).get("no_hand_calibration", {})
+        if "fit_rms_plausible_mm" in no_hand:
+            found["fit_rms_plausible_mm"] = tuple(no_hand["fit_rms_plausible_mm"])
+        surface = _json_of(bonenet.with_suffix(".json")).get("surface_calibration", {})
+        for key in ("bone_surface_max_mm", "finger_surface_trust_mm", "joint_sigma_edges_mm", "joint_sigma_mm",
+                    "encoder_joint_sigma_mm"):  # fmt: skip
+            if key in surface:
+                value = surface[key]
+                found[key] = tuple(value) if isinstance(value, list) else float(value)
+        return cls(**found)
+
+
+def _json_of(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
 
 def side_was_checked(result: HandResult) -> bool:
     """Whether :func:`predict` bone-fitted the other side too: the side came from that fit, or the encoder's
@@ -864,14 +887,16 @@ def process_file(
     fitter: Fitter | None = None,
     bonenet: Infer | None = None,
     bone_fit: BoneFit | None = None,
+    trust: MriTrust | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``
     (:func:`write_files`)."""
 
     def run(volume: Volume) -> list[HandResult]:
         return predict(
-            volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
-        )
+            volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
+            trust=trust,
+        )  # fmt: skip
 
     return write_files(path, out_dir, model, run, result_to_json)
 

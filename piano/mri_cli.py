@@ -49,11 +49,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
         bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
+    trust = mri.MriTrust.from_manifests(args.encoder, args.bonenet)  # the limits calibrated for these models
 
     def process(path: Path) -> dict:
         return mri.process_file(
             path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
-            bone_fit=bone_fit,
+            bone_fit=bone_fit, trust=trust,
         )  # fmt: skip
 
     return run_over_files(expand_inputs(args.inputs, (".nii", ".nii.gz")), process, args.out, "piano mri")

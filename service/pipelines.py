@@ -69,6 +69,7 @@ class Pipelines:
         self.info: dict[str, Any] = {}
         self._mri_encoder = None
         self._mri_bonenet = None
+        self._mri_trust = None
         self._mri_layer = None
         self._rgb_models = None
         self._local = threading.local()
@@ -108,6 +109,9 @@ class Pipelines:
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
         self._load_bonenet(directory / MRI_BONENET)
+        from piano.mri import MriTrust
+
+        self._mri_trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
 
     def _load_bonenet(self, path: Path) -> None:
         # Optional: without it the MRI route still answers, with the encoder's own (coarser) estimate.
@@ -141,6 +145,7 @@ class Pipelines:
             fitter=bone_fit.fitter,
             bonenet=self._mri_bonenet,
             bone_fit=bone_fit,
+            trust=self._mri_trust,
         )
 
     def _bone_fit(self):

@@ -108,6 +108,7 @@ def evaluate_set(
     encoder = mri.load_encoder(encoder_path)
     bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
     bone_fit = BoneFit(model, fitter)
+    trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
     rows, shown = [], []
     for seed in tqdm(seeds if seeds is not None else range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
@@ -115,7 +116,7 @@ def evaluate_set(
         t0 = time.perf_counter()
         try:
             (hand,) = mri.predict(
-                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit
+                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust
             )
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
@@ -203,7 +204,8 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     joint_finger = _joint_fingers(model)
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
     # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
-    trust = dataclasses.replace(mri.MriTrust(), bone_surface_max_mm=float("inf"), side_check_surface_mm=float("inf"))
+    trust = dataclasses.replace(mri.MriTrust.from_manifests(encoder_path, bonenet_path),
+                                bone_surface_max_mm=float("inf"), side_check_surface_mm=float("inf"))  # fmt: skip
     rows = []
     seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
     seeds += [(TUNING_SEEDS[True] + i, True) for i in range(n // 2)]

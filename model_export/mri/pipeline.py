@@ -10,8 +10,9 @@ Each stage is one of the modules' own commands (listed by ``--dry-run``), run as
 are recorded in ``artifacts/mri/pipeline.json`` and skipped when the command is run again, so a stopped run
 goes on from the stage it was in (training stages after the first continue from their checkpoints).
 
-The limits calibrated here are written into the models' manifests; :mod:`piano.mri` holds the committed
-models' values as reviewed constants, and the last step says which of them differ for the new models.
+The limits calibrated here are written into the models' manifests, where the service, ``piano mri`` and the
+evaluation read them (:meth:`piano.mri.MriTrust.from_manifests`); :mod:`piano.mri` keeps the committed models'
+values as reviewed defaults, and the last step says which of them differ for the new models.
 """
 
 from __future__ import annotations

@@ -402,3 +402,15 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert kept.extras["refinement"] == "joints" and len(kept.extras["fingers_uncertain"]) == 5
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)
+
+
+def test_trust_limits_come_from_the_models_manifests(tmp_path) -> None:
+    """The committed manifests hold the module's defaults; other models' manifests give their own limits."""
+    assert mri.MriTrust.from_manifests() == mri.MriTrust()
+    (tmp_path / "manifest.json").write_text(json.dumps({"no_hand_calibration": {"fit_rms_plausible_mm": [5.0, 8.0]}}))
+    (tmp_path / "bonenet.json").write_text(json.dumps({"surface_calibration": {
+        "bone_surface_max_mm": 1.9, "joint_sigma_mm": [1.0, 2.0, 3.0, 4.0]}}))  # fmt: skip
+    trust = mri.MriTrust.from_manifests(tmp_path / "encoder.onnx", tmp_path / "bonenet.onnx")
+    assert trust.fit_rms_plausible_mm == (5.0, 8.0) and trust.bone_surface_max_mm == 1.9
+    assert trust.joint_sigma_mm == (1.0, 2.0, 3.0, 4.0)
+    assert trust.finger_surface_trust_mm == mri.FINGER_SURFACE_TRUST_MM  # not in that manifest: the default
