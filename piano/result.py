@@ -22,7 +22,7 @@ class HandResult:
     ``theta``, ``beta`` and ``translation_mm`` reproduce ``vertices`` and ``joints`` through the PIANO layer
     (``layer(theta, beta, trans=translation_mm)``); for a left hand the layer's right-hand output is
     mirrored by negating x in the frame given by ``mirror`` (a 4x4 applied after the layer; identity for
-    right hands), as documented in the README.
+    right hands), as documented in the README's conventions.
     """
 
     side: str  # "right" | "left"

@@ -4,7 +4,7 @@ The SEG references the source series (Referenced Series Sequence and, per frame,
 it was derived from), shares its Frame of Reference, patient and study, and has one BINARY segment per bone
 (segment number = label value = official bone id + 1), so its masks are the label volume exactly.
 
-Coding (documented here and in the README): all codes are SNOMED CT (coding scheme designator ``SCT``).
+Coding (documented here and in docs/dicom.md): all codes are SNOMED CT (coding scheme designator ``SCT``).
 
 * Segmented Property Category: ``85756007`` "Tissue"; Segmented Property Type: ``272673000`` "Bone"
   (both DICOM CID 7150 / 7151, from pydicom's code dictionary).

@@ -1,6 +1,6 @@
 """Keep identifiers out of the service's log: no DICOM UIDs, whatever library writes the line.
 
-The README promises that logs name routes and status codes only. Our own lines keep to that; libraries do not
+docs/service.md promises that logs name routes and status codes only. Our own lines keep to that; libraries do not
 (highdicom logs each SOP Instance UID it creates or references at INFO). So highdicom and pydicom log at WARNING
 or above, and every line through the root handlers has DICOM UIDs (dotted numbers of five or more parts) replaced.
 """

@@ -20,7 +20,7 @@ The net starts from the bone net's weights and the estimate's nearest part (``--
 Status (2026-12-22): not yet better than its start. The estimate's likeliest part is right for 74% of the
 hand voxels of the validation patches; with ``--freeze-trunk`` (the bone net's filters kept, the heads and the
 4 mm :class:`PartContext` learnt) 600 steps took that to 75%, where it stayed through 1800; its fits on tuning
-scans were worse than the bone net's (README, MRI path), so no finger net is committed. With the true parts
+scans were worse than the bone net's (docs/mri.md), so no finger net is committed. With the true parts
 the fit reaches 3.0 mm on the held-out scans: a labeller that beats the estimate (seeing the whole hand at
 once, say, or the encoder's features) is worth the work.
 

@@ -1,4 +1,4 @@
-"""The README's list of error codes is the list of codes the service sends, each with its status.
+"""The list of error codes in docs/service.md is the list of codes the service sends, each with its status.
 
 The codes are collected from the source (every ``ServiceError``, the shorthands ``bad_request`` / ``too_large`` /
 ``unprocessable`` / ``model_unavailable``, the raw refusals of the HTTP layer, the exception handlers, and every
@@ -91,9 +91,9 @@ def sent_codes() -> dict[str, set[int]]:
 
 
 def readme_codes() -> dict[str, set[int]]:
-    """The README's error list: items ``- NNN what: `code`, `code`, ...`` (continued on indented lines) in the
+    """The error list of docs/service.md: items ``- NNN what: `code`, `code`, ...`` (continued on indented lines) in the
     service section."""
-    text = (ROOT / "README.md").read_text()
+    text = (ROOT / "docs" / "service.md").read_text()
     section = text.split("## Service (HTTP API)", 1)[1].split("\n## ", 1)[0]
     codes: dict[str, set[int]] = {}
     for status, rest in re.findall(r"^- (\d{3})\b[^:`\n]*:(.*\n(?:  .*\n)*)", section, flags=re.MULTILINE):
@@ -106,6 +106,6 @@ def test_readme_lists_every_code_the_service_sends():
     sent, documented = sent_codes(), readme_codes()
     assert len(sent) > 40  # the scan found the codes at all
     missing = {code: sorted(s) for code, s in sent.items() if not s <= documented.get(code, set())}
-    assert not missing, f"sent but not in the README (code: statuses): {missing}"
+    assert not missing, f"sent but not in docs/service.md (code: statuses): {missing}"
     invented = {code: sorted(s) for code, s in documented.items() if not s <= sent.get(code, set())}
-    assert not invented, f"in the README but never sent with that status: {invented}"
+    assert not invented, f"in docs/service.md but never sent with that status: {invented}"
