@@ -615,6 +615,7 @@ def refit(
     joints: dict[int, np.ndarray] | None = None,
     reject_fingers: tuple[str, ...] = (),
     bone_fit: BoneFit | None = None,
+    trust: MriTrust | None = None,
 ) -> HandResult:
     """``result`` fitted again to the bone map it was refined on (``extras["_bone_map"]`` of :func:`predict`,
     kept by the service) with a person's corrections: ``joints`` (joint index -> where it is, world RAS mm)
@@ -629,6 +630,7 @@ def refit(
     if unknown:
         raise InvalidInputError(f"unknown finger(s) {unknown}; fingers are {list(FINGER_NAMES)}", code="bad_refit")
     bone_fit = bone_fit or BoneFit(model, Fitter(model, 10))
+    trust = trust or MriTrust()
     mirrored = result.side == "left"
     sign = layer_sign(mirrored)
     if reject_fingers:
@@ -645,8 +647,8 @@ def refit(
             "side_source": result.extras.get("side_source", "request"),
             "bone_surface_mm": fitted.surface_mm,
             "bone_coverage": fitted.coverage,
-            **finger_quality(fitted, True),
-            "joint_sigma_mm": MriTrust().joint_sigma(model, fitted),
+            **finger_quality(fitted, True, trust),
+            "joint_sigma_mm": trust.joint_sigma(model, fitted),
             "_bone_map": bones,
         },
     )

@@ -164,7 +164,7 @@ class Pipelines:
         from piano import mri
 
         return mri.refit(bones, hand, self.model, joints=joints, reject_fingers=reject_fingers,
-                         bone_fit=self._bone_fit())  # fmt: skip
+                         bone_fit=self._bone_fit(), trust=self._mri_trust)  # fmt: skip
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:
         """The hand's bones as a uint8 label volume in the input's own grid."""
