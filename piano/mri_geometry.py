@@ -40,6 +40,10 @@ VIEW_VOXELS = 112
 # The map reaches this far beyond the hand's tissue box (mm), and at most this many 2 mm voxels per axis.
 REGION_MARGIN_MM = 12.0
 MAX_REGION_VOXELS = 176
+# The identity net runs on the box of the view's voxels that may be bone (maximum over the block above this),
+# this many 4 mm voxels wider on every side, each axis a multiple of 16 voxels: a hand fills a sixth of the view.
+BOX_THRESHOLD = 0.3
+BOX_MARGIN = 2
 # A map voxel keeps its bone class only where the identity net thinks it is bone at all.
 NOT_BONE_MAX = 0.5
 # Each bone's parent bone (the metacarpals' is the carpal bone; the official order lists a finger proximal first).
@@ -61,6 +65,28 @@ def id_input(prob: np.ndarray) -> np.ndarray:
     x, y, z = (s // 2 for s in prob.shape)
     blocks = np.asarray(prob, np.float32)[: 2 * x, : 2 * y, : 2 * z].reshape(x, 2, y, 2, z, 2)
     return np.stack([blocks.mean(axis=(1, 3, 5)), blocks.max(axis=(1, 3, 5))]).astype(np.float32)
+
+
+def view_box(bones: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo [3], size [3])`` of the identity net's crop of an :func:`id_input` ``[2, X, Y, Z]``: the box of
+    the voxels whose maximum exceeds :data:`BOX_THRESHOLD`, :data:`BOX_MARGIN` wider, grown about its centre
+    to a multiple of 16 per axis (``lo`` may be negative and ``lo + size`` beyond the view: zeros there)."""
+    idx = np.argwhere(bones[1] > BOX_THRESHOLD)
+    if not len(idx):
+        idx = np.array([np.array(bones.shape[1:]) // 2])
+    lo, hi = idx.min(axis=0) - BOX_MARGIN, idx.max(axis=0) + BOX_MARGIN + 1
+    size = np.ceil((hi - lo) / 16).astype(int) * 16
+    return lo - (size - (hi - lo)) // 2, size
+
+
+def crop_view(data: np.ndarray, lo: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """The box ``lo .. lo + size`` of the last three axes of ``data``, zero beyond its edges."""
+    shape = np.array(data.shape[-3:])
+    src_lo, src_hi = np.maximum(lo, 0), np.minimum(lo + size, shape)
+    out = np.zeros((*data.shape[:-3], *size), data.dtype)
+    dst = tuple(slice(a, b) for a, b in zip(src_lo - lo, src_hi - lo, strict=True))
+    out[(..., *dst)] = data[(..., *(slice(a, b) for a, b in zip(src_lo, src_hi, strict=True)))]
+    return out
 
 
 def region_grid(center: np.ndarray, extent_mm: np.ndarray) -> tuple[tuple[int, int, int], np.ndarray]:
@@ -120,19 +146,21 @@ def canonical_view(
 def identify(boneid: Infer, bones: BoneMap) -> np.ndarray:
     """Each voxel of ``bones``' mask as a class (``int8 [X, Y, Z]``): its likeliest bone or the forearm where
     the identity net gives "not bone" less than :data:`NOT_BONE_MAX`, else 0 (also off the mask). The net
-    reads the map in its principal frame (:func:`principal_frame`, :func:`canonical_view`)."""
+    reads the map in its principal frame (:func:`principal_frame`, :func:`canonical_view`), on the box of it
+    that may be bone (:func:`view_box`)."""
     prob = np.where(bones.fov, bones.prob, 0.0).astype(np.float32)
     q, centre = principal_frame(prob, bones.affine)
-    view = canonical_view(prob, bones.affine, q, centre)
-    logits = np.asarray(boneid({"bones": id_input(view)[None]})["logits"][0], np.float64)
+    view = id_input(canonical_view(prob, bones.affine, q, centre))
+    lo, size = view_box(view)
+    logits = np.asarray(boneid({"bones": crop_view(view, lo, size)[None]})["logits"][0], np.float64)
     p = np.exp(logits - logits.max(axis=0))
     p /= p.sum(axis=0)
     best = np.where(p[0] < NOT_BONE_MAX, np.argmax(p[1:], axis=0) + 1, 0).astype(np.int8)
     # Each mask voxel takes the class of the view's 4 mm voxel it falls in.
     idx = np.argwhere(bones.mask)
     world = idx * np.diag(bones.affine)[:3] + bones.affine[:3, 3]
-    u = np.floor(((world - centre) @ q.T / MAP_SPACING_MM + (VIEW_VOXELS - 1) / 2 + 0.5) / 2).astype(int)
-    inside = np.all((u >= 0) & (u < VIEW_VOXELS // 2), axis=1)
+    u = np.floor(((world - centre) @ q.T / MAP_SPACING_MM + (VIEW_VOXELS - 1) / 2 + 0.5) / 2).astype(int) - lo
+    inside = np.all((u >= 0) & (u < size), axis=1)
     classes = np.zeros(bones.prob.shape, np.int8)
     classes[tuple(idx[inside].T)] = best[tuple(u[inside].T)]
     return classes

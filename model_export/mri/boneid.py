@@ -42,7 +42,16 @@ from model_export.synth.config import TRAINING
 from model_export.synth.scanner import Grid, smooth_field
 from piano.labels import rasterize_bones
 from piano.model import N_BONES
-from piano.mri_geometry import FOREARM_CLASS, N_CLASSES, SPACING_MM, canonical_view, id_input, principal_frame
+from piano.mri_geometry import (
+    FOREARM_CLASS,
+    N_CLASSES,
+    SPACING_MM,
+    canonical_view,
+    crop_view,
+    id_input,
+    principal_frame,
+    view_box,
+)
 
 FINE_MM = SPACING_MM / 2
 WORLD_VOXELS = 128  # 2 mm voxels per axis of the world grid a sample is made on (256 mm)
@@ -234,20 +243,39 @@ def block_labels(labels: np.ndarray) -> np.ndarray:
     return out.reshape(x, y, z)
 
 
+IGNORE = -100  # targets not asked for: voxels the map calls plainly not bone, and the crop's padding
+ASKED_MIN = 0.2  # a voxel's target is asked for where it is bone or its block's maximum reaches this
+
+
 def sample_tensors(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`synthesize` on the identity net's box (:func:`piano.mri_geometry.view_box`), the target
+    :data:`IGNORE` where the map plainly says "not bone" (the pipeline asks the net nothing there)."""
     x, y = synthesize(seed)
-    return torch.from_numpy(x), torch.from_numpy(y)
+    y = np.where((y > 0) | (x[1] >= ASKED_MIN), y, IGNORE)
+    lo, size = view_box(x)
+    target = crop_view(y - IGNORE, lo, size) + IGNORE  # the padding is not asked for either
+    return torch.from_numpy(crop_view(x, lo, size)), torch.from_numpy(target)
 
 
-# Bones are a few % of the voxels: they weigh more, and a soft Dice over the bone classes keeps the small ones.
-_CLASS_WEIGHT = torch.tensor([0.2] + [1.0] * (N_CLASSES - 1))
+def collate(samples: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch of boxes of different sizes, each padded at its far end to the largest (input 0, target
+    :data:`IGNORE`)."""
+    size = np.max([x.shape[1:] for x, _ in samples], axis=0)
+    xs = torch.zeros((len(samples), 2, *size))
+    ys = torch.full((len(samples), *size), IGNORE, dtype=torch.int64)
+    for i, (x, y) in enumerate(samples):
+        xs[i, :, : x.shape[1], : x.shape[2], : x.shape[3]] = x
+        ys[i, : y.shape[0], : y.shape[1], : y.shape[2]] = y
+    return xs, ys
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Weighted cross-entropy plus soft Dice over the bone classes present."""
-    ce = F.cross_entropy(logits, target, weight=_CLASS_WEIGHT)
-    p = torch.softmax(logits, dim=1)[:, 1:]
-    onehot = F.one_hot(target, N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float()
+    """Cross-entropy over the voxels asked for, plus a soft Dice over the bone classes present there (the
+    small distal phalanges weigh as much as the carpus)."""
+    ce = F.cross_entropy(logits, target, ignore_index=IGNORE)
+    asked = (target != IGNORE).unsqueeze(1).float()
+    p = torch.softmax(logits, dim=1)[:, 1:] * asked
+    onehot = F.one_hot(target.clamp(min=0), N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float() * asked
     inter = (p * onehot).sum(dim=(0, 2, 3, 4))
     denom = p.sum(dim=(0, 2, 3, 4)) + onehot.sum(dim=(0, 2, 3, 4))
     present = onehot.sum(dim=(0, 2, 3, 4)) > 0
@@ -263,6 +291,8 @@ def validate(net: nn.Module, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[s
     right = fingers = total = 0
     with torch.no_grad():
         for x, y in val:
+            lo, size = view_box(x)
+            x, y = crop_view(x, lo, size), crop_view(y, lo, size)
             pred = net(torch.from_numpy(x[None]))[0, 1:].argmax(dim=0).numpy() + 1
             hand = (y > 0) & (y < FOREARM_CLASS)
             right += int((pred[hand] == y[hand]).sum())
@@ -307,7 +337,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     net = BoneIdNet(args.width)
     val = [synthesize(VAL_SEED + i) for i in range(args.val_samples)]
-    checkpoint = train_patches(net, args, sample_tensors, loss_fn, validate, val, SEED_BASE, "boneid")
+    checkpoint = train_patches(net, args, sample_tensors, loss_fn, validate, val, SEED_BASE, "boneid", collate=collate)
     if args.export:
         command = "python -m model_export.mri.boneid " + " ".join(sys.argv[1:] if argv is None else argv)
         print(export(checkpoint, Path(args.export), command))

@@ -18,7 +18,15 @@ from piano.errors import InvalidInputError, NoHandFoundError
 from piano.labels import rasterize_bones
 from piano.lbs import NumpyPiano
 from piano.mri_bones import BoneMap
-from piano.mri_geometry import FOREARM_CLASS, N_CLASSES, canonical_view, principal_frame
+from piano.mri_geometry import (
+    FOREARM_CLASS,
+    N_CLASSES,
+    canonical_view,
+    crop_view,
+    id_input,
+    principal_frame,
+    view_box,
+)
 from piano.volume import Volume
 
 from .test_mri import _phantom as _scan
@@ -45,7 +53,7 @@ def _block_mode(labels: np.ndarray) -> np.ndarray:
 class OracleNets:
     """A bone net and a bone identity net that answer the truth: the true bone mask on the grid the pipeline
     resampled the scan to (recorded by a spy on :func:`piano.evidence.region_grid`), and, in the identity net's
-    view of that map (:func:`piano.mri_geometry.canonical_view`), each 4 mm voxel's nearest true bone (not
+    view of that map (:func:`piano.mri_geometry.canonical_view`, on its box), each 4 mm voxel's nearest true bone (not
     bone farther than one 4 mm voxel from any)."""
 
     def __init__(self, model, volume: Volume, verts: np.ndarray, monkeypatch, identity: bool = True) -> None:
@@ -76,7 +84,8 @@ class OracleNets:
         fov = BoneMap.fov_of(self.volume, labels.shape, affine)
         prob = np.where(fov & (labels > 0), 1.0 / (1.0 + np.exp(-8.0)), 1.0 / (1.0 + np.exp(8.0))).astype(np.float32)
         q, centre = principal_frame(prob, affine)
-        view = _block_mode(canonical_view(labels, affine, q, centre, order=0))
+        lo, size = view_box(id_input(canonical_view(prob, affine, q, centre)))
+        view = crop_view(_block_mode(canonical_view(labels, affine, q, centre, order=0)), lo, size)
         assert inputs["bones"].shape == (1, 2, *view.shape)
         dist, index = ndimage.distance_transform_edt(view == 0, return_indices=True)
         nearest = view[tuple(index)]

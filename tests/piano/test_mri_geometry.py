@@ -18,11 +18,13 @@ from piano.mri_geometry import (
     CentroidFit,
     bone_centroids,
     canonical_view,
+    crop_view,
     hand_map,
     id_input,
     identify,
     principal_frame,
     region_grid,
+    view_box,
 )
 
 
@@ -57,13 +59,13 @@ def test_identify_keeps_the_classes_of_mask_voxels_the_net_calls_bone() -> None:
     prob = np.zeros((32, 32, 32), np.float32)
     prob[4:20, 10:14, 10:14] = 0.9  # a rod of bone
     bones = BoneMap(prob, np.diag([2.0, 2, 2, 1]), np.ones(prob.shape, bool))
-    n = VIEW_VOXELS // 2
 
     def net(answer: int):
         def call(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-            assert inputs["bones"].shape == (1, 2, n, n, n)
-            assert inputs["bones"][0, 1].max() > 0.8  # the rod is in the view
-            logits = np.zeros((1, N_CLASSES, n, n, n), np.float32)
+            shape = inputs["bones"].shape
+            assert shape[:2] == (1, 2) and all(s % 16 == 0 for s in shape[2:])  # the box around the rod
+            assert max(shape[2:]) < VIEW_VOXELS // 2 and inputs["bones"][0, 1].max() > 0.8  # the rod is in it
+            logits = np.zeros((1, N_CLASSES, *shape[2:]), np.float32)
             logits[0, answer] = 9.0
             return {"logits": logits}
 
@@ -140,3 +142,13 @@ def test_a_bone_with_too_few_voxels_shares_its_parents_part() -> None:
     assert PARENT_BONE[7] == 6 and hand.part_of_bone[7] == hand.part_of_bone[6] == 6
     assert hand.parts[0, 0, 5] == 6 and hand.parts[0, 0, 0] == 6
     assert not hand.mask[:, :, 3:5].any()  # voxels of no bone are not the hand's
+
+
+def test_the_identity_nets_box_holds_the_bone_and_cuts_to_multiples_of_16() -> None:
+    bones = np.zeros((2, 56, 56, 56), np.float32)
+    bones[:, 3:40, 20:30, 50:55] = 0.9  # reaches within a voxel of the view's far edge in z
+    lo, size = view_box(bones)
+    assert np.all(size % 16 == 0) and tuple(size) == (48, 16, 16)
+    crop = crop_view(bones, lo, size)
+    assert crop.shape == (2, 48, 16, 16) and crop.sum() == pytest.approx(bones.sum())  # all of it, zero-padded
+    assert np.all(lo <= [3 - 2, 20 - 2, 50 - 2]) and np.all(lo + size >= [40 + 2, 30 + 2, 55 + 2])
