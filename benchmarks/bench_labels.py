@@ -1,4 +1,4 @@
-"""Benchmark and accuracy table for :func:`piano.labels.rasterize_bones`; writes benchmarks/results/labels.md.
+"""Benchmark and accuracy table for :func:`piano.io.labels.rasterize_bones`; writes benchmarks/results/labels.md.
 
 Run: ``PIANO_MODEL=../shared/piano_model/PIANO_RIGHT_dict.pkl .venv/bin/python benchmarks/bench_labels.py``
 (``--repeats N``; ``--out PATH``). Timings are wall-clock medians over repeats after one warm-up call, over the
@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel, load_demo_poses
 from piano.rotations import axis_angle_to_matrix
-from piano.volume import Volume
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -10,7 +10,7 @@ Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's 
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
 
 A second scan of the same size (:data:`CHECKED_SEED`) is one whose first bone fit is poor, so its side is
-checked by a second bone fit (``piano.mri.SIDE_CHECK_SURFACE_MM``; the encoder names the wrong side for it):
+checked by a second bone fit (``piano.mri.pipeline.SIDE_CHECK_SURFACE_MM``; the encoder names the wrong side for it):
 the slow path (6 of the 40 scans of this size with seeds 7000001-40 take it, 36 of the 102 tuning scans).
 Its total is measured in the same interleaved loop.
 """
@@ -31,12 +31,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 
 from model_export.machine import cpu_description
-from piano import mri
 from piano.fitting import Fitter
+from piano.io.mesh import bones_to_glb
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
-from piano.mesh import bones_to_glb
 from piano.model import PianoModel
-from piano.volume import Volume
+from piano.mri import pipeline as mri
 
 ROOT = Path(__file__).resolve().parents[1]
 SHAPE = (384, 384, 128)

@@ -35,21 +35,21 @@ from PIL import Image, ImageOps
 
 from model_export.machine import cpu_description
 from model_export.rgb.synth_keypoints import HandSampler
-from piano import rgb
 from piano.anatomy import limit_excess, theta_to_angles
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
-from piano.hand_detect import detect_hands
-from piano.keypoint_fit import (
+from piano.lbs import NumpyPiano
+from piano.model import PianoModel
+from piano.rgb import pipeline as rgb
+from piano.rgb.detect import detect_hands
+from piano.rgb.fit import (
     DetectorNoise,
     fit_keypoints,
     joint_sigma_mm,
     keypoint_residual,
     reprojection_error_px,
 )
-from piano.keypoint_lift import lift
-from piano.lbs import NumpyPiano
-from piano.model import PianoModel
+from piano.rgb.lift import lift
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_REPROJ_PX_AT_256 = 6.0
@@ -454,7 +454,7 @@ def main() -> None:
         f"per-hand scale error of {nz.sigma_scale * 100:g}%. Beta errors in units of the fit's prior sigma per "
         f"component ({', '.join(f'{v:.0f}' for v in ctx.fitter.beta_sigma)}: the spread of the uniform shapes).",
         "",
-        "The fit (`piano.keypoint_fit`) is the maximum a posteriori hand: residuals whitened by this noise model "
+        "The fit (`piano.rgb.fit`) is the maximum a posteriori hand: residuals whitened by this noise model "
         "(the detector's scale error profiled out), the pose prior `piano.anatomy.PosePrior` and a beta prior with "
         "the shapes' spread; the regressor's estimate is where it starts.",
         "",

@@ -7,7 +7,7 @@ Subcommands (``piano <command> --help`` for each):
 * ``export-layer``: the PIANO layer as ONNX for onnxruntime (needs torch: the ``train`` extra).
 * ``mesh``: posed bones from a parameter JSON (or an official demo pose) as GLB (metres) or OBJ (mm).
 * ``labels``: posed bones as a label NIfTI on a reference scan's grid or a given shape and spacing.
-* ``mri``: hand MRI -> parameters, bones and labels (:mod:`piano.mri_cli`).
+* ``mri``: hand MRI -> parameters, bones and labels (:mod:`piano.mri.cli`).
 
 Parameter JSON: ``{"beta": [...], "theta": [[x, y, z] x 20], "translation_mm": [x, y, z]}``, the field
 names of the service's hand JSON (optional ``"side": "left"`` or a 4x4 ``"mirror"``); a file with
@@ -211,7 +211,7 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     suffix = args.out.suffix.lower()
     if suffix not in (".glb", ".obj"):
         raise CliError(f"--out must end in .glb or .obj, got {args.out.name!r}")
-    from piano import mesh
+    from piano.io import mesh
     from piano.model import PianoModel
 
     model = PianoModel.load(args.model)
@@ -252,10 +252,15 @@ def cmd_labels(args: argparse.Namespace) -> int:
         raise CliError("--shape needs --spacing (voxel size in mm)")
     if args.shape is None and (args.spacing is not None or args.origin is not None):
         raise CliError("--spacing and --origin go with --shape (a --reference brings its own grid)")
-    from piano.label_table import label_table, write_itksnap_labels, write_label_table_json, write_slicer_colour_table
-    from piano.labels import rasterize_bones
+    from piano.io.label_table import (
+        label_table,
+        write_itksnap_labels,
+        write_label_table_json,
+        write_slicer_colour_table,
+    )
+    from piano.io.labels import rasterize_bones
+    from piano.io.volume import Volume
     from piano.model import PianoModel
-    from piano.volume import Volume
 
     model = PianoModel.load(args.model)
     vertices, _ = _posed(model, args)
@@ -361,20 +366,20 @@ def _numbers(record: dict, key: str, shape: tuple[int | None, ...], default: np.
     return value
 
 
-# -- mri (piano.mri_cli) ---------------------------------------------------------------------------------
+# -- mri (piano.mri.cli) ---------------------------------------------------------------------------------
 
 
 def add_mri(sub: argparse._SubParsersAction) -> None:
-    from piano import mri_cli
+    from piano.mri import cli as mri_cli
 
     mri_cli.add_parser(sub)
 
 
-# -- rgb (piano.rgb_cli) ---------------------------------------------------------------------------------
+# -- rgb (piano.rgb.cli) ---------------------------------------------------------------------------------
 
 
 def add_rgb(sub: argparse._SubParsersAction) -> None:
-    from piano import rgb_cli
+    from piano.rgb import cli as rgb_cli
 
     rgb_cli.add_parser(sub)
 

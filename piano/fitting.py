@@ -121,7 +121,7 @@ class Fitter:
 
         The Laplace approximation: the inverse Gauss-Newton Hessian of the whole residual (data and priors)
         at ``fit``, carried to the joints through their Jacobian. It is the joints' uncertainty when the data
-        residual is whitened (each entry a standard normal at the truth, as :mod:`piano.keypoint_fit`'s is)
+        residual is whitened (each entry a standard normal at the truth, as :mod:`piano.rgb.fit`'s is)
         and the priors are the hands' distribution; otherwise only its shape means something.
         """
         joints: list[np.ndarray] = []  # the Jacobian's pass poses the joints too: take their differences from it

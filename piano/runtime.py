@@ -6,6 +6,8 @@ put its dynamic batcher in front of the same call.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 from typing import Protocol
 
@@ -25,6 +27,21 @@ class Infer(Protocol):
 LAYER_CHUNK = 64
 
 _ORT_TYPES = {"tensor(float)": np.float32, "tensor(double)": np.float64, "tensor(int64)": np.int64}
+
+
+def check_manifest(path: Path, manifest_path: Path) -> dict:
+    """The manifest of a committed model file (``{}`` without one), after checking that ``path`` has the
+    sha256 it records for that file name: a model file replaced or corrupted on disk is refused, not run.
+
+    Raises:
+        ModelRuntimeError: the file's sha256 differs from the manifest's.
+    """
+    if not manifest_path.is_file():
+        return {}
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("file") == path.name and manifest.get("sha256") != hashlib.sha256(path.read_bytes()).hexdigest():
+        raise ModelRuntimeError(f"{path} does not match the sha256 in {manifest_path}")
+    return manifest
 
 
 class OnnxModel:

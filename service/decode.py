@@ -23,7 +23,7 @@ import numpy as np
 from isal import isal_zlib  # zlib's API, twice as fast at inflating
 
 from piano.errors import PianoError
-from piano.volume import Volume
+from piano.io.volume import Volume
 from service.config import Settings
 from service.errors import ServiceError, bad_request, too_large, unprocessable
 from service.memory import dicom_job_bytes, volume_job_bytes
@@ -302,7 +302,7 @@ def check_zip_entries(zf: zipfile.ZipFile, settings: Settings) -> list[zipfile.Z
 
 def _dicom_io():
     try:
-        from service import dicom_io
+        from piano.io import dicom as dicom_io
     except ImportError:
         raise ServiceError(503, "dicom_unavailable", "DICOM input is not available in this installation") from None
     return dicom_io
@@ -344,7 +344,7 @@ def _read_dicom_file(path: Path, settings: Settings, reserve: Reserve | None = N
 @dataclass
 class DecodedVolume:
     """A decoded MRI upload: the volume, its format name and, for DICOM, the source series' headers
-    (a :class:`service.dicom_io.DicomSource`, needed for the DICOM Segmentation)."""
+    (a :class:`piano.io.dicom.DicomSource`, needed for the DICOM Segmentation)."""
 
     volume: Volume
     source_format: str
@@ -411,7 +411,7 @@ def decode_image(path: Path, settings: Settings) -> DecodedImage:
     """
     from PIL import Image
 
-    from piano.rgb import photo_pixels
+    from piano.rgb.pipeline import photo_pixels
 
     size = path.stat().st_size
     if size == 0:

@@ -18,9 +18,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from piano.errors import InvalidInputError
+from piano.io.volume import Volume
 from piano.model import PianoModel
 from piano.result import HandResult
-from piano.volume import Volume
 from service import preview, results
 from service.decode import decode_image, decode_volume
 from service.errors import ServiceError
@@ -277,8 +277,8 @@ def compute_mri(
 
 def _dicom_objects(source: object, labels: np.ndarray, hand: HandResult, model: PianoModel) -> tuple[bytes, bytes]:
     """The DICOM Segmentation of the bones and the joints' Structured Report (its evidence: the source series
-    and that SEG), both in the source series' study (service.dicom_seg, service.dicom_sr)."""
-    from service import dicom_seg, dicom_sr
+    and that SEG), both in the source series' study (piano.io.dicom_seg, piano.io.dicom_sr)."""
+    from piano.io import dicom_seg, dicom_sr
 
     seg = dicom_seg.build_seg(source, labels, side=hand.side)  # type: ignore[arg-type]
     sigma = hand.extras.get("joint_sigma_mm")
@@ -363,8 +363,8 @@ def refit_mri(ctx: PipelineContext, result_id: str, path: Path, hand_doc: dict, 
               refit: Refit, input_info: dict, progress: Progress) -> Outcome:  # fmt: skip
     """Fit one hand of an MRI result again to its stored bone map (``path``, removed once read) with a
     person's corrections; its labels in the input's grid."""
-    from piano import mri
-    from piano.mri_bones import BoneMap
+    from piano.mri import pipeline as mri
+    from piano.mri.bones import BoneMap
 
     started = time.perf_counter()
     try:

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from piano.errors import PianoError
+from piano.io.volume import Volume
 from piano.model import PianoModel
 from piano.result import HandResult
-from piano.volume import Volume
 from service.config import Settings
 from service.errors import model_unavailable
 
@@ -84,7 +84,7 @@ class Pipelines:
         directory = self.settings.mri_model_dir
         path = directory / MRI_ENCODER
         try:
-            import piano.mri  # noqa: F401
+            import piano.mri.pipeline  # noqa: F401
         except ImportError as exc:
             self.errors["mri"] = f"the MRI pipeline (piano.mri) is not installed: {exc}"
             return
@@ -92,7 +92,7 @@ class Pipelines:
             self.errors["mri"] = f"the trained MRI encoder is missing at {path}"
             return
         try:
-            from piano.mri import load_encoder  # checks the sha256 recorded in the manifest beside it
+            from piano.mri.pipeline import load_encoder  # checks the sha256 recorded in the manifest beside it
 
             session = load_encoder(path, intra_threads=self.settings.onnx_threads)
         except PianoError as exc:
@@ -109,13 +109,13 @@ class Pipelines:
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
         self._load_bonenet(directory / MRI_BONENET)
-        from piano.mri import MriTrust
+        from piano.mri.pipeline import MriTrust
 
         self._mri_trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
 
     def _load_bonenet(self, path: Path) -> None:
         # Optional: without it the MRI route still answers, with the encoder's own (coarser) estimate.
-        from piano.mri import load_bonenet
+        from piano.mri.pipeline import load_bonenet
 
         if not path.is_file():
             self.info["mri_bonenet"] = {"file": path.name, "status": "missing: encoder-only estimates"}
@@ -132,7 +132,7 @@ class Pipelines:
         """β, θ, joints (world RAS mm) of the hand in ``volume``."""
         if self._mri_encoder is None:
             raise model_unavailable(self.errors.get("mri", "the MRI pipeline is not available"))
-        from piano import mri
+        from piano.mri import pipeline as mri
 
         progress("inference", 0.3)
         bone_fit = self._bone_fit()
@@ -152,7 +152,7 @@ class Pipelines:
         """One bone fit per job thread, built once (layer tables, anatomical frames, vertex subsets)."""
         bone_fit = getattr(self._local, "mri_bone_fit", None)
         if bone_fit is None:
-            from piano.mri_bones import BoneFit
+            from piano.mri.bones import BoneFit
 
             bone_fit = self._local.mri_bone_fit = BoneFit(self.model)
         return bone_fit
@@ -161,14 +161,14 @@ class Pipelines:
         """``hand`` fitted again to its bone map with a person's corrections (:func:`piano.mri.refit`)."""
         if self._mri_encoder is None:
             raise model_unavailable(self.errors.get("mri", "the MRI pipeline is not available"))
-        from piano import mri
+        from piano.mri import pipeline as mri
 
         return mri.refit(bones, hand, self.model, joints=joints, reject_fingers=reject_fingers,
                          bone_fit=self._bone_fit(), trust=self._mri_trust)  # fmt: skip
 
     def mri_labels(self, hand: HandResult, volume: Volume) -> np.ndarray:
         """The hand's bones as a uint8 label volume in the input's own grid."""
-        from piano import mri
+        from piano.mri import pipeline as mri
 
         return mri.label_volume(self.model, hand, volume.shape, volume.affine)
 
@@ -176,7 +176,7 @@ class Pipelines:
 
     def _load_rgb(self) -> None:
         try:
-            from piano import rgb
+            from piano.rgb import pipeline as rgb
         except ImportError as exc:
             self.errors["rgb"] = f"the photo pipeline (piano.rgb) is not installed: {exc}"
             return
@@ -209,7 +209,7 @@ class Pipelines:
         """One fitting context per job thread (built once; the fitter is not shared between threads)."""
         context = getattr(self._local, "rgb_context", None)
         if context is None:
-            from piano import rgb
+            from piano.rgb import pipeline as rgb
 
             context = self._local.rgb_context = rgb.RgbContext(self.model)
         return context
@@ -218,7 +218,7 @@ class Pipelines:
         """Every hand in the photo: β, θ, joints in camera mm, label image and overlay in ``extras``."""
         if self._rgb_models is None:
             raise model_unavailable(self.errors.get("rgb", "the photo pipeline is not available"))
-        from piano import rgb
+        from piano.rgb import pipeline as rgb
 
         progress("inference", 0.2)
         return rgb.predict(rgb_image, self._rgb_models, self.model, exif=exif, context=self._rgb_context(), side=side)
@@ -228,7 +228,7 @@ class Pipelines:
         """``hand`` fitted again to its keypoints with a person's corrections (:func:`piano.rgb.refit`)."""
         if self._rgb_models is None:
             raise model_unavailable(self.errors.get("rgb", "the photo pipeline is not available"))
-        from piano import rgb
+        from piano.rgb import pipeline as rgb
 
         return rgb.refit(rgb_image, hand, self._rgb_models, self.model, joints=joints, reject_fingers=reject_fingers,
                          context=self._rgb_context())  # fmt: skip

@@ -506,7 +506,7 @@ def discover_models(settings: Settings) -> dict[str, str | None]:
         if path.is_file():
             models[name] = str(path)
     try:
-        from piano import rgb
+        from piano.rgb import pipeline as rgb
     except ImportError:
         return models
     for name, path in (

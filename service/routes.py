@@ -16,7 +16,7 @@ from fastapi import APIRouter, Body, Depends, Query, Request
 from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from piano.label_table import itksnap_label_text, label_table_document, slicer_colour_table_text
+from piano.io.label_table import itksnap_label_text, label_table_document, slicer_colour_table_text
 from service import jobs, preview, results
 from service.batcher import QueueFullError
 from service.errors import ServiceError, as_service_error, error_body
@@ -565,7 +565,7 @@ async def _serve_artifact(
 
 
 def _make_mesh(state: ServiceState, result_id: str, hand: int) -> bytes:
-    from piano.mesh import bones_to_glb
+    from piano.io.mesh import bones_to_glb
 
     arrays = results.load_npz(_artifact(state, result_id, results.hand_npz_name(hand), None))
     return bones_to_glb(state.require_model(), arrays["vertices"], arrays["joints"])
@@ -646,7 +646,7 @@ async def _serve_mesh_file(request: Request, result_id: str, hand: int, space: s
 
 
 def _make_mesh_file(state: ServiceState, result_id: str, hand: int, artifact: str, space: str | None) -> bytes:
-    from piano.mesh import bones_to_stl_zip, write_obj
+    from piano.io.mesh import bones_to_stl_zip, write_obj
 
     vertices = results.load_npz(_artifact(state, result_id, results.hand_npz_name(hand), None))["vertices"]
     space = space.upper() if space else None
@@ -751,7 +751,7 @@ async def get_seg_nrrd(request: Request, result_id: str, hand: HandIndex = 0) ->
 
 
 def _make_seg_nrrd(state: ServiceState, result_id: str, hand: int) -> bytes:
-    from service.seg_nrrd import seg_nrrd_from_nifti
+    from piano.io.seg_nrrd import seg_nrrd_from_nifti
 
     side = _result_doc(state, result_id)["hands"][hand].get("side")
     return seg_nrrd_from_nifti(_artifact(state, result_id, results.labels_name(hand, "mri"), None), side)

@@ -11,10 +11,10 @@ import numpy as np
 from model_export.evalsynth import contrast, envelope, pose, scanner, structures
 from model_export.evalsynth import grid as g
 from model_export.evalsynth.grid import Grid
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel, load_demo_poses
-from piano.volume import Volume
 
 # Bump when the generated distribution changes (evaluation caches are keyed by it).
 VERSION = "1.0.0"

@@ -1,7 +1,7 @@
 """Cheap, exact augmentations of cached training items (numpy).
 
 The crops are not rotated: the encoder sees every crop in its principal-axes frame
-(:func:`piano.mri.canonical_crop`), where hands lie alike, and the scanner orientations of the generator
+(:func:`piano.mri.pipeline.canonical_crop`), where hands lie alike, and the scanner orientations of the generator
 (:mod:`model_export.synth`) already vary what that frame has to absorb.
 
 * Mirroring turns a right hand into a left one (in the principal-axes view: the second axis flipped):

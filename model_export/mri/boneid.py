@@ -12,10 +12,12 @@ bone net's output (:func:`synthesize`): bones missed in part or whole, over- and
 neighbours, false positives (tendons, vessels, noise specks, a support pad), blur, noise, field-of-view cuts.
 A sample costs a fraction of a second, so CPU training sees many more hands than tissue rendering allows.
 
-Grid: :data:`SPACING_MM` (4 mm) world-aligned voxels; input ``bones [B, 2, X, Y, Z]``, the mean and the
-maximum of the 2 mm bone probability over each voxel's 2x2x2 block (:func:`piano.mri_geometry.id_input`);
-output ``logits [B, 22, X, Y, Z]``: 0 not bone (or a false positive), 1..20 the PIANO bones (bone id + 1, as
-the label volumes), 21 the forearm (radius and ulna). Sizes divisible by 16.
+Grid: :data:`SPACING_MM` (4 mm) voxels of the map's principal frame, on the box that may be bone
+(:func:`piano.mri.geometry.view_box`); input ``bones [B, 5, X, Y, Z]``, the mean and the maximum of the 2 mm
+bone probability over each voxel's 2x2x2 block (:func:`piano.mri.geometry.id_input`) and each voxel's position
+in the view (:func:`piano.mri.geometry.with_coords`); output ``logits [B, 22, X, Y, Z]``: 0 not bone (or a
+false positive), 1..20 the PIANO bones (bone id + 1, as the label volumes), 21 the forearm (radius and ulna).
+Sizes divisible by 16.
 
 Train: ``python -m model_export.mri.boneid --out DIR --steps S --export models/mri`` (samples from seeds
 :data:`SEED_BASE` on, validation from :data:`VAL_SEED`; logs and checkpoints as the bone net's).
@@ -40,17 +42,20 @@ from model_export.mri.bonenet import _conv, add_training_arguments, train_patche
 from model_export.synth import forearm, generator, poses
 from model_export.synth.config import TRAINING
 from model_export.synth.scanner import Grid, smooth_field
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
 from piano.model import N_BONES
-from piano.mri_geometry import (
+from piano.mri.geometry import (
     FOREARM_CLASS,
     N_CLASSES,
+    N_INPUTS,
     SPACING_MM,
+    VIEW_VOXELS,
     canonical_view,
     crop_view,
     id_input,
     principal_frame,
     view_box,
+    with_coords,
 )
 
 FINE_MM = SPACING_MM / 2
@@ -69,7 +74,7 @@ class BoneIdNet(nn.Module):
     def __init__(self, width: int = 16) -> None:
         super().__init__()
         w = width
-        self.enc0 = _conv(2, w)  # one convolution at full resolution: it is most of the cost
+        self.enc0 = _conv(N_INPUTS, w)  # one convolution at full resolution: it is most of the cost
         self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))
         self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))
         self.enc3 = nn.Sequential(_conv(4 * w, 4 * w, 2), _conv(4 * w, 4 * w), _conv(4 * w, 4 * w))
@@ -158,7 +163,7 @@ def synthesize(seed: int) -> tuple[np.ndarray, np.ndarray]:
     bones, tendon streaks, sometimes a slab like a support pad); blur; noise; a field-of-view cut. The target
     is each 4 mm voxel's most frequent bone class among its 2 mm voxels (0 where none is bone), inside the
     field of view only: what the map cannot show is not asked for. Both are then seen as the pipeline sees
-    a map, in its principal frame (:func:`piano.mri_geometry.canonical_view`)."""
+    a map, in its principal frame (:func:`piano.mri.geometry.canonical_view`)."""
     rng = np.random.default_rng([seed, 7])
     n = WORLD_VOXELS
     affine = np.diag([FINE_MM, FINE_MM, FINE_MM, 1.0])
@@ -248,34 +253,46 @@ ASKED_MIN = 0.2  # a voxel's target is asked for where it is bone or its block's
 
 
 def sample_tensors(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`synthesize` on the identity net's box (:func:`piano.mri_geometry.view_box`), the target
+    """:func:`synthesize` on the identity net's box (:func:`piano.mri.geometry.view_box`), the target
     :data:`IGNORE` where the map plainly says "not bone" (the pipeline asks the net nothing there)."""
     x, y = synthesize(seed)
     y = np.where((y > 0) | (x[1] >= ASKED_MIN), y, IGNORE)
     lo, size = view_box(x)
     target = crop_view(y - IGNORE, lo, size) + IGNORE  # the padding is not asked for either
-    return torch.from_numpy(crop_view(x, lo, size)), torch.from_numpy(target)
+    return torch.from_numpy(with_coords(crop_view(x, lo, size), lo)), torch.from_numpy(target)
 
 
 def collate(samples: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
-    """A batch of boxes of different sizes, each padded at its far end to the largest (input 0, target
-    :data:`IGNORE`)."""
+    """A batch of boxes of different sizes, each padded at its far end to the largest: bone channels 0, the
+    position channels carried on (:func:`piano.mri.geometry.with_coords`), target :data:`IGNORE`."""
     size = np.max([x.shape[1:] for x, _ in samples], axis=0)
-    xs = torch.zeros((len(samples), 2, *size))
+    xs = torch.zeros((len(samples), N_INPUTS, *size))
     ys = torch.full((len(samples), *size), IGNORE, dtype=torch.int64)
+    step = 4.0 / VIEW_VOXELS  # the position channels' step per voxel (units of half the view)
     for i, (x, y) in enumerate(samples):
-        xs[i, :, : x.shape[1], : x.shape[2], : x.shape[3]] = x
+        xs[i, :2, : x.shape[1], : x.shape[2], : x.shape[3]] = x[:2]
+        for d in range(3):
+            start = x[2 + d].reshape(-1)[0]  # the box's first voxel
+            ramp = start + step * torch.arange(int(size[d]), dtype=torch.float32)
+            xs[i, 2 + d] = ramp.reshape([-1 if k == d else 1 for k in range(3)])
         ys[i, : y.shape[0], : y.shape[1], : y.shape[2]] = y
     return xs, ys
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Cross-entropy over the voxels asked for, plus a soft Dice over the bone classes present there (the
-    small distal phalanges weigh as much as the carpus)."""
-    ce = F.cross_entropy(logits, target, ignore_index=IGNORE)
-    asked = (target != IGNORE).unsqueeze(1).float()
-    p = torch.softmax(logits, dim=1)[:, 1:] * asked
-    onehot = F.one_hot(target.clamp(min=0), N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float() * asked
+    small distal phalanges weigh as much as the carpus). A map's false positives weigh together at most as
+    much as its bones: a map with a leak of soft tissue read as bone has ten times more of them, and the net
+    would learn to call everything "not bone"."""
+    ce = F.cross_entropy(logits, target.clamp(min=0), reduction="none")
+    asked = target != IGNORE
+    bone = (target > 0).float()
+    false_pos = (asked & (target == 0)).float()
+    share = (bone.sum(dim=(1, 2, 3)).clamp(min=1.0) / false_pos.sum(dim=(1, 2, 3)).clamp(min=1.0)).clamp(max=1.0)
+    weight = bone + false_pos * share[:, None, None, None]
+    ce = (ce * weight).sum() / weight.sum().clamp(min=1.0)
+    p = torch.softmax(logits, dim=1)[:, 1:] * asked.unsqueeze(1)
+    onehot = F.one_hot(target.clamp(min=0), N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float() * asked.unsqueeze(1)
     inter = (p * onehot).sum(dim=(0, 2, 3, 4))
     denom = p.sum(dim=(0, 2, 3, 4)) + onehot.sum(dim=(0, 2, 3, 4))
     present = onehot.sum(dim=(0, 2, 3, 4)) > 0
@@ -285,14 +302,14 @@ def loss_fn(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 def validate(net: nn.Module, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     """Share of hand-bone voxels given their own bone, and their own finger (carpus, thumb .. little)."""
-    from piano.mri_geometry import PART_OF_CLASS
+    from piano.mri.geometry import PART_OF_CLASS
 
     net.eval()
     right = fingers = total = 0
     with torch.no_grad():
         for x, y in val:
             lo, size = view_box(x)
-            x, y = crop_view(x, lo, size), crop_view(y, lo, size)
+            x, y = with_coords(crop_view(x, lo, size), lo), crop_view(y, lo, size)
             pred = net(torch.from_numpy(x[None]))[0, 1:].argmax(dim=0).numpy() + 1
             hand = (y > 0) & (y < FOREARM_CLASS)
             right += int((pred[hand] == y[hand]).sum())
@@ -307,13 +324,13 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
     state = torch.load(checkpoint, weights_only=False)
     net = BoneIdNet(state["width"])
     net.load_state_dict(state["net"])
-    path = write_onnx(net, {"bones": 2}, out_dir / ONNX_NAME)
+    path = write_onnx(net, {"bones": N_INPUTS}, out_dir / ONNX_NAME)
     vals = validation_log(checkpoint)
     manifest = {
         "file": ONNX_NAME,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "spacing_mm": SPACING_MM,
-        "inputs": {"bones": ["batch", 2, "x", "y", "z"]},
+        "inputs": {"bones": ["batch", N_INPUTS, "x", "y", "z"]},
         "outputs": {"logits": ["batch", N_CLASSES, "x", "y", "z"]},
         "classes": "0 not bone, 1..20 PIANO bone id + 1, 21 forearm",
         "steps": state["step"],

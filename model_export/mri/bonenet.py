@@ -3,10 +3,10 @@
 The encoder places the hand to about a centimetre; the bones are narrower than that. This small fully
 convolutional network answers a local question the image can answer well (is this voxel inside a bone:
 dark cortex around marrow, within muscle and fat), on a grid fine enough for finger bones, and
-:mod:`piano.mri_bones` then fits PIANO to the answer. Which bone a voxel belongs to is left to that fit: it
+:mod:`piano.mri.bones` then fits PIANO to the answer. Which bone a voxel belongs to is left to that fit: it
 needs the whole hand's context, which the encoder and the skeleton already carry.
 
-Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.normalise`-d, any size divisible by 4); output
+Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.pipeline.normalise`-d, any size divisible by 4); output
 ``logits [B, 1, X, Y, Z]`` (bone where > 0).
 
 Train (``python -m model_export.mri.bonenet --export models/mri``; ``--out DIR``, ``--steps S``): samples are
@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from piano import mri
+from piano.mri import pipeline as mri
 
 SPACING_MM = 2.0
 PATCH = 64

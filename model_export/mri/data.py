@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from piano import mri
+from piano.mri import pipeline as mri
 from piano.rotations import axis_angle_to_matrix
 
 SHARD = 64

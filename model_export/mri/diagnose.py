@@ -9,7 +9,7 @@ metacarpal included):
 * ``recall``: the share of the finger's bone voxels (its true bones rasterised on the 2 mm bone map around
   them, inside the FOV) that the bone net marks as bone (probability > 0.5);
 * ``true`` / ``fitted``: mean absolute distance (mm) of the finger's true and fitted vertices to the bone
-  mask's boundary (:meth:`piano.mri_bones.BoneMap.signed_distance`).
+  mask's boundary (:meth:`piano.mri.bones.BoneMap.signed_distance`).
 
 How to read it: a finger outside the FOV has nothing to fit; a low recall means the bone net does not show
 it (evidence); a true distance well below the fitted one means the mask does show the right finger and the
@@ -34,10 +34,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from model_export.metrics import per_joint_error
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.model import FINGER_NAMES, N_BONES, PianoModel
-from piano.mri_bones import BoneMap
-from piano.volume import Volume
+from piano.mri.bones import BoneMap
 
 
 def finger_bones(model: PianoModel) -> dict[str, tuple[int, ...]]:
@@ -130,11 +130,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     from model_export.synth import SynthConfig, generate_sample
-    from piano import mri
     from piano.errors import NoHandFoundError
     from piano.fitting import Fitter
     from piano.lbs import NumpyPiano
-    from piano.mri_bones import BoneFit
+    from piano.mri import pipeline as mri
+    from piano.mri.bones import BoneFit
 
     model = PianoModel.load()
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)

@@ -28,12 +28,12 @@ from tqdm import tqdm
 
 from model_export import metrics
 from model_export.machine import cpu_description
-from piano import mri
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
 from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, N_JOINTS, PianoModel
-from piano.mri_bones import BoneFit
+from piano.mri import pipeline as mri
+from piano.mri.bones import BoneFit
 
 # (first seed, shifted ranges of model_export.synth); None: the evaluation-only generator, model_export.evalsynth
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True), "independent": (9_000_000, None)}
@@ -99,7 +99,7 @@ def evaluate_set(
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
     per-case rows, example slices)."""
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     first, shifted = SETS[name]
     model = PianoModel.load()
@@ -153,12 +153,12 @@ def evaluate_set(
 
 def calibrate(encoder_path: Path, val_cache: Path) -> dict:
     """fit_rms (mm) of the encoder's skeletons on validation hands (crops from the training distribution),
-    and on nibabel's test images (brains, phantoms: no hand), for :data:`piano.mri.FIT_RMS_PLAUSIBLE_MM`."""
+    and on nibabel's test images (brains, phantoms: no hand), for :data:`piano.mri.pipeline.FIT_RMS_PLAUSIBLE_MM`."""
     from nibabel.testing import data_path
 
     from model_export.mri import data
     from model_export.mri.train import Store
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     model = PianoModel.load()
     fitter = Fitter(model, 10)
@@ -192,10 +192,10 @@ FINGER_OFF_MM = 10.0  # a finger whose joints are farther than this on average i
 
 
 def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None) -> dict:
-    """:data:`piano.mri.BONE_SURFACE_MAX_MM` from tuning scans (``n`` normal, ``n // 2`` shifted): per scan the
+    """:data:`piano.mri.pipeline.BONE_SURFACE_MAX_MM` from tuning scans (``n`` normal, ``n // 2`` shifted): per scan the
     bone fit's surface distance and the joint error with and without the refinement; the limit is the
     surface distance up to which trusting the fit gives the lowest mean joint error."""
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     model = PianoModel.load()
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
@@ -274,7 +274,7 @@ def no_hand_check(encoder_path: Path, bonenet_path: Path | None = None) -> dict[
     (``None``: a hand was reported, which would be a failure)."""
     from nibabel.testing import data_path
 
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     model = PianoModel.load()
     encoder = mri.load_encoder(encoder_path)
@@ -310,8 +310,8 @@ def joint_surface_of(model: PianoModel, hand) -> np.ndarray:
 
 
 def joint_sigma_calibration(rows: list[dict], limit: float, n_bins: int = 4) -> dict:
-    """:data:`piano.mri.JOINT_SIGMA_EDGES_MM`, :data:`piano.mri.JOINT_SIGMA_MM` and
-    :data:`piano.mri.ENCODER_JOINT_SIGMA_MM` from calibration rows: the joints of the fits trusted at ``limit``
+    """:data:`piano.mri.pipeline.JOINT_SIGMA_EDGES_MM`, :data:`piano.mri.pipeline.JOINT_SIGMA_MM` and
+    :data:`piano.mri.pipeline.ENCODER_JOINT_SIGMA_MM` from calibration rows: the joints of the fits trusted at ``limit``
     split into ``n_bins`` equally full bins by their surface distance, each bin's sigma the root mean square
     joint error per axis (``sqrt(mean |e|^2 / 3)``); the encoder's sigma from the joints of the fits not trusted."""
     trusted = [r for r in rows if r["surface_mm"] <= limit]
@@ -517,7 +517,7 @@ def write_report(
             f"{ho['refined_by_bones']} of {ho['found']} held-out and {sh['refined_by_bones']} of "
             f"{sh['found']} shifted results (the others kept the encoder's estimate); the side was checked against"
             f" the other side's bone fit for {ho.get('side_checked', 0)} held-out and {sh.get('side_checked', 0)}"
-            f" shifted scans (`piano.mri.SIDE_CHECK_SURFACE_MM`) and taken from it for"
+            f" shifted scans (`piano.mri.pipeline.SIDE_CHECK_SURFACE_MM`) and taken from it for"
             f" {ho.get('side_from_bone_fit', 0)} and {sh.get('side_from_bone_fit', 0)}."
             if bonenet_manifest
             else " No bone net: the encoder's estimate, fitted to its regressed joints."
@@ -564,9 +564,10 @@ def write_report(
         "Dice, Hausdorff and HD95 per bone between the predicted bones rasterised in the scan's own grid and the "
         "generator's labels (surface voxels, mm; `model_export/metrics.py`), averaged over bones, then scans. "
         "The paper's Table 1 reports its metric as 'MSE' in mm; we compare it with our mean joint error. "
-        "Uncertain fingers are those a result lists in `fingers_uncertain` (`piano.mri.finger_quality`: outside the "
-        "field of view, farther than `piano.mri.FINGER_SURFACE_TRUST_MM` from the bone net's boundaries, or all "
-        "five when the bone fit was not trusted); the carpal joint counts as uncertain when all five are.",
+        "Uncertain fingers are those a result lists in `fingers_uncertain` (`piano.mri.pipeline.finger_quality`: "
+        "outside the field of view, farther than `piano.mri.pipeline.FINGER_SURFACE_TRUST_MM` from the bone net's "
+        "boundaries, or all five when the bone fit was not trusted); the carpal joint counts as uncertain when all "
+        "five are.",
         "",
         f"Machine: {cpu_description()}. The scans are generated afresh from their seeds (as on a new clone). A fit "
         "that can end in one of several local minima may end in another on a CPU with other vector extensions "
@@ -688,12 +689,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-manifest", action="store_true", help="do not write metrics into the manifest")
     parser.add_argument("--prepare", action="store_true", help="only generate the cached scans, then exit")
     parser.add_argument(
-        "--calibrate", action="store_true", help="fit_rms of validation hands for piano.mri.FIT_RMS_PLAUSIBLE_MM"
+        "--calibrate",
+        action="store_true",
+        help="fit_rms of validation hands for piano.mri.pipeline.FIT_RMS_PLAUSIBLE_MM",
     )
     parser.add_argument("--val-cache", type=Path, default=Path("artifacts/mri/cache_val"))
     parser.add_argument(
         "--calibrate-bones", type=int, default=0, metavar="N",
-        help="surface limit for piano.mri.BONE_SURFACE_MAX_MM from N normal + N/2 shifted tuning scans",
+        help="surface limit for piano.mri.pipeline.BONE_SURFACE_MAX_MM from N normal + N/2 shifted tuning scans",
     )  # fmt: skip
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)

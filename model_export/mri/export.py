@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from model_export.mri.net import OUTPUT_NAMES, MriEncoder
-from piano import mri
+from piano.mri import pipeline as mri
 
 ONNX_NAME = "encoder.onnx"
 MANIFEST_NAME = "manifest.json"

@@ -4,11 +4,11 @@ The bone net (:mod:`model_export.mri.bonenet`) says "bone" but not "which bone",
 content with any pose that lays some bone on some boundary: a finger on its neighbour's bones scores well.
 This net is the paper's SegNet idea on our grid: it sees the image *and* the encoder's estimate, voxelised
 by part, and answers per voxel one of :data:`CLASSES` (background, carpus, thumb .. little finger, forearm),
-so :mod:`piano.mri_bones` can fit each finger to its own bones. The estimate tells which tube is which
+so :mod:`piano.mri.bones` can fit each finger to its own bones. The estimate tells which tube is which
 finger; the image tells where the tube is.
 
-Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.normalise`-d) and ``prior [B, 6, X, Y, Z]`` (the estimated
-bones rasterised per part, :func:`piano.mri_bones.prior_channels`), any size divisible by 4; output
+Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.pipeline.normalise`-d) and ``prior [B, 6, X, Y, Z]`` (the estimated
+bones rasterised per part, :func:`piano.mri.bones.prior_channels`), any size divisible by 4; output
 ``logits [B, 8, X, Y, Z]``.
 
 Training samples are the bone net's (same generator, grids and seeds) with an estimate made by perturbing the
@@ -46,9 +46,9 @@ from torch import nn
 
 from model_export.mri import bonenet
 from piano.anatomy import angles_to_theta, theta_to_angles
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
 from piano.model import N_BONES, PianoModel
-from piano.mri_bones import N_PARTS, part_of_bone, prior_channels
+from piano.mri.bones import N_PARTS, part_of_bone, prior_channels
 from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 CLASSES = ("background", "carpus", "thumb", "index", "middle", "ring", "little", "forearm")
@@ -107,7 +107,7 @@ class FingerNet(nn.Module):
 
     The first head says background / hand bone / forearm (the bone net's question); the second which part a
     hand bone voxel is, as the prior's part (blurred over about a centimetre, the estimate's error: see
-    :func:`piano.mri_bones.prior_channels`) scaled by a learned gain, plus what the features add.
+    :func:`piano.mri.bones.prior_channels`) scaled by a learned gain, plus what the features add.
     ``P(part c) = P(hand) P(c | hand)``, returned as the logits of the eight :data:`CLASSES`. So the net starts
     from "the estimate's nearest part" and learns where the image says otherwise, instead of learning from
     nothing that the prior means parts."""
@@ -193,7 +193,7 @@ def make_sample(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from model_export.synth.forearm import rasterize_capsules
     from model_export.synth.generator import load_context
     from model_export.synth.scanner import Grid
-    from piano import mri
+    from piano.mri import pipeline as mri
 
     cfg = SynthConfig(
         grid="training", train_spacing_mm=bonenet.SPACING_MM, train_shape=(bonenet.PATCH,) * 3,
@@ -243,7 +243,7 @@ def loss_fn(logits: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
 
 def scores(logits: torch.Tensor, classes: torch.Tensor) -> tuple[float, float, float]:
     """(mean Dice of the hand parts present, Dice of hand bone vs the rest, share of the true hand voxels
-    given their own part), read as the pipeline reads the net (:func:`piano.mri.bone_map`): hand bone where the
+    given their own part), read as the pipeline reads the net (:func:`piano.mri.pipeline.bone_map`): hand bone where the
     parts' probabilities sum past 0.5, each such voxel the likeliest part's."""
     p = torch.softmax(logits, dim=1)
     hand = p[:, 1 : 1 + N_PARTS].sum(dim=1) > 0.5

@@ -19,7 +19,7 @@ from model_export.mri import data
 def synth_config(shifted: bool = False) -> object:
     """The generator configuration of the encoder's training grid."""
     from model_export.synth import SynthConfig
-    from piano import mri
+    from piano.mri import pipeline as mri
 
     g = mri.GRID
     return SynthConfig(

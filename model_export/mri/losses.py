@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from piano.layer import PianoLayer
-from piano.mri import BETA_SCALE, TRANS_SCALE_MM
+from piano.mri.pipeline import BETA_SCALE, TRANS_SCALE_MM
 from piano.rotations import rot6d_to_matrix
 
 

@@ -5,12 +5,12 @@ Input ``volume [B, 1, N, N, N]`` (float32, normalised intensities on the encoder
 centre, x mirrored for hands the preprocessing mirrored):
 
 * ``rot6d [B, 20, 6]`` 6D rotations (Zhou et al.): row 0 the global rotation, rows 1..19 the bones,
-* ``beta [B, 10]`` shape divided by :data:`piano.mri.BETA_SCALE`,
-* ``trans [B, 3]`` root (carpal) joint position divided by :data:`piano.mri.TRANS_SCALE_MM`,
+* ``beta [B, 10]`` shape divided by :data:`piano.mri.pipeline.BETA_SCALE`,
+* ``trans [B, 3]`` root (carpal) joint position divided by :data:`piano.mri.pipeline.TRANS_SCALE_MM`,
 * ``logits [B, 2]`` (hand present, hand is a right hand as seen in this crop),
 * ``joints [B, 25, 3]`` the 25 joints regressed directly (crop frame, divided by ``TRANS_SCALE_MM``): a
   coordinate target is learnt far faster than a global rotation through the kinematic chain (no flipped-hand
-  local minima); the pipeline fits PIANO to them (:func:`piano.mri.fit_to_joints`).
+  local minima); the pipeline fits PIANO to them (:func:`piano.mri.pipeline.fit_to_joints`).
 
 The bone rows start at the identity (the head's bias), so an untrained net predicts the rest pose.
 """

@@ -23,7 +23,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from piano import mri
+from piano.mri import pipeline as mri
 
 RUN = "artifacts/mri/run"
 BONENET_RUN = "artifacts/mri/bonenet"
@@ -61,7 +61,7 @@ def calibration_differences(export: Path) -> list[str]:
     if encoder.is_file():
         fit_rms = json.loads(encoder.read_text()).get("no_hand_calibration", {}).get("fit_rms_plausible_mm")
         if fit_rms is not None and tuple(fit_rms) != tuple(mri.FIT_RMS_PLAUSIBLE_MM):
-            out.append(f"piano.mri.FIT_RMS_PLAUSIBLE_MM = {tuple(fit_rms)} (now {mri.FIT_RMS_PLAUSIBLE_MM})")
+            out.append(f"piano.mri.pipeline.FIT_RMS_PLAUSIBLE_MM = {tuple(fit_rms)} (now {mri.FIT_RMS_PLAUSIBLE_MM})")
     bonenet = export / "bonenet.json"
     if bonenet.is_file():
         calibration = json.loads(bonenet.read_text()).get("surface_calibration", {})
@@ -75,7 +75,7 @@ def calibration_differences(export: Path) -> list[str]:
             limit, now = calibration.get(key), getattr(mri, name)
             limit = tuple(limit) if isinstance(limit, list) else limit
             if limit is not None and limit != now:
-                out.append(f"piano.mri.{name} = {limit} (now {now})")
+                out.append(f"piano.mri.pipeline.{name} = {limit} (now {now})")
     return out
 
 

@@ -13,7 +13,7 @@ against blobs and head phantoms
 (:func:`model_export.mri.data.head_crop`), the features computed once. Deterministic per seed.
 Validation: hands of the validation cache against negatives drawn with another seed.
 
-The side read-out is refitted for the decision the pipeline makes (:func:`piano.mri._run`): it compares a
+The side read-out is refitted for the decision the pipeline makes (:func:`piano.mri.pipeline._run`): it compares a
 crop with its mirror image, so the evidence is the difference of the two views' logits, ``w . (f_mirror -
 f_plain)``. That difference is fitted directly, by logistic regression on the feature differences of cached
 hands and their mirror images (both orders), with no bias (it would cancel); the bias is set to 0. Why: the
@@ -37,7 +37,7 @@ from model_export.mri import data
 from model_export.mri.export import export, load_checkpoint
 from model_export.mri.net import MriEncoder
 from model_export.mri.train import Store
-from piano import mri
+from piano.mri import pipeline as mri
 
 SCAN_SEED = 8_000_000  # synthetic scans of the refit (evaluation uses 5e6 and 6e6, the benchmark 7e6)
 
@@ -61,10 +61,10 @@ def hand_views(store: Store, n: int, rng: np.random.Generator) -> list[np.ndarra
 
 def scan_views(n: int, seed: int) -> list[np.ndarray]:
     """Principal-axes views of the crops the pipeline makes from ``n`` whole synthetic scans (scanner grids,
-    :func:`piano.mri.find_hand` + :func:`piano.mri.encoder_input`), and of their mirror images. The cached
+    :func:`piano.mri.find_hand` + :func:`piano.mri.pipeline.encoder_input`), and of their mirror images. The cached
     items are rendered on the crop grid directly; a read-out fitted to those alone rejected some scans."""
     from model_export.synth import SynthConfig, generate_sample
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     views = []
     for k in tqdm(range(n), desc="scans", mininterval=10):

@@ -31,9 +31,9 @@ from tqdm import tqdm
 from model_export.mri import augment, data
 from model_export.mri.losses import encoder_losses, pose_from_matrices
 from model_export.mri.net import MriEncoder
-from piano import mri
 from piano.layer import PianoLayer
 from piano.model import PianoModel
+from piano.mri import pipeline as mri
 from piano.rotations import rot6d_to_matrix
 
 
@@ -70,7 +70,7 @@ class Store:
         return self.arrays[key][: self.n]
 
     def principal(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Item ``i``'s crop in its principal-axes frame and ``Q`` (:func:`piano.mri.canonical_crop`), computed
+        """Item ``i``'s crop in its principal-axes frame and ``Q`` (:func:`piano.mri.pipeline.canonical_crop`), computed
         once (18 ms) and kept quantised like the crops."""
         if "pa_crop" not in self.arrays:
             self.arrays["pa_crop"] = np.zeros_like(self.arrays["crop"])
@@ -88,7 +88,7 @@ def make_batch(
     store: Store, idx: np.ndarray, rng: np.random.Generator, wrong_prob: float, augment_data: bool = True
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Crops and targets for items ``idx``, every crop in its principal-axes frame as the pipeline feeds the
-    encoder (:func:`piano.mri.canonical_crop`), with augmentation (see :mod:`model_export.mri.augment`)."""
+    encoder (:func:`piano.mri.pipeline.canonical_crop`), with augmentation (see :mod:`model_export.mri.augment`)."""
     crops, rots, betas, transs, present, right = [], [], [], [], [], []
     rot_all, beta_all, trans_all, pres_all = (store.get(k) for k in ("rot", "beta", "trans", "present"))
     for i in idx:

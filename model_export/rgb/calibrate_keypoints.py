@@ -1,4 +1,4 @@
-"""Calibrate the PIANO-joint -> detector-keypoint map (:mod:`piano.keypoint_map`) on real photos.
+"""Calibrate the PIANO-joint -> detector-keypoint map (:mod:`piano.rgb.keypoint_map`) on real photos.
 
     python -m model_export.rgb.calibrate_keypoints --photos ../shared/hand_photos --out models/rgb/keypoint_map.json
 
@@ -28,10 +28,10 @@ from PIL import Image, ImageOps
 
 from piano.anatomy import angles_to_theta
 from piano.fitting import Fitter, Priors
-from piano.hand_detect import detect_hands
-from piano.keypoint_lift import palm_frame
-from piano.keypoint_map import DEFAULT_PARAMS, PARAM_NAMES, KeypointMap, param_design
 from piano.model import PianoModel
+from piano.rgb.detect import detect_hands
+from piano.rgb.keypoint_map import DEFAULT_PARAMS, PARAM_NAMES, KeypointMap, param_design
+from piano.rgb.lift import palm_frame
 from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from piano.runtime import OnnxModel
 

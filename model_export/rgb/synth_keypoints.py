@@ -5,10 +5,10 @@ Used to train the keypoint -> PIANO regressor and by the RGB quality benchmark. 
 * shape: beta uniform in +-:data:`piano.anatomy.SHAPE_LIMIT` (the project's training ranges);
 * pose: :func:`piano.anatomy.sample_angles` inside the joint limits; global rotation uniform, or (for
   camera scenes) a hand facing the camera within ``max_tilt_deg``;
-* keypoints: PIANO joints through the calibrated keypoint map (:mod:`piano.keypoint_map`);
+* keypoints: PIANO joints through the calibrated keypoint map (:mod:`piano.rgb.keypoint_map`);
 * camera scene (optional): the hand 250-650 mm in front of a pinhole camera of a 1000x750 photo, its centre
   anywhere in the middle 70% of the frame; 2D keypoints projected;
-* detector noise, modelled on MediaPipe's (:class:`piano.keypoint_fit.DetectorNoise`, which the fit is
+* detector noise, modelled on MediaPipe's (:class:`piano.rgb.fit.DetectorNoise`, which the fit is
   whitened by): 2D keypoints ``N(0, sigma_2d * hand box size)``; metric keypoints (camera-aligned axes)
   ``N(0, sigma_xy)`` in x/y and ``N(0, sigma_z)`` in depth per keypoint, and a per-hand scale error
   ``N(1, sigma_scale)`` (the detector guesses the hand's size from appearance). Defaults: 1.2% of the box in
@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from piano.anatomy import SHAPE_LIMIT, angles_to_theta, bone_frames, joint_limits_deg, sample_angles
-from piano.camera import Camera, camera_for_image
-from piano.keypoint_fit import DetectorNoise
-from piano.keypoint_map import KeypointMap
 from piano.lbs import NumpyPiano
 from piano.model import PianoModel
+from piano.rgb.camera import Camera, camera_for_image
+from piano.rgb.fit import DetectorNoise
+from piano.rgb.keypoint_map import KeypointMap
 from piano.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 

@@ -3,7 +3,7 @@
     python -m model_export.rgb.train_lift --out models/rgb/keypoint_lift.onnx
 
 Input: the detector's 21 metric keypoints of a right hand and their ray-fused version, both in the canonical
-palm frame, plus the viewing direction (:func:`piano.keypoint_lift.lift_features`, ``[N, 129]``). Outputs:
+palm frame, plus the viewing direction (:func:`piano.rgb.lift.lift_features`, ``[N, 129]``). Outputs:
 ``rot6d [N, 6]`` (global rotation in the palm frame), ``angles [N, 57]`` (anatomical angles of bones 1..19,
 radians), ``beta [N, 10]``.
 
@@ -32,11 +32,11 @@ import torch
 
 from model_export.rgb.synth_keypoints import HandSampler
 from piano.anatomy import bone_frames
-from piano.keypoint_fit import DetectorNoise
-from piano.keypoint_lift import LIFT_ANGLES, LIFT_BETA, LIFT_INPUT, LIFT_ROT6D, N_FEATURES, lift_features
-from piano.keypoint_map import KeypointMap
 from piano.lbs import build_lbs_arrays, float_tables, piano_forward
 from piano.model import PianoModel
+from piano.rgb.fit import DetectorNoise
+from piano.rgb.keypoint_map import KeypointMap
+from piano.rgb.lift import LIFT_ANGLES, LIFT_BETA, LIFT_INPUT, LIFT_ROT6D, N_FEATURES, lift_features
 from piano.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 
 MANIFEST_NAME = "manifest.json"
@@ -55,7 +55,7 @@ def train_noise(rng: np.random.Generator) -> DetectorNoise:
 
 
 class LiftNet(torch.nn.Module):
-    """MLP from the lift features (:func:`piano.keypoint_lift.lift_features`) to (rot6d, angles, beta)."""
+    """MLP from the lift features (:func:`piano.rgb.lift.lift_features`) to (rot6d, angles, beta)."""
 
     def __init__(self, hidden: int = 512, depth: int = 3) -> None:
         super().__init__()
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> None:
         "noise_ranges": NOISE_RANGES,
         "max_tilt_deg": TRAIN_TILT_DEG,
         "inputs": {
-            LIFT_INPUT: f"[N, {N_FEATURES}] piano.keypoint_lift.lift_features: palm-frame metric keypoints (63, mm), "
+            LIFT_INPUT: f"[N, {N_FEATURES}] piano.rgb.lift.lift_features: palm-frame metric keypoints (63, mm), "
             "ray-fused keypoints (63, mm), viewing direction (3)"
         },
         "outputs": {

@@ -6,7 +6,7 @@ Pipeline (all numpy/scipy, single-threaded):
    PIANO forward pass (root joint ``trans`` in the layer frame; left hands mirrored in x afterwards);
 2. acquisition: FOV, matrix, voxel sizes and an oblique affine planned around the hand (sometimes short);
 3. rendering grid: isotropic, aligned with the acquisition axes, covering the hand's envelope; bones
-   rasterised there with :func:`piano.labels.rasterize_bones`, tissue classes from distance transforms;
+   rasterised there with :func:`piano.io.labels.rasterize_bones`, tissue classes from distance transforms;
 4. image formation onto the output grid (the acquisition grid, or a world-aligned training grid):
    PSF blur / partial volume, optional support pad, bias field, Rician noise, gamma, gain, int16;
 5. labels: the bones rasterised directly on the output grid (exact voxel-centre test).
@@ -25,13 +25,14 @@ import numpy as np
 
 from model_export.synth import forearm, poses, scanner, tissue
 from model_export.synth.config import SynthConfig
-from piano import anatomy, mri
+from piano import anatomy
 from piano.errors import NoHandFoundError
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.model import N_BONES, PianoModel, load_demo_poses
+from piano.mri import pipeline as mri
 from piano.rotations import axis_angle_to_matrix
-from piano.volume import Volume
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 # Hand centre placement around the magnet isocentre (mm, uniform per axis).
@@ -304,7 +305,7 @@ def generate_sample(seed: int, cfg: SynthConfig | None = None, model_path: str |
     noise_frac = min(noise_1mm / np.sqrt(acq_voxel_ml), 0.3)
     sigma = noise_frac
     if cfg.grid == "training":
-        # The preprocessing box-averages acquisition voxels into the training spacing (piano.mri.resample):
+        # The preprocessing box-averages acquisition voxels into the training spacing (piano.mri.pipeline.resample):
         # the noise of that many voxels averages down.
         sigma /= np.sqrt(scanner.box_factors(acq.grid.spacing, cfg.train_spacing_mm).prod())
     image = scanner.rician(r_noise, image, sigma * ref)
@@ -319,7 +320,7 @@ def generate_sample(seed: int, cfg: SynthConfig | None = None, model_path: str |
     fov_mask = None
     if cfg.grid == "training":
         fov_mask = _fov_mask(out_grid, acq.grid)
-        # As piano.mri.resample pads outside the input: with the input's 1st percentile (its background).
+        # As piano.mri.pipeline.resample pads outside the input: with the input's 1st percentile (its background).
         data[~fov_mask] = np.percentile(data[fov_mask], 1) if fov_mask.any() else 0
         labels[~fov_mask] = 0
     fov_cut = bool(not acq.grid.contains(verts_world).all())

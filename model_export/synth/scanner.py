@@ -137,7 +137,7 @@ def plan_acquisition(rng: np.random.Generator, points: np.ndarray, cfg: SynthCon
 
 
 def box_factors(spacing: np.ndarray, target_mm: float) -> np.ndarray:
-    """Voxels per axis that a box filter to ``target_mm`` averages (as :func:`piano.mri.resample` does)."""
+    """Voxels per axis that a box filter to ``target_mm`` averages (as :func:`piano.mri.pipeline.resample` does)."""
     return np.maximum(1, np.floor(target_mm / np.asarray(spacing) + 1e-6)).astype(int)
 
 

@@ -44,7 +44,7 @@ from service.pacs.state import StateStore, series_tag
 log = logging.getLogger("piano_pacs")
 
 MR_STORAGE = (MRImageStorage, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage)
-# Everything service.dicom_io can decode.
+# Everything piano.io.dicom can decode.
 TRANSFER_SYNTAXES = [
     ExplicitVRLittleEndian, ImplicitVRLittleEndian, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian,
     JPEG2000Lossless, JPEG2000, JPEGLSLossless, JPEGLSNearLossless, RLELossless, JPEGLosslessSV1, JPEGLossless,

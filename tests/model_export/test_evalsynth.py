@@ -18,7 +18,7 @@ except ModelNotFoundError:
 from model_export.evalsynth import contrast, envelope, generate_scan, pose, scanner
 from model_export.evalsynth.generate import _context
 from model_export.evalsynth.grid import box_grid
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
 
 PACKAGE = Path(__file__).resolve().parents[2] / "model_export"
 # Seeds of the "independent" set whose scans are small (fast to generate): a right hand, a left hand with a forearm.

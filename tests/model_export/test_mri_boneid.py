@@ -11,8 +11,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from model_export.mri import boneid, bonenet  # noqa: E402
-from piano import mri_evidence  # noqa: E402
-from piano.mri_geometry import FOREARM_CLASS, N_CLASSES, VIEW_VOXELS  # noqa: E402
+from piano.mri import evidence as mri_evidence  # noqa: E402
+from piano.mri.geometry import FOREARM_CLASS, N_CLASSES, VIEW_VOXELS  # noqa: E402
 
 
 def test_synthesised_maps_are_deterministic_views_with_every_kind_of_bone() -> None:
@@ -57,7 +57,7 @@ def test_smoke_training_exports_a_net_the_pipeline_loads(tmp_path) -> None:
     manifest = json.loads((tmp_path / "export" / "boneid.json").read_text())
     assert manifest["spacing_mm"] == 4.0 and manifest["steps"] == 2 and len(manifest["sha256"]) == 64
     onnx_net = mri_evidence.load_network(onnx_path)
-    x = np.random.default_rng(0).random((1, 2, 16, 32, 16), dtype=np.float32)  # any size divisible by 8
+    x = np.random.default_rng(0).random((1, 5, 16, 32, 16), dtype=np.float32)  # any size divisible by 8
     got = onnx_net({"bones": x})["logits"]
     assert got.shape == (1, N_CLASSES, 16, 32, 16)
     state = torch.load(checkpoint, weights_only=False)

@@ -12,8 +12,8 @@ torch = pytest.importorskip("torch")
 
 from model_export.mri import bonenet  # noqa: E402
 from model_export.synth import SynthConfig, generate_sample  # noqa: E402
-from piano import mri  # noqa: E402
 from piano.errors import ModelRuntimeError  # noqa: E402
+from piano.mri import pipeline as mri  # noqa: E402
 
 
 def test_samples_are_deterministic_and_count_the_forearm_as_bone() -> None:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from model_export.mri.diagnose import FINGER_NAMES, finger_bones, finger_reports, main
-from piano import mri
-from piano.labels import rasterize_bones
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
-from piano.mri_bones import BoneMap, map_grid
-from piano.volume import Volume
+from piano.mri import pipeline as mri
+from piano.mri.bones import BoneMap, map_grid
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from model_export.mri import evaluate
-from piano import mri
+from piano.mri import pipeline as mri
 
 TABLE = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "mri_eval.json"
 
@@ -62,7 +62,7 @@ def test_joint_sigma_calibration_and_its_check() -> None:
     assert len(cal["joint_sigma_mm"]) == len(cal["joint_sigma_edges_mm"]) + 1 == 4
     assert cal["joint_sigma_mm"][0] == pytest.approx(1.0, abs=0.15) and cal["joint_sigma_mm"][-1] > 3.0
     assert cal["encoder_joint_sigma_mm"] > 10.0  # from the 10 scans not trusted at the limit
-    from piano.mri_bones import binned_sigma
+    from piano.mri.bones import binned_sigma
 
     errors = np.concatenate([r["bones_errors"] for r in rows[:30]])
     sigma = np.concatenate([binned_sigma(r["joint_surface_mm"], cal["joint_sigma_edges_mm"], cal["joint_sigma_mm"])

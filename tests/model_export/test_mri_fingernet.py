@@ -11,10 +11,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from model_export.mri import bonenet, fingernet  # noqa: E402
-from piano import mri  # noqa: E402
 from piano.errors import ModelRuntimeError  # noqa: E402
-from piano.mri_bones import N_PARTS  # noqa: E402
-from piano.volume import Volume  # noqa: E402
+from piano.io.volume import Volume  # noqa: E402
+from piano.mri import pipeline as mri  # noqa: E402
+from piano.mri.bones import N_PARTS  # noqa: E402
 
 BONENET = mri.default_encoder_path().with_name("bonenet.onnx")  # the finger net's start
 

@@ -8,9 +8,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from model_export.mri.losses import encoder_losses, pose_from_matrices  # noqa: E402
-from piano import mri  # noqa: E402
 from piano.layer import PianoLayer  # noqa: E402
 from piano.model import PianoModel, load_demo_poses  # noqa: E402
+from piano.mri import pipeline as mri  # noqa: E402
 from piano.rotations import axis_angle_to_matrix, matrix_to_rot6d  # noqa: E402
 
 

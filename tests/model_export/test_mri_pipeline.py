@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from model_export.mri import pipeline
-from piano import mri
+from piano.mri import pipeline as mri
 
 
 def test_dry_run_lists_every_stage_in_order_and_runs_nothing(tmp_path, capsys) -> None:
@@ -47,10 +47,10 @@ def test_calibration_differences_name_the_constants_to_update(tmp_path) -> None:
     lo, hi = mri.FIT_RMS_PLAUSIBLE_MM
     (tmp_path / "manifest.json").write_text(json.dumps({"no_hand_calibration": {"fit_rms_plausible_mm": [lo, hi]}}))
     assert pipeline.calibration_differences(tmp_path) == [
-        f"piano.mri.BONE_SURFACE_MAX_MM = 1.5 (now {mri.BONE_SURFACE_MAX_MM})"
+        f"piano.mri.pipeline.BONE_SURFACE_MAX_MM = 1.5 (now {mri.BONE_SURFACE_MAX_MM})"
     ]
     calibration["finger_surface_trust_mm"] = 3.0
     (tmp_path / "bonenet.json").write_text(json.dumps({"surface_calibration": calibration}))
     assert pipeline.calibration_differences(tmp_path)[1] == (
-        f"piano.mri.FINGER_SURFACE_TRUST_MM = 3.0 (now {mri.FINGER_SURFACE_TRUST_MM})"
+        f"piano.mri.pipeline.FINGER_SURFACE_TRUST_MM = 3.0 (now {mri.FINGER_SURFACE_TRUST_MM})"
     )

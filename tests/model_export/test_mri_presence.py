@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 
 from model_export.mri import data, presence  # noqa: E402
 from model_export.mri.net import MriEncoder  # noqa: E402
-from piano import mri  # noqa: E402
+from piano.mri import pipeline as mri  # noqa: E402
 
 
 def test_head_phantoms_are_deterministic_centred_heads() -> None:

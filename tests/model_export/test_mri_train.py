@@ -11,13 +11,13 @@ torch = pytest.importorskip("torch")
 
 from model_export.mri import data, train  # noqa: E402
 from model_export.mri.generate import synth_config  # noqa: E402
-from piano import mri  # noqa: E402
 from piano.errors import NoHandFoundError  # noqa: E402
+from piano.io.volume import Volume  # noqa: E402
 from piano.layer import PianoLayer  # noqa: E402
 from piano.lbs import NumpyPiano  # noqa: E402
 from piano.model import PianoModel  # noqa: E402
+from piano.mri import pipeline as mri  # noqa: E402
 from piano.rotations import matrix_to_axis_angle  # noqa: E402
-from piano.volume import Volume  # noqa: E402
 
 
 def test_items_are_deterministic_and_targets_match_the_generator() -> None:

@@ -10,10 +10,10 @@ import pytest
 
 from model_export.rgb.synth_keypoints import HandSampler, facing_rotations, random_rotations
 from piano.anatomy import bone_frames
-from piano.keypoint_fit import DetectorNoise
-from piano.keypoint_lift import N_FEATURES, lift
-from piano.keypoint_map import KeypointMap
-from piano.rgb import DEFAULT_MODELS_DIR
+from piano.rgb.fit import DetectorNoise
+from piano.rgb.keypoint_map import KeypointMap
+from piano.rgb.lift import N_FEATURES, lift
+from piano.rgb.pipeline import DEFAULT_MODELS_DIR
 from piano.runtime import OnnxModel
 
 

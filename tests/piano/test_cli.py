@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from piano import cli, mri_cli
-from piano.label_table import label_table
+from piano import cli
+from piano.io.label_table import label_table
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.model import MODEL_SHA256, load_demo_poses
-from piano.volume import Volume
+from piano.mri import cli as mri_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,9 +1,9 @@
-"""Test helper: a :class:`~piano.volume.Volume` written as a real DICOM MR series (MR Image Storage).
+"""Test helper: a :class:`~piano.io.volume.Volume` written as a real DICOM MR series (MR Image Storage).
 
 Slice ``k`` of the volume becomes one instance whose pixel ``(row r, column c)`` is ``data[c, r, k]``; its
 Image Position (Patient) is the world position of voxel ``(0, 0, k)`` and its Image Orientation (Patient) the
 directions of the affine's first two columns, both converted from the volume's RAS world to DICOM's LPS.
-So reading the series back (:func:`service.dicom_io.read_dicom_zip`) must give the volume's own affine when
+So reading the series back (:func:`piano.io.dicom.read_dicom_zip`) must give the volume's own affine when
 the affine is right-handed (slices then already run along the slice normal) and the same grid with the slice
 axis reversed otherwise.
 """
@@ -20,7 +20,7 @@ import pydicom
 from pydicom.dataset import Dataset, FileDataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, MRImageStorage, generate_uid
 
-from piano.volume import Volume
+from piano.io.volume import Volume
 
 LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 

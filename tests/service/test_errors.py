@@ -18,7 +18,10 @@ from service.errors import _HTTP_CODES, from_piano_error
 ROOT = Path(__file__).resolve().parents[2]
 SHORTHANDS = {"bad_request": 400, "too_large": 413, "unprocessable": 422}
 # Library modules whose errors reach a client: what the decoders and pipelines call.
-LIBRARY_MODULES = ("volume", "mri", "rgb", "hand_detect", "keypoint_lift", "camera")
+LIBRARY_MODULES = (
+    "io/volume", "io/dicom", "io/dicom_seg", "io/dicom_sr", "io/seg_nrrd", "mri/pipeline", "rgb/pipeline",
+    "rgb/detect", "rgb/lift", "rgb/camera",
+)  # fmt: skip
 # Library codes those modules raise only on paths the service does not take.
 UNREACHABLE = {("not_found", 422)}  # Volume.from_nifti on a missing path: the service passes the bytes
 # Raised by Starlette itself for requests no route takes, answered by the service's handler.
@@ -49,7 +52,7 @@ def _codes_in(path: Path, *, service: bool) -> dict[str, set[int]]:
         if isinstance(node, ast.Call):
             name, args = _name(node), node.args
             keywords = {k.arg: k.value for k in node.keywords}
-            if name == "_refuse" and args:  # service.dicom_io's InvalidInputError shorthand
+            if name == "_refuse" and args:  # piano.io.dicom's InvalidInputError shorthand
                 add(_literal(args[0]), _library_status("InvalidInputError", str(_literal(args[0]))))
             elif hasattr(piano_errors, name) and name.endswith("Error") and name != "ServiceError":
                 code = _literal(keywords["code"]) if "code" in keywords else getattr(piano_errors, name).code

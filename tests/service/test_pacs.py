@@ -24,12 +24,12 @@ import numpy as np
 import pydicom
 import pytest
 
-from piano.labels import rasterize_bones
+from piano.io.dicom import read_dicom_zip
+from piano.io.dicom_seg import build_seg, labels_from_seg, part10_bytes, read_seg
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.rotations import axis_angle_to_matrix
-from piano.volume import Volume
-from service.dicom_io import read_dicom_zip
-from service.dicom_seg import build_seg, labels_from_seg, part10_bytes, read_seg
 from service.pacs.bridge import DicomWebBridge, DimseBridge
 from service.pacs.client import ServiceClient, series_zip
 from service.pacs.config import PacsSettings
@@ -328,7 +328,7 @@ def _check_seg_in_orthanc(orthanc: Orthanc, server, state: StateStore, series_ui
     np.testing.assert_array_equal(labels_from_seg(stored, label_volume.shape, label_volume.affine),
                                   np.asarray(label_volume.data))
     # The joints SR went back beside the SEG, in the same study, with the result's joints.
-    from service.dicom_sr import joints_from_sr
+    from piano.io.dicom_sr import joints_from_sr
 
     (sr_id,) = orthanc.find(Modality="SR")
     sr = pydicom.dcmread(io.BytesIO(orthanc.instance_file(sr_id)))

@@ -31,7 +31,7 @@ def test_missing_artifact_of_an_existing_result_is_artifact_not_available(http):
 
 
 def test_label_table_in_every_format(http):
-    from piano.label_table import LABEL_TABLE
+    from piano.io.label_table import LABEL_TABLE
 
     doc = http.get("/v1/label-table.json").json()
     assert [(e["value"], e["name"]) for e in doc["labels"]] == [(e.value, e.name) for e in LABEL_TABLE]

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from piano.volume import Volume
+from piano.io.volume import Volume
 from tests.service import inputs
 from tests.service.conftest import read_until_closed
 from tests.service.dicom_series import encode, series_datasets

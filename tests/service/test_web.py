@@ -296,7 +296,7 @@ def test_dragging_a_joint_refits_the_hand(server, readiness, page):
 def test_dicom_zip_upload_shows_slices_from_the_service(server, readiness, page, mri_file, tmp_path):
     if "mri_encoder" not in readiness["models"]:
         pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")
-    from piano.volume import Volume
+    from piano.io.volume import Volume
 
     from .dicom_series import series_datasets, series_zip
 

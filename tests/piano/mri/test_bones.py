@@ -1,0 +1,247 @@
+"""The fit of PIANO onto a bone mask (piano.mri.bones): posed vertex subsets, the grid, distance fields, the
+field of view, and the fit itself on exact masks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from piano.anatomy import angles_to_theta, theta_to_angles
+from piano.fitting import Fitter
+from piano.io.labels import rasterize_bones
+from piano.io.volume import Volume
+from piano.model import N_BONES
+from piano.mri.bones import N_PARTS, SPACING_MM, BoneFit, BoneMap, PosedPoints, map_grid
+
+
+@pytest.fixture(scope="module")
+def bone_fit(model) -> BoneFit:
+    return BoneFit(model, Fitter(model, 10))
+
+
+def test_posed_points_are_the_layer_vertices(model, bone_fit) -> None:
+    rng = np.random.default_rng(0)
+    theta = rng.normal(0, 0.4, (5, 20, 3))
+    beta = rng.normal(0, 300, (5, 10))
+    trans = rng.normal(0, 50, (5, 3))
+    index = rng.choice(3345, 400, replace=False)
+    points = PosedPoints(model, bone_fit.fitter, index)
+    assert sorted(points.index) == sorted(index)
+    want = bone_fit.fitter.layer(theta, beta, trans).vertices[:, points.index]
+    np.testing.assert_allclose(points(theta, beta, trans), want, atol=1e-9)
+
+
+def test_posed_points_of_jacobian_rows_reuse_row_zero(model, bone_fit) -> None:
+    """Rows that move one finger angle recompute that finger's points only, and give the same numbers."""
+    rng = np.random.default_rng(2)
+    theta = np.repeat(rng.normal(0, 0.4, (1, 20, 3)), 5, axis=0)
+    beta = np.repeat(rng.normal(0, 300, (1, 10)), 5, axis=0)
+    trans = np.repeat(rng.normal(0, 50, (1, 3)), 5, axis=0)
+    theta[1, 7, 0] += 1e-6  # dis2: itself only
+    theta[2, 4, 2] += 1e-6  # met2: the index finger
+    beta[3, 2] += 1e-3  # shape: everything
+    trans[4, 1] += 1e-6
+    points = bone_fit.points
+    moved = points.moved(theta, beta, trans)
+    assert moved[0].all() and moved[3].all() and moved[4].all()
+    assert np.flatnonzero(moved[1]).tolist() == [7]
+    assert np.flatnonzero(moved[2]).tolist() == [4, 5, 6, 7]
+    np.testing.assert_array_equal(points(theta, beta, trans, moved), points(theta, beta, trans))
+
+
+def test_map_grid_covers_the_bones_with_a_margin() -> None:
+    verts = np.random.default_rng(1).uniform([-60, -30, 5], [70, 41, 33], (500, 3))
+    shape, affine = map_grid(verts, margin_mm=10.0)
+    assert all(n % 4 == 0 for n in shape)
+    np.testing.assert_allclose(affine[:3, :3], np.eye(3) * SPACING_MM)
+    ijk = (verts - affine[:3, 3]) / SPACING_MM
+    assert ijk.min() >= 10.0 / SPACING_MM - 1e-9
+    assert np.all(ijk.max(axis=0) <= np.array(shape) - 1 - 10.0 / SPACING_MM + 1e-9)
+    # The map says whether other points lie as far inside it (the side check reuses a map when they do).
+    bones = BoneMap(np.zeros(shape, np.float32), affine, np.ones(shape, bool))
+    assert bones.covers(verts, 10.0 - 1e-6) and bones.covers(verts - [0, 0, 5.0], 5.0 - 1e-6)
+    assert not bones.covers(verts - [0, 0, 5.0], 10.0) and not bones.covers(verts - [12.0, 0, 0], 0.0)
+
+
+def test_signed_distance_and_field_of_view() -> None:
+    shape = (40, 40, 40)
+    affine = np.diag([SPACING_MM] * 3 + [1.0])
+    mask = np.zeros(shape, bool)
+    mask[10:20, 10:20, 10:20] = True
+    fov = np.ones(shape, bool)
+    fov[:, :, 30:] = False
+    bones = BoneMap(mask.astype(np.float32), affine, fov)
+    sdf = bones.signed_distance()
+    assert sdf[15, 15, 15] < 0 < sdf[22, 15, 15]
+    assert sdf[22, 15, 15] == pytest.approx(3 * SPACING_MM)
+    assert np.all(sdf[:, :, 30:] == 0.0)  # no evidence outside the scan
+    assert np.all(bones.boundary_distance(mask)[:, :, 30:] == pytest.approx(4.0))
+    assert sdf.max() <= 10.0 and sdf.min() >= -10.0
+    world = np.array([[22.0, 15.0, 15.0]]) * SPACING_MM
+    assert bones.sample(sdf, world)[0] == pytest.approx(sdf[22, 15, 15])
+    # A bone cut by the field of view has no surface at the cut.
+    cut_mask = np.zeros(shape, bool)
+    cut_mask[10:20, 10:20, 24:30] = True
+    cut = BoneMap(cut_mask.astype(np.float32), affine, fov)
+    edge = cut.edge()
+    assert edge[15, 15, 24] and not edge[15, 15, 29] and edge[10, 15, 29]
+    assert cut.signed_distance()[15, 15, 29] <= -4 * SPACING_MM
+
+    # The field of view of a scan: voxels of the map grid inside the scan's own grid.
+    scan = Volume(np.zeros((20, 20, 20), np.int16), np.diag([2.0, 2.0, 3.0, 1.0]))
+    inside = BoneMap.fov_of(scan, shape, affine)
+    assert inside[0, 0, 0] and inside[19, 19, 29] and not inside[20, 0, 0] and not inside[0, 0, 30]
+
+
+def test_data_term_linearisation_matches_finite_differences(model, demo_poses, bone_fit) -> None:
+    """The fit's Jacobian (exact point differences times the distance field's gradient) is the data term's
+    own, wherever the field is smooth: here a linear one, whose central-difference gradient is exact."""
+    theta, beta, trans = demo_poses[3].copy(), np.linspace(-200, 100, 10), np.array([3.0, -4.0, 10.0])
+    verts = bone_fit.fitter.layer(theta[None], beta[None], trans[None]).vertices[0]
+    shape, affine = map_grid(verts)
+    bones = BoneMap(np.zeros(shape, np.float32), affine, np.ones(shape, bool))
+    ijk = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float32) for n in shape], indexing="ij"), axis=-1)
+    # float64: differences of float32 samples over a 1e-6 step would be mostly rounding at these values.
+    sdf = ijk.astype(np.float64) @ np.array([0.4, -0.3, 0.2]) - 5.0
+    rng = np.random.default_rng(3)
+    edge = verts[rng.choice(len(verts), 50, replace=False)] + rng.normal(0, 1.0, (50, 3))
+    corr = rng.choice(len(bone_fit.points.index), 50, replace=False)
+    parts = np.zeros(len(bone_fit.points.index), int)
+    residual, derivative = bone_fit._data_term(bones, sdf[None], edge, corr, np.ones(3), parts)
+
+    frames = bone_fit.fitter.frames
+    x = np.concatenate([theta[0], theta_to_angles(frames, theta).ravel(), beta / 300.0, trans])
+    step = 1e-6
+    batch = np.repeat(x[None], 1 + x.size, axis=0)
+    batch[1 + np.arange(x.size), np.arange(x.size)] += step
+    rows = (angles_to_theta(frames, batch[:, 3:60].reshape(-1, 19, 3), batch[:, :3]), batch[:, 60:70] * 300.0,
+            batch[:, 70:])  # fmt: skip
+    by_differences = (residual(*rows)[1:] - residual(*(r[:1] for r in rows))) / step
+    linearised = derivative(*rows) / step
+    assert np.abs(by_differences).max() > 1e-3
+    np.testing.assert_allclose(linearised, by_differences, atol=1e-4 * np.abs(by_differences).max())
+
+
+def _true_map(model, verts: np.ndarray, fov_cut_z: float | None = None) -> BoneMap:
+    shape, affine = map_grid(verts)
+    mask = rasterize_bones(model, verts, shape, affine) > 0
+    fov = np.ones(shape, bool)
+    if fov_cut_z is not None:
+        z = affine[2, 3] + SPACING_MM * np.arange(shape[2])
+        fov[:, :, z > fov_cut_z] = False
+        mask &= fov
+    return BoneMap(mask.astype(np.float32), affine, fov)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_fit_finds_a_finger_bent_the_wrong_way(model, demo_poses, bone_fit, mirrored: bool) -> None:
+    theta = demo_poses[2].copy()
+    theta[0] = [0.3, 2.0, -0.5]
+    beta = np.linspace(-100, 200, 10)
+    trans = np.array([5.0, -20.0, 30.0])
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    sign = np.array([-1.0, 1.0, 1.0]) if mirrored else np.ones(3)
+    bones = _true_map(model, out.vertices[0] * sign)
+    frames = bone_fit.fitter.frames
+    angles = theta_to_angles(frames, theta)
+    angles[13 - 1, 0] += np.radians(60.0)  # pro4: the ring finger curled in
+    start = angles_to_theta(frames, angles, theta[0])
+    result = bone_fit.fit(bones, start, np.zeros(10), trans + np.array([2.0, 3.0, -2.0]), mirrored)
+    err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
+    assert err.mean() < 1.0 and err.max() < 3.0
+    assert result.surface_mm < 1.2 and result.coverage > 0.95
+
+
+def test_bones_outside_the_field_of_view_keep_the_start(model, demo_poses, bone_fit) -> None:
+    """A scan cut across the fingers says nothing about the fingertips: the fit must not drag them into the
+    bones it does see."""
+    theta = demo_poses[6].copy()
+    beta = np.zeros(10)
+    trans = np.zeros(3)
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    joints = out.joints[0]
+    cut = float(np.percentile(out.vertices[0][:, 2], 75))  # a quarter of the bones beyond the FOV (z)
+    bones = _true_map(model, out.vertices[0], fov_cut_z=cut)
+    result = bone_fit.fit(bones, theta, beta, trans + np.array([1.5, -1.5, 1.0]), False)
+    err = np.linalg.norm(result.fit.joints - joints, axis=1)
+    hidden = joints[:, 2] > cut + 10.0
+    assert hidden.any()
+    assert err[~hidden].mean() < 1.5
+    assert err[hidden].max() < 6.0
+
+
+def _true_parts_map(model, verts: np.ndarray) -> BoneMap:
+    """The exact bone mask with each voxel's part (carpus, thumb .. little finger), as the finger net gives."""
+    shape, affine = map_grid(verts)
+    labels = rasterize_bones(model, verts, shape, affine)
+    part = np.array([0] + [model.finger_of_bone(b) for b in range(N_BONES)])
+    return BoneMap((labels > 0).astype(np.float32), affine, np.ones(shape, bool), parts=part[labels].astype(np.int8))
+
+
+def test_part_fields_are_the_whole_grid_fields_of_each_part(model, demo_poses, bone_fit) -> None:
+    """Each part's fields, computed on its bounding box, equal those of the part's mask on the whole grid."""
+    out = bone_fit.fitter.layer(demo_poses[1][None], np.zeros((1, 10)), np.zeros((1, 3)))
+    bones = _true_parts_map(model, out.vertices[0])
+    fov = np.ones(bones.prob.shape, bool)
+    fov[:, :, -6:] = False  # a field of view that cuts the grid
+    bones = BoneMap(bones.prob * fov, bones.affine, fov, parts=bones.parts)
+    fields = bones.fields()
+    assert fields.sdf.shape == (N_PARTS, *bones.prob.shape) and len(fields.edges) == N_PARTS
+    for part in range(N_PARTS):
+        mask = bones.mask & (bones.parts == part)
+        assert mask.any()
+        np.testing.assert_allclose(fields.sdf[part], bones.signed_distance(mask))
+        np.testing.assert_allclose(fields.search[part], bones.boundary_distance(mask))
+        edge = np.argwhere(bones.edge(mask)) * SPACING_MM + bones.origin
+        np.testing.assert_allclose(np.sort(fields.edges[part], axis=0), np.sort(edge, axis=0))
+
+
+def test_parts_keep_a_finger_off_its_neighbours_bones(model, demo_poses, bone_fit) -> None:
+    """A ring finger estimated on the middle finger's bones: on a map that tells the fingers apart the fit
+    takes it back to its own."""
+    theta = demo_poses[0].copy()
+    theta[0] = [0.2, -0.3, 0.4]
+    beta = np.linspace(100, -100, 10)
+    trans = np.array([-5.0, 10.0, 20.0])
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    bones = _true_parts_map(model, out.vertices[0])
+    frames = bone_fit.fitter.frames
+    angles = theta_to_angles(frames, theta)
+    angles[12 - 1, 1] += np.radians(20.0)  # met4 turned toward the middle finger
+    angles[13 - 1, 1] += np.radians(25.0)
+    start = angles_to_theta(frames, angles, theta[0])
+    result = bone_fit.fit(bones, start, beta, trans + np.array([1.0, -2.0, 1.0]), False)
+    err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
+    assert err.mean() < 1.0 and err.max() < 3.0
+    assert result.surface_mm < 1.2 and result.coverage > 0.95
+
+
+def test_fingers_the_mask_does_not_show_are_reported_uncertain(model, demo_poses, bone_fit) -> None:
+    """A finger with no bone under it in the mask (the bone net missed it) sits far from the mask's
+    boundaries and is reported uncertain; a finger outside the field of view has no surface distance and is
+    uncertain too; the fingers the mask shows are not."""
+    from piano.model import FINGER_NAMES
+    from piano.mri.pipeline import FINGER_SURFACE_TRUST_MM, finger_quality
+
+    theta, beta, trans = demo_poses[3].copy(), np.zeros(10), np.zeros(3)
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    verts = out.vertices[0]
+    shape, affine = map_grid(verts)
+    labels = rasterize_bones(model, verts, shape, affine)
+    finger = np.array([0] + [model.finger_of_bone(b) for b in range(N_BONES)])[labels]
+    # The field of view leaves out every voxel within 5 mm of the thumb's bones.
+    vertex_finger = np.array([model.finger_of_bone(int(b)) for b in model.vertex_bone])
+    centres = np.stack(np.meshgrid(*(np.arange(n) for n in shape), indexing="ij"), -1).reshape(-1, 3)
+    dist, _ = cKDTree(verts[vertex_finger == 1]).query(centres * SPACING_MM + affine[:3, 3])
+    fov = (dist > 5.0).reshape(shape)
+    mask = (labels > 0) & (finger != 4) & fov  # the ring finger's bones missing from the mask
+    result = bone_fit.fit(BoneMap(mask.astype(np.float32), affine, fov), theta, beta, trans, False)
+    surface = dict(zip(FINGER_NAMES, result.finger_surface_mm, strict=True))
+    assert np.isnan(surface["thumb"])
+    assert max(surface["index"], surface["middle"], surface["little"]) < 1.0
+    assert surface["ring"] > FINGER_SURFACE_TRUST_MM
+    quality = finger_quality(result, trusted=True)
+    assert quality["fingers_uncertain"] == ["thumb", "ring"]
+    assert quality["finger_surface_mm"]["thumb"] is None and quality["finger_surface_mm"]["index"] < 1.0
+    assert finger_quality(result, trusted=False)["fingers_uncertain"] == list(FINGER_NAMES)
