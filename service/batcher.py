@@ -50,8 +50,55 @@ class _Request:
     enqueued: float = field(default_factory=time.perf_counter)
 
 
-def _signature(inputs: Arrays) -> tuple:
+def signature(inputs: Arrays) -> tuple:
+    """What requests must share to be batched together: input names, trailing shapes and dtypes."""
     return tuple(sorted((name, a.shape[1:], a.dtype.str) for name, a in inputs.items()))
+
+
+def rows_of(inputs: Arrays, name: str = "the model") -> int:
+    """The common leading batch size of ``inputs``.
+
+    Raises:
+        InvalidInputError: inputs without one common batch size >= 1.
+    """
+    rows = {a.shape[0] if a.ndim else -1 for a in inputs.values()}
+    if len(rows) != 1 or min(rows) < 1:
+        raise InvalidInputError(f"inputs to {name} need one common batch size >= 1, got {sorted(rows)}")
+    return rows.pop()
+
+
+def run_concatenated(infer: Infer, requests: list[Arrays], rows: list[int]) -> list[Arrays]:
+    """One model call on the requests (same signature) stacked along the batch axis; each request gets its own
+    ``rows`` of every output."""
+    inputs = requests[0] if len(requests) == 1 else {k: np.concatenate([r[k] for r in requests]) for k in requests[0]}
+    outputs = infer(inputs)
+    answers, offset = [], 0
+    for n in rows:
+        answers.append({name: out[offset : offset + n] for name, out in outputs.items()})
+        offset += n
+    return answers
+
+
+def run_grouped(infer: Infer, requests: list[Arrays]) -> list[Arrays]:
+    """:func:`run_concatenated` once per group of requests with the same :func:`signature`, answers in the
+    requests' order (contiguous copies: they leave the process)."""
+    answers: list[Arrays | None] = [None] * len(requests)
+    groups: dict[tuple, list[int]] = {}
+    for i, request in enumerate(requests):
+        groups.setdefault(signature(request), []).append(i)
+    for members in groups.values():
+        outs = run_concatenated(infer, [requests[i] for i in members], [rows_of(requests[i]) for i in members])
+        for i, out in zip(members, outs, strict=True):
+            answers[i] = {name: np.ascontiguousarray(a) for name, a in out.items()}
+    return answers  # type: ignore[return-value]
+
+
+def batch_policy(settings) -> tuple[int, float]:
+    """``(max_batch_size, max_queue_delay_s)`` of the service's settings (``service.config.Settings``): 1 and
+    0 when batching is off. The in-process batcher and the Ray replicas both take it from here."""
+    if not settings.batching:
+        return 1, 0.0
+    return settings.max_batch_size, settings.max_queue_delay_ms / 1000.0
 
 
 class DynamicBatcher:
@@ -99,11 +146,12 @@ class DynamicBatcher:
     ) -> DynamicBatcher:
         """A batcher with the service's configured policy (``service.config.Settings``; batch size 1 when
         batching is off)."""
+        max_batch_size, max_queue_delay_s = batch_policy(settings)
         return cls(
             infer,
             name=name,
-            max_batch_size=settings.max_batch_size if settings.batching else 1,
-            max_queue_delay_s=settings.max_queue_delay_ms / 1000.0 if settings.batching else 0.0,
+            max_batch_size=max_batch_size,
+            max_queue_delay_s=max_queue_delay_s,
             max_queue_size=settings.max_queue_size,
             retry_after_s=settings.retry_after_s,
             on_batch=on_batch,
@@ -129,10 +177,7 @@ class DynamicBatcher:
             InvalidInputError: inputs without a common leading batch axis.
         """
         inputs = {name: np.ascontiguousarray(a) for name, a in inputs.items()}
-        rows = {a.shape[0] if a.ndim else -1 for a in inputs.values()}
-        if len(rows) != 1 or min(rows) < 1:
-            raise InvalidInputError(f"inputs to {self.name} need one common batch size >= 1, got {sorted(rows)}")
-        request = _Request(inputs=inputs, rows=rows.pop(), signature=_signature(inputs))
+        request = _Request(inputs=inputs, rows=rows_of(inputs, self.name), signature=signature(inputs))
         with self._cond:
             if self._closed:
                 raise BatcherClosedError(f"the {self.name} batcher is shut down")
@@ -211,20 +256,13 @@ class DynamicBatcher:
             return
         start = time.perf_counter()
         try:
-            if len(batch) == 1:
-                inputs = batch[0].inputs
-            else:
-                inputs = {name: np.concatenate([r.inputs[name] for r in batch]) for name in batch[0].inputs}
-            outputs = self.infer(inputs)
+            answers = run_concatenated(self.infer, [r.inputs for r in batch], [r.rows for r in batch])
         except BaseException as exc:  # every caller of the batch learns of the failure
             for request in batch:
                 request.future.set_exception(exc)
             return
         seconds = time.perf_counter() - start
-        offset = 0
-        for request in batch:
-            end = offset + request.rows
-            request.future.set_result({name: out[offset:end] for name, out in outputs.items()})
-            offset = end
+        for request, answer in zip(batch, answers, strict=True):
+            request.future.set_result(answer)
         if self.on_batch is not None:
-            self.on_batch(offset, len(batch), seconds)
+            self.on_batch(sum(r.rows for r in batch), len(batch), seconds)

@@ -48,8 +48,7 @@ from ray.exceptions import RayActorError
 from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError, ReplicaUnavailableError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from piano.errors import InvalidInputError
-from service.batcher import QueueFullError
+from service.batcher import QueueFullError, batch_policy, rows_of, run_grouped
 from service.config import Settings
 from service.errors import ServiceError
 from service.pipelines import MRI_BONENET, MRI_ENCODER
@@ -85,39 +84,6 @@ def node_label() -> str:
 # -- batching inside a model replica ---------------------------------------------------------------------------
 
 
-def rows_of(inputs: Arrays) -> int:
-    """The common leading batch size of ``inputs`` (raises InvalidInputError if there is none)."""
-    rows = {a.shape[0] if a.ndim else -1 for a in inputs.values()}
-    if len(rows) != 1 or min(rows) < 1:
-        raise InvalidInputError(f"model inputs need one common batch size >= 1, got {sorted(rows)}")
-    return rows.pop()
-
-
-def _signature(inputs: Arrays) -> tuple:
-    return tuple(sorted((name, a.shape[1:], a.dtype.str) for name, a in inputs.items()))
-
-
-def run_grouped(infer: Callable[[Arrays], Arrays], requests: list[Arrays]) -> list[Arrays]:
-    """One model call per group of requests with the same input signature; each request gets its own rows."""
-    results: list[Arrays | None] = [None] * len(requests)
-    groups: dict[tuple, list[int]] = {}
-    for i, request in enumerate(requests):
-        groups.setdefault(_signature(request), []).append(i)
-    for members in groups.values():
-        first = requests[members[0]]
-        if len(members) == 1:
-            batch = first
-        else:
-            batch = {name: np.concatenate([requests[i][name] for i in members]) for name in first}
-        outputs = infer(batch)
-        offset = 0
-        for i in members:
-            end = offset + rows_of(requests[i])
-            results[i] = {name: np.ascontiguousarray(out[offset:end]) for name, out in outputs.items()}
-            offset = end
-    return results  # type: ignore[return-value]
-
-
 def _batch_rows(requests: list[Arrays]) -> int:
     return sum(rows_of(r) for r in requests)
 
@@ -151,10 +117,8 @@ class ModelDeployment:
         # One model call at a time per replica (onnxruntime uses its own threads); the event loop stays free
         # for Serve's health checks and for forming the next batch.
         self._pool = ThreadPoolExecutor(1, thread_name_prefix=f"model-{model}")
-        self.reconfigure(
-            {"max_batch_size": self.settings.max_batch_size if self.settings.batching else 1,
-             "batch_wait_timeout_s": self.settings.max_queue_delay_ms / 1000.0 if self.settings.batching else 0.0}
-        )
+        max_batch_size, max_queue_delay_s = batch_policy(self.settings)
+        self.reconfigure({"max_batch_size": max_batch_size, "batch_wait_timeout_s": max_queue_delay_s})
         log.info("model %s ready on node %s (%s)", model, self.node, self.info)
 
     def reconfigure(self, user_config: dict[str, Any] | None) -> None:
@@ -386,13 +350,7 @@ class RayServiceState(ServiceState):
         ordered before the job's real outcome, which replaces it (``result.json`` is read first anyway)."""
         from service import results
 
-        doc = {
-            "id": job.id,
-            "kind": job.kind,
-            "status": job.status,
-            "progress": round(job.progress, 3),
-            "stage": job.stage,
-            "status_url": results.result_url(job.id),
+        doc = job.status_doc() | {
             "updated_at": round(time.time(), 3),  # a job whose replica died stops updating: clients can tell
             "http_status": 202,
         }
@@ -411,7 +369,7 @@ class RayServiceState(ServiceState):
         remote = RemoteModel(
             self.handles[target],
             name,
-            max_batch_size=s.max_batch_size if s.batching else 1,
+            max_batch_size=batch_policy(s)[0],
             max_in_flight=s.max_queue_size,
             retry_after_s=s.retry_after_s,
             on_reply=lambda node: self.remote_calls.labels(name, node).inc(),

@@ -168,17 +168,6 @@ async def metrics(request: Request) -> Response:
 # -- running jobs --------------------------------------------------------------------------------------------
 
 
-def _status_doc(job: Job) -> dict[str, Any]:
-    return {
-        "id": job.id,
-        "kind": job.kind,
-        "status": job.status,
-        "progress": round(job.progress, 3),
-        "stage": job.stage,
-        "status_url": results.result_url(job.id),
-    }
-
-
 async def _run_job(
     state: ServiceState,
     route: str,
@@ -229,7 +218,7 @@ async def _run_job(
     task = asyncio.create_task(execute())
     state.background.add(task)  # a task nobody references may be garbage-collected mid-run
     task.add_done_callback(lambda done: _job_done(state, done))
-    return JSONResponse(_status_doc(job), status_code=202, headers={"Location": results.result_url(job_id)})
+    return JSONResponse(job.status_doc(), status_code=202, headers={"Location": results.result_url(job_id)})
 
 
 def _record_failure(state: ServiceState, job_id: str, error: ServiceError | None) -> None:
@@ -469,7 +458,7 @@ async def get_result(request: Request, result_id: str) -> Response:
         raise _not_found()
     job = state.job(result_id)
     if job is not None:
-        return JSONResponse(_status_doc(job), status_code=202)
+        return JSONResponse(job.status_doc(), status_code=202)
     loop = asyncio.get_running_loop()
     data = await loop.run_in_executor(state.executor, state.store.get, result_id, results.RESULT_JSON)
     if data is not None:

@@ -25,6 +25,7 @@ from service.layer import load_layer
 from service.memory import MemoryBudget
 from service.metrics import Metrics
 from service.pipelines import Pipelines
+from service.results import result_url
 from service.runtime.admission import RouteAdmission
 from service.store import LocalDiskStore, ResultStore
 from service.uploads import sweep_orphan_uploads
@@ -50,6 +51,17 @@ class Job:
         self.status = "running"
         self.stage = stage
         self.progress = max(self.progress, min(1.0, progress))
+
+    def status_doc(self) -> dict[str, Any]:
+        """The 202 answer while the job runs (the single process's routes and the Ray replicas alike)."""
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "status": self.status,
+            "progress": round(self.progress, 3),
+            "stage": self.stage,
+            "status_url": result_url(self.id),
+        }
 
 
 def open_store(settings: Settings) -> ResultStore:
