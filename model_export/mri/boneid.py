@@ -12,15 +12,16 @@ bone net's output (:func:`synthesize`): bones missed in part or whole, over- and
 neighbours, false positives (tendons, vessels, noise specks, a support pad), blur, noise, field-of-view cuts.
 A sample costs a fraction of a second, so CPU training sees many more hands than tissue rendering allows.
 
-Grid: :data:`SPACING_MM` (4 mm) voxels of the map's principal frame, on the box that may be bone
-(:func:`piano.mri.geometry.view_box`); input ``bones [B, 5, X, Y, Z]``, the mean and the maximum of the 2 mm
-bone probability over each voxel's 2x2x2 block (:func:`piano.mri.geometry.id_input`) and each voxel's position
-in the view (:func:`piano.mri.geometry.with_coords`); output ``logits [B, 22, X, Y, Z]``: 0 not bone (or a
-false positive), 1..20 the PIANO bones (bone id + 1, as the label volumes), 21 the forearm (radius and ulna).
-Sizes divisible by 16.
+Input: the map in its principal frame (:func:`piano.mri.geometry.canonical_view`) on :data:`SPACING_MM` (4 mm)
+voxels, each voxel that may be bone a point (:func:`piano.mri.geometry.id_points`: position, the mean and the
+maximum of the 2 mm bone probability over its 2x2x2 block), ``points [B, N, 5]``; output ``logits [B, N, 22]``:
+0 not bone (or a false positive), 1..20 the PIANO bones (bone id + 1, as the label volumes), 21 the forearm
+(radius and ulna). A point set, not a grid: the bones are 2-5% of a view, so a dense 3D U-Net spends most of
+its time on empty voxels (it learned too slowly on a CPU, see docs/mri.md), and attention spans the whole hand
+in every layer.
 
-Train: ``python -m model_export.mri.boneid --out DIR --steps S --export models/mri`` (samples from seeds
-:data:`SEED_BASE` on, validation from :data:`VAL_SEED`; logs and checkpoints as the bone net's).
+Train: ``python -m model_export.mri.boneid --out DIR --steps S --export models/mri`` (maps from seeds
+:data:`SEED_BASE` on, validation from :data:`VAL_SEED`; ``--resume`` goes on from ``DIR/last.pt``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ import argparse
 import datetime as dt
 import hashlib
 import json
+import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +41,6 @@ import torch.nn.functional as F
 from scipy import ndimage
 from torch import nn
 
-from model_export.mri.bonenet import _conv, add_training_arguments, train_patches, validation_log, write_onnx
 from model_export.synth import forearm, generator, poses
 from model_export.synth.config import TRAINING
 from model_export.synth.scanner import Grid, smooth_field
@@ -47,15 +49,15 @@ from piano.model import N_BONES
 from piano.mri.geometry import (
     FOREARM_CLASS,
     N_CLASSES,
-    N_INPUTS,
+    N_FEATURES,
+    PART_OF_CLASS,
+    POINT_GROUP,
     SPACING_MM,
-    VIEW_VOXELS,
     canonical_view,
-    crop_view,
     id_input,
+    id_points,
+    point_logits,
     principal_frame,
-    view_box,
-    with_coords,
 )
 
 FINE_MM = SPACING_MM / 2
@@ -67,34 +69,43 @@ ONNX_NAME = "boneid.onnx"
 MANIFEST_NAME = "boneid.json"
 
 
-class BoneIdNet(nn.Module):
-    """A four-level 3D U-Net (widths ``w, 2w, 4w, 4w``; the deepest voxels are 32 mm, the receptive field
-    spans a hand), :data:`N_CLASSES` output channels."""
+class _Block(nn.Module):
+    """Pre-norm self-attention over all points, then a two-layer MLP, each with a residual."""
 
-    def __init__(self, width: int = 16) -> None:
+    def __init__(self, width: int, heads: int) -> None:
         super().__init__()
-        w = width
-        self.enc0 = _conv(N_INPUTS, w)  # one convolution at full resolution: it is most of the cost
-        self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))
-        self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w))
-        self.enc3 = nn.Sequential(_conv(4 * w, 4 * w, 2), _conv(4 * w, 4 * w), _conv(4 * w, 4 * w))
-        self.up3 = nn.ConvTranspose3d(4 * w, 4 * w, 2, 2)
-        self.dec2 = _conv(8 * w, 4 * w)
-        self.up2 = nn.ConvTranspose3d(4 * w, 2 * w, 2, 2)
-        self.dec1 = _conv(4 * w, 2 * w)
-        self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
-        self.dec0 = _conv(2 * w, w)
-        self.head = nn.Conv3d(w, N_CLASSES, 1)
+        self.heads, self.scale = heads, 1.0 / math.sqrt(width // heads)
+        self.n1, self.n2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv, self.out = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.ff = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, width))
 
-    def forward(self, bones: torch.Tensor) -> torch.Tensor:
-        x0 = self.enc0(bones)
-        x1 = self.enc1(x0)
-        x2 = self.enc2(x1)
-        x3 = self.enc3(x2)
-        y2 = self.dec2(torch.cat([torch.relu(self.up3(x3)), x2], dim=1))
-        y1 = self.dec1(torch.cat([torch.relu(self.up2(y2)), x1], dim=1))
-        y0 = self.dec0(torch.cat([torch.relu(self.up1(y1)), x0], dim=1))
-        return self.head(y0)
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        b, n, _ = h.shape
+        q, k, v = self.qkv(self.n1(h)).reshape(b, n, 3, self.heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        attention = torch.softmax(q @ k.transpose(-1, -2) * self.scale, dim=-1)
+        h = h + self.out((attention @ v).transpose(1, 2).reshape(b, n, -1))
+        return h + self.ff(self.n2(h))
+
+
+class BoneIdNet(nn.Module):
+    """A point transformer: each point's features (:func:`piano.mri.geometry.id_points`; its position also as
+    sines and cosines of a few frequencies) embedded, ``depth`` blocks of self-attention over all the map's
+    points (which bone a voxel is depends on where the rest of the hand lies), :data:`N_CLASSES` logits per
+    point. Input ``points [B, N, 5]``, output ``logits [B, N, 22]``."""
+
+    def __init__(self, width: int = 96, depth: int = 4, heads: int = 4, freqs: int = 4) -> None:
+        super().__init__()
+        self.register_buffer("freq", (2.0 ** torch.arange(freqs)) * math.pi)
+        self.embed = nn.Sequential(nn.Linear(N_FEATURES + 6 * freqs, width), nn.GELU(), nn.Linear(width, width))
+        self.blocks = nn.ModuleList([_Block(width, heads) for _ in range(depth)])
+        self.head = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, N_CLASSES))
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        angles = (points[..., :3, None] * self.freq).flatten(-2)
+        h = self.embed(torch.cat([points, torch.sin(angles), torch.cos(angles)], dim=-1))
+        for block in self.blocks:
+            h = block(h)
+        return self.head(h)
 
 
 def _hand(rng: np.random.Generator, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[forearm.Capsule]]:
@@ -248,95 +259,136 @@ def block_labels(labels: np.ndarray) -> np.ndarray:
     return out.reshape(x, y, z)
 
 
-IGNORE = -100  # targets not asked for: voxels the map calls plainly not bone, and the crop's padding
-ASKED_MIN = 0.2  # a voxel's target is asked for where it is bone or its block's maximum reaches this
-
-
-def sample_tensors(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`synthesize` on the identity net's box (:func:`piano.mri.geometry.view_box`), the target
-    :data:`IGNORE` where the map plainly says "not bone" (the pipeline asks the net nothing there)."""
+def sample(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`synthesize` as the net sees it: ``(points [N, 5], classes [N])``
+    (:func:`piano.mri.geometry.id_points`)."""
     x, y = synthesize(seed)
-    y = np.where((y > 0) | (x[1] >= ASKED_MIN), y, IGNORE)
-    lo, size = view_box(x)
-    target = crop_view(y - IGNORE, lo, size) + IGNORE  # the padding is not asked for either
-    return torch.from_numpy(with_coords(crop_view(x, lo, size), lo)), torch.from_numpy(target)
-
-
-def collate(samples: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
-    """A batch of boxes of different sizes, each padded at its far end to the largest: bone channels 0, the
-    position channels carried on (:func:`piano.mri.geometry.with_coords`), target :data:`IGNORE`."""
-    size = np.max([x.shape[1:] for x, _ in samples], axis=0)
-    xs = torch.zeros((len(samples), N_INPUTS, *size))
-    ys = torch.full((len(samples), *size), IGNORE, dtype=torch.int64)
-    step = 4.0 / VIEW_VOXELS  # the position channels' step per voxel (units of half the view)
-    for i, (x, y) in enumerate(samples):
-        xs[i, :2, : x.shape[1], : x.shape[2], : x.shape[3]] = x[:2]
-        for d in range(3):
-            start = x[2 + d].reshape(-1)[0]  # the box's first voxel
-            ramp = start + step * torch.arange(int(size[d]), dtype=torch.float32)
-            xs[i, 2 + d] = ramp.reshape([-1 if k == d else 1 for k in range(3)])
-        ys[i, : y.shape[0], : y.shape[1], : y.shape[2]] = y
-    return xs, ys
+    points, voxels = id_points(x)
+    return points, y[tuple(voxels.T)].astype(np.int64)
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy over the voxels asked for, plus a soft Dice over the bone classes present there (the
-    small distal phalanges weigh as much as the carpus). A map's false positives weigh together at most as
-    much as its bones: a map with a leak of soft tissue read as bone has ten times more of them, and the net
-    would learn to call everything "not bone"."""
-    ce = F.cross_entropy(logits, target.clamp(min=0), reduction="none")
-    asked = target != IGNORE
+    """Cross-entropy per point; a map's false positives weigh together at most as much as its bones (a map
+    with a leak of soft tissue read as bone has ten times more of them, and the net would learn to call
+    everything "not bone")."""
+    ce = F.cross_entropy(logits.reshape(-1, N_CLASSES), target.reshape(-1), reduction="none").reshape(target.shape)
     bone = (target > 0).float()
-    false_pos = (asked & (target == 0)).float()
-    share = (bone.sum(dim=(1, 2, 3)).clamp(min=1.0) / false_pos.sum(dim=(1, 2, 3)).clamp(min=1.0)).clamp(max=1.0)
-    weight = bone + false_pos * share[:, None, None, None]
-    ce = (ce * weight).sum() / weight.sum().clamp(min=1.0)
-    p = torch.softmax(logits, dim=1)[:, 1:] * asked.unsqueeze(1)
-    onehot = F.one_hot(target.clamp(min=0), N_CLASSES).permute(0, 4, 1, 2, 3)[:, 1:].float() * asked.unsqueeze(1)
-    inter = (p * onehot).sum(dim=(0, 2, 3, 4))
-    denom = p.sum(dim=(0, 2, 3, 4)) + onehot.sum(dim=(0, 2, 3, 4))
-    present = onehot.sum(dim=(0, 2, 3, 4)) > 0
-    dice = (2 * inter + 1.0) / (denom + 1.0)
-    return ce + (1.0 - dice[present].mean())
+    false_pos = 1.0 - bone
+    share = (bone.sum(dim=1).clamp(min=1.0) / false_pos.sum(dim=1).clamp(min=1.0)).clamp(max=1.0)
+    weight = bone + false_pos * share[:, None]
+    return (ce * weight).sum() / weight.sum()
 
 
 def validate(net: nn.Module, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
-    """Share of hand-bone voxels given their own bone, and their own finger (carpus, thumb .. little)."""
-    from piano.mri.geometry import PART_OF_CLASS
-
+    """Share of hand-bone points given their own bone, and their own finger (carpus, thumb .. little), run as
+    the pipeline runs the net (:func:`piano.mri.geometry.point_logits`)."""
     net.eval()
     right = fingers = total = 0
-    with torch.no_grad():
-        for x, y in val:
-            lo, size = view_box(x)
-            x, y = with_coords(crop_view(x, lo, size), lo), crop_view(y, lo, size)
-            pred = net(torch.from_numpy(x[None]))[0, 1:].argmax(dim=0).numpy() + 1
-            hand = (y > 0) & (y < FOREARM_CLASS)
-            right += int((pred[hand] == y[hand]).sum())
-            fingers += int((PART_OF_CLASS[pred[hand]] == PART_OF_CLASS[y[hand]]).sum())
-            total += int(hand.sum())
+
+    def infer(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        with torch.no_grad():
+            return {"logits": net(torch.from_numpy(inputs["points"])).numpy()}
+
+    for points, y in val:
+        pred = point_logits(infer, points)[:, 1:].argmax(axis=1) + 1
+        hand = (y > 0) & (y < FOREARM_CLASS)
+        right += int((pred[hand] == y[hand]).sum())
+        fingers += int((PART_OF_CLASS[pred[hand]] == PART_OF_CLASS[y[hand]]).sum())
+        total += int(hand.sum())
     net.train()
     return {"bone_accuracy": right / max(total, 1), "finger_accuracy": fingers / max(total, 1)}
 
 
+class _Stream(torch.utils.data.IterableDataset):
+    def __init__(self, start: int) -> None:
+        self.start = start
+
+    def __iter__(self):
+        seed = self.start
+        while True:
+            yield sample(seed)
+            seed += 1
+
+
+def train(args: argparse.Namespace) -> Path:
+    """AdamW with a one-cycle schedule over ``args.steps``. Each step draws ``args.fresh`` new maps (made in
+    a worker process) into a replay buffer of the last ``args.buffer`` and trains on ``args.batch`` maps from
+    it, each a random ``args.points`` of its points (a map costs a fifth of a second, a step of 8 maps about
+    one on one thread). Logs ``log.jsonl`` (loss and validation), checkpoints ``last.pt``."""
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    net = BoneIdNet(args.width, args.depth)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.steps, pct_start=0.05)
+    step = 0
+    if args.resume and (out / "last.pt").exists():
+        state = torch.load(out / "last.pt", weights_only=False)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        step = state["step"]
+    val = [sample(VAL_SEED + i) for i in range(args.val_samples)]
+    stream = _Stream(SEED_BASE + step * args.fresh)  # a resumed run goes on with new maps
+    maps = iter(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=1, prefetch_factor=8))
+    buffer: list[tuple[np.ndarray, np.ndarray]] = []
+    running: list[float] = []
+    t0 = time.time()
+    with open(out / "log.jsonl", "a") as log:
+        while step < args.steps:
+            buffer = (buffer + [tuple(t.numpy() for t in next(maps)) for _ in range(args.fresh)])[-args.buffer :]
+            picks = [buffer[i] for i in rng.integers(len(buffer), size=args.batch)]
+            chosen = [rng.choice(len(p), args.points, replace=len(p) < args.points) for p, _ in picks]
+            points = torch.from_numpy(np.stack([p[c] for (p, _), c in zip(picks, chosen, strict=True)]))
+            target = torch.from_numpy(np.stack([y[c] for (_, y), c in zip(picks, chosen, strict=True)]))
+            value = loss_fn(net(points), target)
+            opt.zero_grad()
+            value.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            running.append(value.item())
+            if step % args.val_every == 0 or step == args.steps:
+                record = {"step": step, "loss": float(np.mean(running)), **validate(net, val), "s": time.time() - t0}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                print(json.dumps(record), flush=True)
+                running = []
+                state = {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                         "step": step, "width": args.width, "depth": args.depth}  # fmt: skip
+                torch.save(state, out / "last.pt")
+    return out / "last.pt"
+
+
 def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
-    """Write ``boneid.onnx`` (dynamic batch and spatial axes) and ``boneid.json`` (sha256, command, accuracy)."""
+    """Write ``boneid.onnx`` (dynamic batch and point axes) and ``boneid.json`` (sha256, command, accuracy)."""
     state = torch.load(checkpoint, weights_only=False)
-    net = BoneIdNet(state["width"])
+    net = BoneIdNet(state.get("width", 96), state.get("depth", 4))
     net.load_state_dict(state["net"])
-    path = write_onnx(net, {"bones": N_INPUTS}, out_dir / ONNX_NAME)
-    vals = validation_log(checkpoint)
+    net.eval()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / ONNX_NAME
+    torch.onnx.export(
+        net, (torch.zeros(2, POINT_GROUP, N_FEATURES),), str(path), input_names=["points"], output_names=["logits"],
+        dynamic_axes={"points": {0: "batch", 1: "points"}, "logits": {0: "batch", 1: "points"}}, opset_version=17,
+        dynamo=False,
+    )  # fmt: skip
+    log = checkpoint.parent / "log.jsonl"
+    records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     manifest = {
         "file": ONNX_NAME,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "spacing_mm": SPACING_MM,
-        "inputs": {"bones": ["batch", N_INPUTS, "x", "y", "z"]},
-        "outputs": {"logits": ["batch", N_CLASSES, "x", "y", "z"]},
+        "inputs": {"points": ["batch", "points", N_FEATURES]},
+        "outputs": {"logits": ["batch", "points", N_CLASSES]},
         "classes": "0 not bone, 1..20 PIANO bone id + 1, 21 forearm",
         "steps": state["step"],
-        "width": state["width"],
+        "width": state.get("width", 96),
+        "depth": state.get("depth", 4),
         "training_command": command,
-        "validation": vals[-1] if vals else None,
+        "validation": records[-1] if records else None,
         "date": dt.date.today().isoformat(),
     }
     (out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
@@ -345,16 +397,27 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model_export.mri.boneid", description=__doc__.split("\n")[0])
-    add_training_arguments(p, out="artifacts/mri/boneid", steps=4000, lr=2e-3, val_samples=N_VAL)
+    p.add_argument("--out", default="artifacts/mri/boneid")
+    p.add_argument("--steps", type=int, default=2400)
+    p.add_argument("--batch", type=int, default=8, help="maps per step")
+    p.add_argument("--points", type=int, default=POINT_GROUP, help="points per map and step")
+    p.add_argument("--fresh", type=int, default=2, help="new maps per step")
+    p.add_argument("--buffer", type=int, default=3000, help="maps kept for replay")
+    p.add_argument("--width", type=int, default=96)
+    p.add_argument("--depth", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--val-every", type=int, default=100)
+    p.add_argument("--val-samples", type=int, default=N_VAL)
+    p.add_argument("--resume", action="store_true")
     p.add_argument("--export", default=None, help="folder to write boneid.onnx and boneid.json into")
     return p
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
-    net = BoneIdNet(args.width)
-    val = [synthesize(VAL_SEED + i) for i in range(args.val_samples)]
-    checkpoint = train_patches(net, args, sample_tensors, loss_fn, validate, val, SEED_BASE, "boneid", collate=collate)
+    checkpoint = train(args)
     if args.export:
         command = "python -m model_export.mri.boneid " + " ".join(sys.argv[1:] if argv is None else argv)
         print(export(checkpoint, Path(args.export), command))

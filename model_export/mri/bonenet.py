@@ -208,13 +208,12 @@ def train(args: argparse.Namespace) -> Path:
 def train_patches(
     net: nn.Module, args: argparse.Namespace, tensors: Callable[[int], tuple[torch.Tensor, ...]],
     loss: Callable[..., torch.Tensor], validate: Callable[[nn.Module, list], dict[str, float]], val: list,
-    seed_base: int, desc: str, validate_at_start: bool = False, collate: Callable | None = None,
+    seed_base: int, desc: str, validate_at_start: bool = False,
 ) -> Path:  # fmt: skip
     """The patch nets' training loop (this net's and :mod:`model_export.mri.fingernet`'s): AdamW with a cosine
     schedule over ``args.steps``, samples ``tensors(seed)`` from ``seed_base`` made in ``args.workers`` worker
-    processes (batched by ``collate``, default stacking), ``loss(net(*inputs), target)``; logs ``log.jsonl``
-    (loss) and ``val.jsonl`` (``validate(net, val)``), checkpoints ``last.pt`` (``args.resume`` goes on from
-    it, with new samples)."""
+    processes, ``loss(net(*inputs), target)``; logs ``log.jsonl`` (loss) and ``val.jsonl`` (``validate(net,
+    val)``), checkpoints ``last.pt`` (``args.resume`` goes on from it, with new samples)."""
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -230,8 +229,7 @@ def train_patches(
     for _ in range(step):
         sched.step()
     stream = _Stream(seed_base + step * args.batch, tensors)  # a resumed run goes on with new samples
-    batches = iter(torch.utils.data.DataLoader(stream, batch_size=args.batch, num_workers=args.workers,
-                                               collate_fn=collate))  # fmt: skip
+    batches = iter(torch.utils.data.DataLoader(stream, batch_size=args.batch, num_workers=args.workers))
     with open(out / "log.jsonl", "a") as log, open(out / "val.jsonl", "a") as vlog:
         if validate_at_start and step == 0:
             vlog.write(json.dumps({"step": 0, **validate(net, val)}) + "\n")

@@ -96,9 +96,11 @@ def evaluate_set(
     examples: int = 0,
     bonenet_path: Path | None = None,
     seeds: list[int] | None = None,
+    boneid_path: Path | None = None,
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
-    per-case rows, example slices)."""
+    per-case rows, example slices). With ``boneid_path``, the evidence-first pipeline
+    (:func:`piano.mri.evidence.predict`: the bone net ``bonenet_path`` and that identity net; no encoder)."""
     from piano.io.volume import Volume
 
     first, shifted = SETS[name]
@@ -109,15 +111,20 @@ def evaluate_set(
     bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
     bone_fit = BoneFit(model, fitter)
     trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
+    run = _evidence_runner(model, bonenet_path, boneid_path) if boneid_path else None
     rows, shown = [], []
     for seed in tqdm(seeds if seeds is not None else range(first, first + n), desc=name, mininterval=5):
         s = _sample(seed, shifted, cache)
         volume = Volume(s["data"], s["affine"])
         t0 = time.perf_counter()
         try:
-            (hand,) = mri.predict(
-                volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust
-            )
+            if run is not None:
+                (hand,) = run(volume)
+            else:
+                (hand,) = mri.predict(
+                    volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
+                    trust=trust,
+                )  # fmt: skip
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
             continue
@@ -149,6 +156,21 @@ def evaluate_set(
                  "pred": pred_labels[:, :, k], "spacing": volume.spacing, "dice": lab["mean_dice"]}
             )  # fmt: skip
     return summarise(rows), rows, shown
+
+
+def _evidence_runner(model: PianoModel, bonenet_path: Path | None, boneid_path: Path):
+    """``volume -> [HandResult]`` of the evidence-first pipeline with these networks and the limits stored in the
+    identity net's manifest."""
+    from piano.mri import evidence
+
+    if bonenet_path is None:
+        raise SystemExit("the evidence-first pipeline needs a bone net (--bonenet)")
+    models = evidence.MriModels(
+        evidence.load_network(bonenet_path), evidence.load_network(boneid_path),
+        evidence.MriLimits.from_manifest(boneid_path.with_suffix(".json")),
+    )  # fmt: skip
+    fitters = evidence.MriFitters(model)
+    return lambda volume: evidence.predict(volume, models, model, fitters=fitters)
 
 
 def calibrate(encoder_path: Path, val_cache: Path) -> dict:
@@ -678,6 +700,10 @@ def main(argv: list[str] | None = None) -> None:
         default=str(bonenet_default) if bonenet_default.is_file() else "",
         help="the bone net (default: the committed one if there is one; '' to evaluate without it)",
     )
+    parser.add_argument(
+        "--boneid", type=Path, default=None,
+        help="evaluate the evidence-first pipeline (piano.mri.evidence) with this identity net and --bonenet instead",
+    )  # fmt: skip
     parser.add_argument("--cache", type=Path, default=Path("artifacts/mri/eval_cache"), help="'' for none")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--run-dir", type=Path, default=Path("artifacts/mri/run1"), help="training logs to plot")
@@ -725,8 +751,9 @@ def main(argv: list[str] | None = None) -> None:
     results, examples = {}, []
     for name in args.sets:
         summary, rows, shown = evaluate_set(
-            name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path
-        )
+            name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path,
+            boneid_path=args.boneid,
+        )  # fmt: skip
         results[name] = (summary, rows)
         examples += shown
         print(name, json.dumps({k: v for k, v in summary.items() if k != "dice_per_bone"}))

@@ -33,7 +33,7 @@ from piano.runtime import Infer
 SPACING_MM = 2 * MAP_SPACING_MM
 FOREARM_CLASS = N_BONES + 1
 N_CLASSES = N_BONES + 2  # not bone, the 20 bones (bone id + 1), the forearm
-N_INPUTS = 5  # the identity net's input channels: block mean and maximum of bone probability, view x, y, z
+N_FEATURES = 5  # per point of the identity net: view x, y, z (/ POINT_SCALE_MM), block mean and maximum
 # Each class's part (as piano.mri.bones' parts): -1 not bone or forearm, 0 carpus, 1 thumb .. 5 little finger.
 PART_OF_CLASS = np.array([-1, 0, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, -1])
 # The identity net's view: this many 2 mm voxels per axis (224 mm) in the map's principal frame.
@@ -41,10 +41,12 @@ VIEW_VOXELS = 112
 # The map reaches this far beyond the hand's tissue box (mm), and at most this many 2 mm voxels per axis.
 REGION_MARGIN_MM = 12.0
 MAX_REGION_VOXELS = 176
-# The identity net runs on the box of the view's voxels that may be bone (maximum over the block above this),
-# this many 4 mm voxels wider on every side, each axis a multiple of 16 voxels: a hand fills a sixth of the view.
-BOX_THRESHOLD = 0.3
-BOX_MARGIN = 2
+# The identity net reads the view's 4 mm voxels that may be bone (block maximum above this) as points.
+POINT_THRESHOLD = 0.3
+POINT_SCALE_MM = 100.0  # point coordinates in units of 10 cm from the view's centre
+MAX_POINTS = 6000  # the likeliest bone voxels beyond this are dropped (a map flooded with false positives)
+# The net sees the points in random groups of this many, each a sparse copy of the whole map (as in training).
+POINT_GROUP = 512
 # A map voxel keeps its bone class only where the identity net thinks it is bone at all.
 NOT_BONE_MAX = 0.5
 # Each bone's parent bone (the metacarpals' is the carpal bone; the official order lists a finger proximal first).
@@ -68,40 +70,19 @@ def id_input(prob: np.ndarray) -> np.ndarray:
     return np.stack([blocks.mean(axis=(1, 3, 5)), blocks.max(axis=(1, 3, 5))]).astype(np.float32)
 
 
-def view_box(bones: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo [3], size [3])`` of the identity net's crop of an :func:`id_input` ``[2, X, Y, Z]``: the box of
-    the voxels whose maximum exceeds :data:`BOX_THRESHOLD`, :data:`BOX_MARGIN` wider, grown about its centre
-    to a multiple of 16 per axis (``lo`` may be negative and ``lo + size`` beyond the view: zeros there)."""
-    idx = np.argwhere(bones[1] > BOX_THRESHOLD)
-    if not len(idx):
-        idx = np.array([np.array(bones.shape[1:]) // 2])
-    lo, hi = idx.min(axis=0) - BOX_MARGIN, idx.max(axis=0) + BOX_MARGIN + 1
-    size = np.ceil((hi - lo) / 16).astype(int) * 16
-    return lo - (size - (hi - lo)) // 2, size
-
-
-def with_coords(crop: np.ndarray, lo: np.ndarray) -> np.ndarray:
-    """The identity net's input: an :func:`id_input` crop ``[2, *size]`` whose box starts at view voxel ``lo``,
-    with three more channels, each voxel's position in the view (principal frame, centred on the bones'
-    centroid, in units of half the view): which bone a voxel is depends on where it lies in the hand, and a
-    convolution alone cannot see where it is."""
-    half = VIEW_VOXELS / 4
-    axes = [
-        (np.arange(n, dtype=np.float32) + a - (half * 2 - 1) / 2) / half
-        for a, n in zip(lo, crop.shape[1:], strict=True)
-    ]
-    coords = np.stack(np.meshgrid(*axes, indexing="ij"))
-    return np.concatenate([crop, coords]).astype(np.float32)
-
-
-def crop_view(data: np.ndarray, lo: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """The box ``lo .. lo + size`` of the last three axes of ``data``, zero beyond its edges."""
-    shape = np.array(data.shape[-3:])
-    src_lo, src_hi = np.maximum(lo, 0), np.minimum(lo + size, shape)
-    out = np.zeros((*data.shape[:-3], *size), data.dtype)
-    dst = tuple(slice(a, b) for a, b in zip(src_lo - lo, src_hi - lo, strict=True))
-    out[(..., *dst)] = data[(..., *(slice(a, b) for a, b in zip(src_lo, src_hi, strict=True)))]
-    return out
+def id_points(bones: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The identity net's input from an :func:`id_input` ``[2, X, Y, Z]`` of the view: ``(points [N, 5]
+    float32, voxels [N, 3])``, one point per 4 mm voxel whose maximum exceeds :data:`POINT_THRESHOLD` (at
+    most :data:`MAX_POINTS`, the likeliest bone first): its position (principal frame, from the view's centre,
+    in :data:`POINT_SCALE_MM`), the block mean and the block maximum. Points, not a grid: a hand's bone is
+    2-5% of its view, and the net's attention spans all of it at once."""
+    idx = np.argwhere(bones[1] > POINT_THRESHOLD)
+    if len(idx) > MAX_POINTS:
+        idx = idx[np.sort(np.argsort(-bones[0][tuple(idx.T)], kind="stable")[:MAX_POINTS])]
+    centre = (np.array(bones.shape[1:]) - 1) / 2
+    xyz = (idx - centre) * SPACING_MM / POINT_SCALE_MM
+    values = bones[:, idx[:, 0], idx[:, 1], idx[:, 2]].T
+    return np.column_stack([xyz, values]).astype(np.float32), idx
 
 
 def region_grid(center: np.ndarray, extent_mm: np.ndarray) -> tuple[tuple[int, int, int], np.ndarray]:
@@ -161,25 +142,39 @@ def canonical_view(
 def identify(boneid: Infer, bones: BoneMap) -> np.ndarray:
     """Each voxel of ``bones``' mask as a class (``int8 [X, Y, Z]``): its likeliest bone or the forearm where
     the identity net gives "not bone" less than :data:`NOT_BONE_MAX`, else 0 (also off the mask). The net
-    reads the map in its principal frame (:func:`principal_frame`, :func:`canonical_view`), on the box of it
-    that may be bone (:func:`view_box`)."""
+    reads the map in its principal frame (:func:`principal_frame`, :func:`canonical_view`) as points
+    (:func:`id_points`)."""
     prob = np.where(bones.fov, bones.prob, 0.0).astype(np.float32)
     q, centre = principal_frame(prob, bones.affine)
     view = id_input(canonical_view(prob, bones.affine, q, centre))
-    lo, size = view_box(view)
-    net_input = with_coords(crop_view(view, lo, size), lo)
-    logits = np.asarray(boneid({"bones": net_input[None]})["logits"][0], np.float64)
-    p = np.exp(logits - logits.max(axis=0))
-    p /= p.sum(axis=0)
-    best = np.where(p[0] < NOT_BONE_MAX, np.argmax(p[1:], axis=0) + 1, 0).astype(np.int8)
+    points, voxels = id_points(view)
+    best = np.zeros(view.shape[1:], np.int8)
+    if len(points):
+        logits = point_logits(boneid, points)
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        best[tuple(voxels.T)] = np.where(p[:, 0] < NOT_BONE_MAX, np.argmax(p[:, 1:], axis=1) + 1, 0)
     # Each mask voxel takes the class of the view's 4 mm voxel it falls in.
     idx = np.argwhere(bones.mask)
     world = idx * np.diag(bones.affine)[:3] + bones.affine[:3, 3]
-    u = np.floor(((world - centre) @ q.T / MAP_SPACING_MM + (VIEW_VOXELS - 1) / 2 + 0.5) / 2).astype(int) - lo
-    inside = np.all((u >= 0) & (u < size), axis=1)
+    u = np.floor(((world - centre) @ q.T / MAP_SPACING_MM + (VIEW_VOXELS - 1) / 2 + 0.5) / 2).astype(int)
+    inside = np.all((u >= 0) & (u < VIEW_VOXELS // 2), axis=1)
     classes = np.zeros(bones.prob.shape, np.int8)
     classes[tuple(idx[inside].T)] = best[tuple(u[inside].T)]
     return classes
+
+
+def point_logits(boneid: Infer, points: np.ndarray) -> np.ndarray:
+    """``[N, classes]`` the identity net's logits for ``points [N, 5]``, run on random groups of
+    :data:`POINT_GROUP` points (one batch; the last group filled up with repeated points), each group a sparse
+    sample of the whole map as the net was trained on. The grouping is seeded: the same map, the same answer."""
+    n = len(points)
+    groups = max(1, int(np.ceil(n / POINT_GROUP)))
+    order = np.random.default_rng(0).permutation(groups * POINT_GROUP) % n
+    logits = np.asarray(boneid({"points": points[order].reshape(groups, POINT_GROUP, -1)})["logits"], np.float64)
+    out = np.zeros((n, logits.shape[-1]))
+    out[order] = logits.reshape(groups * POINT_GROUP, -1)  # a repeated point keeps one of its answers
+    return out
 
 
 def hand_map(bones: BoneMap, classes: np.ndarray, min_voxels: np.ndarray | None = None,

@@ -1,5 +1,5 @@
-"""The bone identity net (seconds): its synthesised bone maps, a smoke training, the ONNX export and how the
-evidence pipeline loads it."""
+"""The bone identity net (seconds): its synthesised bone maps and their points, a smoke training, the ONNX
+export and how the evidence pipeline loads it."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_export.mri import boneid, bonenet  # noqa: E402
+from model_export.mri import boneid  # noqa: E402
 from piano.mri import evidence as mri_evidence  # noqa: E402
-from piano.mri.geometry import FOREARM_CLASS, N_CLASSES, VIEW_VOXELS  # noqa: E402
+from piano.mri.geometry import FOREARM_CLASS, N_CLASSES, N_FEATURES, POINT_THRESHOLD, VIEW_VOXELS  # noqa: E402
 
 
 def test_synthesised_maps_are_deterministic_views_with_every_kind_of_bone() -> None:
@@ -41,27 +41,29 @@ def test_block_labels_take_the_most_frequent_bone() -> None:
     assert out[0, 0, 0] == 7 and out[1, 1, 0] == FOREARM_CLASS and out[0, 1, 0] == 0
 
 
+def test_a_sample_is_the_maps_points_with_their_bones() -> None:
+    points, classes = boneid.sample(boneid.SEED_BASE + 2)
+    assert points.dtype == np.float32 and points.shape == (len(classes), N_FEATURES) and classes.dtype == np.int64
+    assert points[:, 4].min() > POINT_THRESHOLD and np.all(points[:, 4] >= points[:, 3])  # maximum >= mean
+    assert set(np.unique(classes).tolist()) <= set(range(N_CLASSES)) and (classes > 0).mean() > 0.1
+
+
 def test_smoke_training_exports_a_net_the_pipeline_loads(tmp_path) -> None:
     run = tmp_path / "run"
-    args = boneid.parser().parse_args(
-        ["--out", str(run), "--steps", "2", "--batch", "1", "--width", "4", "--workers", "0", "--log-every", "1",
-         "--val-every", "2", "--val-samples", "1"]
+    boneid.main(
+        ["--out", str(run), "--steps", "2", "--batch", "2", "--points", "64", "--width", "16", "--depth", "1",
+         "--val-every", "2", "--val-samples", "1", "--export", str(tmp_path / "export")]
     )  # fmt: skip
-    net = boneid.BoneIdNet(args.width)
-    val = [boneid.synthesize(boneid.VAL_SEED)]
-    checkpoint = bonenet.train_patches(net, args, boneid.sample_tensors, boneid.loss_fn, boneid.validate, val,
-                                       boneid.SEED_BASE, "boneid")  # fmt: skip
-    record = json.loads((run / "val.jsonl").read_text().splitlines()[-1])
-    assert 0.0 <= record["bone_accuracy"] <= record["finger_accuracy"] <= 1.0
-    onnx_path = boneid.export(checkpoint, tmp_path / "export", command="smoke")
+    record = json.loads((run / "log.jsonl").read_text().splitlines()[-1])
+    assert record["step"] == 2 and 0.0 <= record["bone_accuracy"] <= record["finger_accuracy"] <= 1.0
     manifest = json.loads((tmp_path / "export" / "boneid.json").read_text())
     assert manifest["spacing_mm"] == 4.0 and manifest["steps"] == 2 and len(manifest["sha256"]) == 64
-    onnx_net = mri_evidence.load_network(onnx_path)
-    x = np.random.default_rng(0).random((1, 5, 16, 32, 16), dtype=np.float32)  # any size divisible by 8
-    got = onnx_net({"bones": x})["logits"]
-    assert got.shape == (1, N_CLASSES, 16, 32, 16)
-    state = torch.load(checkpoint, weights_only=False)
-    torch_net = boneid.BoneIdNet(state["width"])
+    onnx_net = mri_evidence.load_network(tmp_path / "export" / "boneid.onnx")
+    x = np.random.default_rng(0).random((3, 100, N_FEATURES), dtype=np.float32)  # any batch, any number of points
+    got = onnx_net({"points": x})["logits"]
+    assert got.shape == (3, 100, N_CLASSES)
+    state = torch.load(run / "last.pt", weights_only=False)
+    torch_net = boneid.BoneIdNet(state["width"], state["depth"])
     torch_net.load_state_dict(state["net"])
     torch_net.eval()
     with torch.no_grad():

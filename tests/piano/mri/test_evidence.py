@@ -22,11 +22,12 @@ from piano.mri.bones import BoneMap
 from piano.mri.geometry import (
     FOREARM_CLASS,
     N_CLASSES,
+    N_FEATURES,
+    POINT_GROUP,
+    POINT_SCALE_MM,
+    SPACING_MM,
     canonical_view,
-    crop_view,
-    id_input,
     principal_frame,
-    view_box,
 )
 
 from .test_pipeline import _phantom as _scan
@@ -53,7 +54,7 @@ def _block_mode(labels: np.ndarray) -> np.ndarray:
 class OracleNets:
     """A bone net and a bone identity net that answer the truth: the true bone mask on the grid the pipeline
     resampled the scan to (recorded by a spy on :func:`piano.evidence.region_grid`), and, in the identity net's
-    view of that map (:func:`piano.mri.geometry.canonical_view`, on its box), each 4 mm voxel's nearest true bone (not
+    view of that map (:func:`piano.mri.geometry.canonical_view`, as points), each 4 mm voxel's nearest true bone (not
     bone farther than one 4 mm voxel from any)."""
 
     def __init__(self, model, volume: Volume, verts: np.ndarray, monkeypatch, identity: bool = True) -> None:
@@ -84,15 +85,16 @@ class OracleNets:
         fov = BoneMap.fov_of(self.volume, labels.shape, affine)
         prob = np.where(fov & (labels > 0), 1.0 / (1.0 + np.exp(-8.0)), 1.0 / (1.0 + np.exp(8.0))).astype(np.float32)
         q, centre = principal_frame(prob, affine)
-        lo, size = view_box(id_input(canonical_view(prob, affine, q, centre)))
-        view = crop_view(_block_mode(canonical_view(labels, affine, q, centre, order=0)), lo, size)
-        assert inputs["bones"].shape == (1, 5, *view.shape)
+        view = _block_mode(canonical_view(labels, affine, q, centre, order=0))
         dist, index = ndimage.distance_transform_edt(view == 0, return_indices=True)
-        nearest = view[tuple(index)]
-        logits = np.full((N_CLASSES, *view.shape), -8.0, np.float32)
-        classes = np.where((dist <= 1.0) & self.identity, nearest, 0)
-        np.put_along_axis(logits, classes[None], 8.0, axis=0)
-        return {"logits": logits[None]}
+        classes = np.where((dist <= 1.0) & self.identity, view[tuple(index)], 0)
+        points = inputs["points"]
+        assert points.shape[1:] == (POINT_GROUP, N_FEATURES)
+        # Each point's voxel in the view, from its position (piano.mri.geometry.id_points).
+        voxel = np.rint(points[..., :3] * POINT_SCALE_MM / SPACING_MM + (view.shape[0] - 1) / 2).astype(int)
+        logits = np.full((*points.shape[:2], N_CLASSES), -8.0, np.float32)
+        np.put_along_axis(logits, classes[tuple(np.moveaxis(voxel, -1, 0))][..., None], 8.0, axis=-1)
+        return {"logits": logits}
 
 
 @pytest.mark.parametrize("side", ["right", "left"])

@@ -13,18 +13,22 @@ from piano.mri.bones import BoneMap
 from piano.mri.geometry import (
     FOREARM_CLASS,
     N_CLASSES,
+    N_FEATURES,
     PARENT_BONE,
+    POINT_GROUP,
+    POINT_SCALE_MM,
+    SPACING_MM,
     VIEW_VOXELS,
     CentroidFit,
     bone_centroids,
     canonical_view,
-    crop_view,
     hand_map,
     id_input,
+    id_points,
     identify,
+    point_logits,
     principal_frame,
     region_grid,
-    view_box,
 )
 
 
@@ -62,11 +66,11 @@ def test_identify_keeps_the_classes_of_mask_voxels_the_net_calls_bone() -> None:
 
     def net(answer: int):
         def call(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-            shape = inputs["bones"].shape
-            assert shape[:2] == (1, 5) and all(s % 16 == 0 for s in shape[2:])  # the box around the rod
-            assert max(shape[2:]) < VIEW_VOXELS // 2 and inputs["bones"][0, 1].max() > 0.8  # the rod is in it
-            logits = np.zeros((1, N_CLASSES, *shape[2:]), np.float32)
-            logits[0, answer] = 9.0
+            points = inputs["points"]
+            assert points.shape[1:] == (POINT_GROUP, N_FEATURES) and points.dtype == np.float32
+            assert points[..., 4].min() > 0.8  # only the rod's voxels are points
+            logits = np.zeros((*points.shape[:2], N_CLASSES), np.float32)
+            logits[..., answer] = 9.0
             return {"logits": logits}
 
         return call
@@ -144,11 +148,20 @@ def test_a_bone_with_too_few_voxels_shares_its_parents_part() -> None:
     assert not hand.mask[:, :, 3:5].any()  # voxels of no bone are not the hand's
 
 
-def test_the_identity_nets_box_holds_the_bone_and_cuts_to_multiples_of_16() -> None:
+def test_points_are_the_voxels_that_may_be_bone_and_each_gets_its_own_answer() -> None:
     bones = np.zeros((2, 56, 56, 56), np.float32)
-    bones[:, 3:40, 20:30, 50:55] = 0.9  # reaches within a voxel of the view's far edge in z
-    lo, size = view_box(bones)
-    assert np.all(size % 16 == 0) and tuple(size) == (48, 16, 16)
-    crop = crop_view(bones, lo, size)
-    assert crop.shape == (2, 48, 16, 16) and crop.sum() == pytest.approx(bones.sum())  # all of it, zero-padded
-    assert np.all(lo <= [3 - 2, 20 - 2, 50 - 2]) and np.all(lo + size >= [40 + 2, 30 + 2, 55 + 2])
+    bones[:, 3:40, 20:30, 50:55] = 0.9  # 1850 voxels: four groups of points
+    bones[:, 10, 10, 10] = 0.2  # below the threshold: not a point
+    points, voxels = id_points(bones)
+    assert points.shape == (37 * 10 * 5, N_FEATURES) and np.all(bones[1][tuple(voxels.T)] == np.float32(0.9))
+    centre = (56 - 1) / 2
+    np.testing.assert_allclose(points[:, :3] * POINT_SCALE_MM / SPACING_MM + centre, voxels, atol=1e-4)
+
+    def net(inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        groups = inputs["points"]
+        assert groups.shape == (4, POINT_GROUP, N_FEATURES)
+        logits = np.zeros((*groups.shape[:2], N_CLASSES), np.float32)
+        logits[..., 0] = groups[..., 0]  # each point's answer is its own x position
+        return {"logits": logits}
+
+    np.testing.assert_array_equal(point_logits(net, points)[:, 0], points[:, 0])
