@@ -64,7 +64,8 @@ class Connection:
         assert self.reader is not None and self.writer is not None
         self.writer.write(
             f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: {content_type}\r\n"
-            f"Content-Length: {len(body)}\r\n\r\n".encode() + body
+            f"Content-Length: {len(body)}\r\n\r\n".encode()
+            + body
         )
         status = int((await self.reader.readline()).split()[1])
         length, chunked, closing = 0, False, False

@@ -75,6 +75,8 @@ def export_layer(
             optimize=True,
             verbose=False,
         )
+    if program is None:
+        raise RuntimeError("torch.onnx.export returned no program")
     proto = program.model_proto
     # The exporter's folding skips large constants; fold the per-bone slices of the vertex basis too, so the
     # file holds one initializer per bone and no Slice of constants is left for the runtime.

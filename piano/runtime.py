@@ -92,13 +92,14 @@ class OnnxModel:
     def _run_chunked(self, feed: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
         feed = {k: np.ascontiguousarray(v) for k, v in feed.items()}
         outputs = {name: np.empty((batch, *shape), dtype) for name, (shape, dtype) in self._static_outputs.items()}
-        for start in range(0, batch, self.chunk):  # type: ignore[arg-type]
+        chunk = int(self.chunk or batch)
+        for start in range(0, batch, chunk):
             binding = self.session.io_binding()
             for name, array in feed.items():
-                part = array[start : start + self.chunk]
+                part = array[start : start + chunk]
                 binding.bind_input(name, "cpu", 0, part.dtype, list(part.shape), part.ctypes.data)
             for name, array in outputs.items():
-                part = array[start : start + self.chunk]
+                part = array[start : start + chunk]
                 binding.bind_output(name, "cpu", 0, part.dtype, list(part.shape), part.ctypes.data)
             self.session.run_with_iobinding(binding)
         return outputs

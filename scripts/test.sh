@@ -24,4 +24,6 @@ fi
 
 source scripts/setup.sh --dev
 .venv/bin/ruff check .
+.venv/bin/ruff format --check .
+.venv/bin/mypy piano service
 exec .venv/bin/python -m pytest "$@"

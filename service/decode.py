@@ -208,7 +208,7 @@ def _read_gzip_bounded(path: Path, limit: int, settings: Settings, reserve: Rese
             try:
                 # At most a few MiB per call, so that the ratio is judged before a bomb's output piles up.
                 out += decomp.decompress(pending, max(min(want, 4 * _CHUNK), 1))
-            except isal_zlib.error as exc:
+            except isal_zlib.error as exc:  # type: ignore[misc]  # isal ships no stubs
                 raise bad_request("truncated_input", f"corrupt gzip data: {exc}") from None
             pending = decomp.unconsumed_tail
             if expected is None and len(out) >= _NIFTI2_HEADER:

@@ -12,7 +12,7 @@ import logging
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,11 @@ from piano.model import PianoModel
 from piano.result import HandResult
 from service.config import Settings
 from service.errors import model_unavailable
+
+if TYPE_CHECKING:  # imported where they are used: each pipeline is optional
+    from piano.lbs import NumpyPiano
+    from piano.mri.pipeline import MriTrust
+    from piano.rgb.pipeline import RgbModels
 
 log = logging.getLogger("piano_serve")
 
@@ -67,11 +72,11 @@ class Pipelines:
         self.make_batcher = make_batcher
         self.errors: dict[str, str] = {}
         self.info: dict[str, Any] = {}
-        self._mri_encoder = None
-        self._mri_bonenet = None
-        self._mri_trust = None
-        self._mri_layer = None
-        self._rgb_models = None
+        self._mri_encoder: Any = None  # the batchers (or the Ray replicas' handles) in front of the models
+        self._mri_bonenet: Any = None
+        self._mri_trust: MriTrust | None = None
+        self._mri_layer: NumpyPiano | None = None
+        self._rgb_models: RgbModels | None = None
         self._local = threading.local()
         if "mri" in routes:
             self._load_mri()

@@ -111,7 +111,7 @@ class ModelDeployment:
         else:
             from piano.runtime import OnnxModel
 
-            self.infer = OnnxModel(path, intra_threads=self.settings.onnx_threads)
+            self.infer = OnnxModel(str(path), intra_threads=self.settings.onnx_threads)
             self.info = {"path": str(path)}
         self.node = node_label()
         # One model call at a time per replica (onnxruntime uses its own threads); the event loop stays free
@@ -126,9 +126,9 @@ class ModelDeployment:
         user_config = user_config or {}
         if "max_batch_size" in user_config:
             self.max_batch_size = max(1, int(user_config["max_batch_size"]))
-            self._batched.set_max_batch_size(self.max_batch_size)
+            self._batched.set_max_batch_size(self.max_batch_size)  # type: ignore[attr-defined]  # serve.batch's
         if "batch_wait_timeout_s" in user_config:
-            self._batched.set_batch_wait_timeout_s(float(user_config["batch_wait_timeout_s"]))
+            self._batched.set_batch_wait_timeout_s(float(user_config["batch_wait_timeout_s"]))  # type: ignore[attr-defined]
 
     @serve.batch(max_batch_size=32, batch_wait_timeout_s=0.002, batch_size_fn=_batch_rows)
     async def _batched(self, requests: list[Arrays]) -> list[Arrays]:
@@ -332,7 +332,7 @@ class RayServiceState(ServiceState):
         job = super().new_job(job_id, kind)
         if self.shared_status:
             local_update = job.update
-            last = [0.0, ""]
+            last: list[Any] = [0.0, ""]  # time and stage of the last status written
 
             def update(stage: str, progress: float) -> None:
                 local_update(stage, progress)
@@ -359,7 +359,7 @@ class RayServiceState(ServiceState):
         except Exception as exc:  # never fail the job for its progress report (deleted result, store hiccup)
             log.debug("job status not published: %s", type(exc).__name__)
 
-    def make_batcher(self, infer, name: str):  # type: ignore[override]
+    def make_batcher(self, infer, name: str):
         path = getattr(infer, "path", None)
         target = name if name in self.handles else self.paths.get(str(Path(path).resolve())) if path else None
         if target is None:
@@ -508,16 +508,18 @@ def build(args: dict[str, Any] | None = None) -> Any:
         for name, path in models.items()
     }
     paths = {name: path for name, path in models.items() if path is not None}
-    ingress = serve.deployment(PianoIngress, name=INGRESS_NAME, ray_actor_options={"num_cpus": 0.5},
-                               max_ongoing_requests=64)
+    ingress = serve.deployment(
+        PianoIngress, name=INGRESS_NAME, ray_actor_options={"num_cpus": 0.5}, max_ongoing_requests=64
+    )
     return ingress.bind(overrides, handles, paths)
 
 
 # -- piano-serve --ray -----------------------------------------------------------------------------------------
 
 
-def serve_main(config: Path | None = None, host: str | None = None, port: int | None = None,
-               address: str | None = None) -> int:
+def serve_main(
+    config: Path | None = None, host: str | None = None, port: int | None = None, address: str | None = None
+) -> int:
     """``piano-serve --ray``: ``serve run`` on the config file (a local Ray instance unless ``address`` names a
     cluster), with ``--host``/``--port`` written into its ``http_options``; blocks until interrupted (SIGINT or
     SIGTERM, which ``serve run`` gets as SIGINT and answers by shutting Serve down)."""

@@ -205,7 +205,7 @@ def npz_bytes(**arrays: np.ndarray) -> bytes:
     """Arrays as an uncompressed ``.npz`` (for :func:`load_npz`): these are small, and deflate costs more time
     than it saves space (a 384x384 int16 preview slice: ~85 ms for 444 -> 204 KB)."""
     buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
+    np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub mistakes the names for allow_pickle
     return buffer.getvalue()
 
 

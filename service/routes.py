@@ -705,7 +705,7 @@ async def get_labels_png(request: Request, result_id: str, hand: HandIndex = 0) 
     )
 
 
-_LABEL_TABLES = {
+_LABEL_TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "json": ("application/json", lambda: json.dumps(label_table_document(), indent=2) + "\n"),
     "ctbl": ("text/plain; charset=utf-8", slicer_colour_table_text),
     "txt": ("text/plain; charset=utf-8", itksnap_label_text),

@@ -158,7 +158,7 @@ class ServiceState:
             thread.join()
         for route, pool in pools.items():
             self.pools[route] = pool
-            self.metrics.track_workers(route, lambda pool=pool: pool.alive)
+            self.metrics.track_workers(route, lambda pool=pool: pool.alive)  # type: ignore[misc]
             self.load_errors.update(pool.errors)
 
     def close(self) -> None:

@@ -94,8 +94,10 @@ class S3Store(ResultStore):
         self.prefix = prefix
         self.ttl_s = ttl_s
         self.max_bytes = max_bytes
-        self.client = client if client is not None else self._make_client(
-            endpoint_url, region, access_key_id, secret_access_key, max_connections
+        self.client = (
+            client
+            if client is not None
+            else self._make_client(endpoint_url, region, access_key_id, secret_access_key, max_connections)
         )
         self._lock = threading.Lock()
         self._expiry: collections.OrderedDict[str, float] = collections.OrderedDict()
@@ -371,9 +373,7 @@ class S3Store(ResultStore):
         from botocore.exceptions import BotoCoreError, ClientError
 
         try:
-            self.client.put_object(
-                Bucket=self.bucket, Key=key, Body=data, Metadata={"expires": f"{expires:.3f}"}
-            )
+            self.client.put_object(Bucket=self.bucket, Key=key, Body=data, Metadata={"expires": f"{expires:.3f}"})
         except (ClientError, BotoCoreError) as exc:
             raise _unavailable(exc) from exc
 

@@ -243,7 +243,7 @@ async def receive_upload(request: Request, settings: Settings) -> Upload:
     sink = _MultipartSink(settings, out)
     parser = MultipartParser(
         boundary,
-        sink.callbacks(),
+        sink.callbacks(),  # type: ignore[arg-type]  # python-multipart types its callbacks as a TypedDict
         max_header_count=settings.max_part_headers + 1,  # our own counter fires first, with our message
         max_header_size=settings.max_header_bytes + 1,
     )

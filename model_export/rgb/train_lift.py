@@ -235,8 +235,15 @@ def main(argv: list[str] | None = None) -> None:
     model = PianoModel.load(args.model)
     kmap = KeypointMap.load(args.keypoint_map)
     net, metrics, seconds = train(
-        model, kmap, steps=args.steps, batch=args.batch, seed=args.seed, hidden=args.hidden, depth=args.depth,
-        lr=args.lr, init=args.init,
+        model,
+        kmap,
+        steps=args.steps,
+        batch=args.batch,
+        seed=args.seed,
+        hidden=args.hidden,
+        depth=args.depth,
+        lr=args.lr,
+        init=args.init,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     export(net, args.out)

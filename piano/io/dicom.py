@@ -236,7 +236,7 @@ def _select_series(headers: list[Dataset], series_uid: str | None) -> list[int]:
 
 def _floats(value: object, n: int, what: str) -> np.ndarray:
     try:
-        out = np.asarray([float(v) for v in value], dtype=np.float64)  # type: ignore[union-attr]
+        out = np.asarray([float(v) for v in value], dtype=np.float64)  # type: ignore[attr-defined]
     except (TypeError, ValueError):
         raise _refuse("missing_geometry", f"{what} is malformed") from None
     if out.shape != (n,) or not np.all(np.isfinite(out)):
@@ -296,8 +296,10 @@ def _multi_frames(ds: Dataset, index: int) -> list[_Frame]:
         orientation = group(item, "PlaneOrientationSequence")
         measures = group(item, "PixelMeasuresSequence")
         if position is None or orientation is None or measures is None or "PixelSpacing" not in measures:
-            raise _refuse("missing_geometry", "a frame of the multi-frame MR image lacks its plane position, "
-                          "orientation or pixel spacing")
+            raise _refuse(
+                "missing_geometry",
+                "a frame of the multi-frame MR image lacks its plane position, orientation or pixel spacing",
+            )
         spacing = _floats(measures.PixelSpacing, 2, "PixelSpacing")
         transform = group(item, "PixelValueTransformationSequence")
         slope, intercept = _rescale(transform) or _rescale(ds) or (1.0, 0.0)
@@ -334,11 +336,16 @@ def _geometry(
     """Frames sorted along the slice normal and the LPS affine (voxel (column, row, slice) -> mm)."""
     orientation = frames[0].orientation
     if any(np.max(np.abs(f.orientation - orientation)) > ORIENTATION_TOLERANCE for f in frames):
-        raise _refuse("mixed_orientations", "the series mixes slices of different orientations "
-                      "(Image Orientation (Patient) differs); send one stack")
+        raise _refuse(
+            "mixed_orientations",
+            "the series mixes slices of different orientations (Image Orientation (Patient) differs); send one stack",
+        )
     row_dir, col_dir = orientation[:3], orientation[3:]
-    if abs(np.linalg.norm(row_dir) - 1) > 1e-2 or abs(np.linalg.norm(col_dir) - 1) > 1e-2 or \
-            abs(float(row_dir @ col_dir)) > 1e-2:
+    if (
+        abs(np.linalg.norm(row_dir) - 1) > 1e-2
+        or abs(np.linalg.norm(col_dir) - 1) > 1e-2
+        or abs(float(row_dir @ col_dir)) > 1e-2
+    ):
         raise _refuse("missing_geometry", "Image Orientation (Patient) is not two orthogonal unit vectors")
     row_dir = row_dir / np.linalg.norm(row_dir)
     col_dir = col_dir / np.linalg.norm(col_dir)
@@ -361,21 +368,30 @@ def _geometry(
         allowed = max(tolerance.absolute_mm, tolerance.relative * abs(step_size))
         duplicates = int(np.count_nonzero(gaps <= allowed))
         if duplicates:
-            raise _refuse("duplicate_slices", f"{duplicates} slice(s) of the series share a position with another "
-                          "(repeated files, several echoes or time points in one series?)")
+            raise _refuse(
+                "duplicate_slices",
+                f"{duplicates} slice(s) of the series share a position with another "
+                "(repeated files, several echoes or time points in one series?)",
+            )
         if step_size <= allowed:
             raise _refuse("duplicate_slices", "most slices of the series share positions")
         missing = int(np.count_nonzero(gaps > tolerance.missing_factor * step_size))
         if missing:
-            raise _refuse("missing_slices", f"the series has {missing} gap(s) wider than "
-                          f"{tolerance.missing_factor:g} slice steps of {step_size:.4g} mm: slices are missing")
+            raise _refuse(
+                "missing_slices",
+                f"the series has {missing} gap(s) wider than "
+                f"{tolerance.missing_factor:g} slice steps of {step_size:.4g} mm: slices are missing",
+            )
         positions = np.stack([f.position for f in frames])
         step = (positions[-1] - positions[0]) / (n - 1)
         expected = positions[0] + np.arange(n)[:, None] * step
         off = float(np.max(np.linalg.norm(positions - expected, axis=1)))
         if off > allowed:
-            raise _refuse("nonuniform_spacing", f"the slice positions stray up to {off:.4g} mm from even spacing "
-                          f"(tolerance {allowed:.4g} mm); resample the series to uniform slices first")
+            raise _refuse(
+                "nonuniform_spacing",
+                f"the slice positions stray up to {off:.4g} mm from even spacing "
+                f"(tolerance {allowed:.4g} mm); resample the series to uniform slices first",
+            )
     affine = np.eye(4)
     affine[:3, 0] = row_dir * spacing[1]
     affine[:3, 1] = col_dir * spacing[0]
@@ -395,8 +411,10 @@ def _pixels(ds: Dataset) -> np.ndarray:
         array = ds.pixel_array
     except (NotImplementedError, RuntimeError) as exc:
         syntax = ds.file_meta.get("TransferSyntaxUID", "unknown")
-        raise _refuse("unsupported_pixel_data", f"pixel data in transfer syntax {_sop_class_name(syntax)} "
-                      f"cannot be decoded here: {exc}") from None
+        raise _refuse(
+            "unsupported_pixel_data",
+            f"pixel data in transfer syntax {_sop_class_name(syntax)} cannot be decoded here: {exc}",
+        ) from None
     except (ValueError, AttributeError, KeyError, TypeError) as exc:
         raise _refuse("bad_dicom", f"the pixel data of an MR image cannot be read: {exc}") from None
     if array.ndim == 2:
@@ -443,27 +461,33 @@ def volume_from_datasets(
     if not datasets:
         raise _refuse("no_image_series", "no MR images were given")
     multi = [
-        ds for ds in datasets
-        if "PerFrameFunctionalGroupsSequence" in ds or int(ds.get("NumberOfFrames", 1) or 1) > 1
+        ds for ds in datasets if "PerFrameFunctionalGroupsSequence" in ds or int(ds.get("NumberOfFrames", 1) or 1) > 1
     ]
     if multi and len(datasets) > 1:
-        raise _refuse("unsupported_series", "a series of several multi-frame MR images (or multi-frame mixed with "
-                      "single-frame) is not supported; send one Enhanced MR image or single-frame slices")
+        raise _refuse(
+            "unsupported_series",
+            "a series of several multi-frame MR images (or multi-frame mixed with "
+            "single-frame) is not supported; send one Enhanced MR image or single-frame slices",
+        )
     rows, cols = int(datasets[0].get("Rows", 0) or 0), int(datasets[0].get("Columns", 0) or 0)
-    if rows <= 0 or cols <= 0 or any(
-        (int(ds.get("Rows", 0) or 0), int(ds.get("Columns", 0) or 0)) != (rows, cols) for ds in datasets
+    if (
+        rows <= 0
+        or cols <= 0
+        or any((int(ds.get("Rows", 0) or 0), int(ds.get("Columns", 0) or 0)) != (rows, cols) for ds in datasets)
     ):
         raise _refuse("inconsistent_slices", "the slices of the series have different or missing Rows/Columns")
     frames = _multi_frames(datasets[0], 0) if multi else [_single_frame(ds, i) for i, ds in enumerate(datasets)]
     if rows * cols * len(frames) > limits.max_voxels:
-        raise _refuse("too_many_voxels", f"the series has {rows * cols * len(frames)} voxels, "
-                      f"over the limit of {limits.max_voxels}")
+        raise _refuse(
+            "too_many_voxels",
+            f"the series has {rows * cols * len(frames)} voxels, over the limit of {limits.max_voxels}",
+        )
     frames, affine_lps = _geometry(frames, tolerance, _fallback_step(datasets[0]))
     data = _stack(datasets, frames, rows, cols)
     affine = LPS_TO_RAS @ affine_lps
     volume = Volume(data, affine)
     headers = []
-    for ds in (datasets[:1] if multi else [datasets[f.dataset_index] for f in frames]):
+    for ds in datasets[:1] if multi else [datasets[f.dataset_index] for f in frames]:
         header = ds.copy()
         for keyword in ("PixelData", "FloatPixelData", "DoubleFloatPixelData"):
             if keyword in header:
@@ -477,8 +501,9 @@ def volume_from_datasets(
     )
     for keyword in ("StudyInstanceUID", "SeriesInstanceUID", "FrameOfReferenceUID", "SOPInstanceUID"):
         if not all(keyword in ds and ds[keyword].value for ds in headers):
-            raise _refuse("missing_geometry" if keyword == "FrameOfReferenceUID" else "bad_dicom",
-                          f"an MR image has no {keyword}")
+            raise _refuse(
+                "missing_geometry" if keyword == "FrameOfReferenceUID" else "bad_dicom", f"an MR image has no {keyword}"
+            )
     return volume, source
 
 

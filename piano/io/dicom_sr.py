@@ -138,7 +138,8 @@ def sigmas_from_sr(sr: Dataset) -> dict[str, float]:
     for item in _measurement_groups(sr):
         name = _tracking_id(item)
         for child in item.ContentSequence:
-            if child.ValueType == "NUM" and child.ConceptNameCodeSequence[0].CodeValue == "386136009":
+            coded = child.ValueType == "NUM" and child.ConceptNameCodeSequence[0].CodeValue == "386136009"
+            if name is not None and coded:
                 out[name] = float(child.MeasuredValueSequence[0].NumericValue)
     return out
 

@@ -146,7 +146,7 @@ def _check_shape(shape: tuple[int, int, int]) -> tuple[int, int, int]:
         raise InvalidInputError(f"shape must be three positive integers, got {shape!r}", code="bad_shape")
     if int(np.prod(grid, dtype=np.int64)) > _MAX_VOXELS:
         raise InvalidInputError(f"grid {grid} is too large", code="bad_shape")
-    return grid  # type: ignore[return-value]
+    return grid
 
 
 def _fill_bone(labels: np.ndarray, ijk: np.ndarray, mesh: _BoneMesh, value: int) -> None:

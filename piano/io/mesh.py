@@ -176,7 +176,10 @@ def bones_to_glb(model: PianoModel, vertices: np.ndarray, joints: np.ndarray, *,
     Raises:
         InvalidInputError: wrong shapes or non-finite values.
     """
-    vertices, joints = _check_inputs(vertices, joints)
+    vertices, checked = _check_inputs(vertices, joints)
+    if checked is None:
+        raise InvalidInputError("the GLB's skin needs the posed joints [25, 3] mm")
+    joints = checked
     topo = _topology(model)
     v_mm = vertices[topo.order]
     topo = _oriented(v_mm, topo)

@@ -79,7 +79,7 @@ class Volume:
         """Axis codes of the voxel axes, e.g. ``("R", "A", "S")`` (the direction each index axis points to)."""
         import nibabel as nib
 
-        return tuple(nib.aff2axcodes(self.affine))  # type: ignore[return-value]
+        return tuple(nib.aff2axcodes(self.affine))
 
     # -- geometry ---------------------------------------------------------------------------------------
 
@@ -243,7 +243,7 @@ def _load_nifti(source: str | os.PathLike[str] | bytes) -> nib.Nifti1Image | nib
         if raw[:2] == b"\x1f\x8b":
             try:
                 raw = igzip.decompress(raw)
-            except (OSError, EOFError, isal_zlib.error) as exc:
+            except (OSError, EOFError, isal_zlib.error) as exc:  # type: ignore[misc]  # isal ships no stubs
                 raise InvalidInputError(f"corrupt gzip data: {exc}", code="bad_nifti") from exc
         for klass in (nib.Nifti1Image, nib.Nifti2Image):
             try:
@@ -266,6 +266,7 @@ def _load_nifti(source: str | os.PathLike[str] | bytes) -> nib.Nifti1Image | nib
 def _storage_array(data: np.ndarray, dtype: np.dtype | type | None) -> np.ndarray:
     """``data`` converted to its NIfTI storage type (see :meth:`Volume.to_nifti`)."""
     if dtype is None:
+        target: np.dtype
         if data.dtype in (np.bool_, np.uint8):
             target = np.dtype(np.uint8)
         elif data.dtype.kind in "iu":

@@ -264,9 +264,9 @@ class BoneMap:
                 continue
             lo = np.maximum(found.min(axis=0) - pad, 0)
             hi = np.minimum(found.max(axis=0) + pad + 1, mask.shape)
-            box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-            sdf[(part, *box)] = _signed_distance(m[box], self.fov[box])
-            search[(part, *box)] = _boundary_distance(m[box], self.fov[box])
+            box: tuple[slice, ...] = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+            sdf[part][box] = _signed_distance(m[box], self.fov[box])
+            search[part][box] = _boundary_distance(m[box], self.fov[box])
             edges.append((np.argwhere(_edge(m[box], self.fov[box])) + lo) * SPACING_MM + self.origin)
         return MaskFields(sdf, search, edges)
 
@@ -313,7 +313,7 @@ def map_grid(vertices: np.ndarray, margin_mm: float = MARGIN_MM) -> tuple[tuple[
     size = np.ceil(((vertices.max(axis=0) + margin_mm - lo) / SPACING_MM + 1.0) / 4.0).astype(int) * 4
     affine = np.diag([SPACING_MM, SPACING_MM, SPACING_MM, 1.0])
     affine[:3, 3] = lo
-    return tuple(int(s) for s in size), affine
+    return (int(size[0]), int(size[1]), int(size[2])), affine
 
 
 class PosedPoints:
@@ -322,6 +322,11 @@ class PosedPoints:
     Skinning is one bone per vertex, so a vertex is its rest position (template + shape) about its bone's
     joint, turned by the bone's world rotation and carried to the bone's posed joint (from a joints-only
     pass of the layer, which also applies ``trans``)."""
+
+    joint_rest: np.ndarray  # [25 * 3] rest joints
+    joint_shape: np.ndarray  # [n_shape, 25 * 3] their shape displacements
+    parent_bone: np.ndarray  # [20] each bone's parent bone (-1 for the root)
+    subtree: np.ndarray  # [20, 20] bool: bone c moves with bone b
 
     def __init__(
         self, model: PianoModel, fitter: Fitter, index: np.ndarray, like: PosedPoints | None = None,
@@ -337,8 +342,8 @@ class PosedPoints:
         index = np.asarray(index)
         self.index = index[np.argsort(bone_of[index], kind="stable")]  # grouped by bone: a product per bone
         bones = bone_of[self.index]
-        self.runs = [(b, np.flatnonzero(bones == b)) for b in range(N_BONES)]
-        self.runs = [(b, slice(int(i[0]), int(i[-1]) + 1)) for b, i in self.runs if len(i)]
+        members = [(b, np.flatnonzero(bones == b)) for b in range(N_BONES)]
+        self.runs = [(b, slice(int(i[0]), int(i[-1]) + 1)) for b, i in members if len(i)]
         self.bone_joint = np.asarray(model.bone_joint)
         self.rest = model.template[self.index].ravel()  # [S * 3]
         self.rest_shape = model.shape_basis[:n, self.index].reshape(n, -1)  # [n, S * 3]
@@ -587,7 +592,7 @@ def _correspondences(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each part's boundary voxels (world) with their nearest point of ``world [S, 3]`` of the same part
     (``parts [S]``): ``(edge points [E, 3], point index [E], distance [E])``."""
-    out = [], [], []
+    out: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]] = ([], [], [])
     for part, edge in enumerate(edges):
         own = np.flatnonzero(parts == part)
         if not len(edge) or not len(own):

@@ -80,7 +80,7 @@ class MriLimits:
         """The ``"limits"`` of a manifest (``boneid.json``) over these defaults; the defaults without one."""
         data = json.loads(Path(path).read_text()).get("limits", {}) if path and Path(path).is_file() else {}
         known = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in cls.__dataclass_fields__}
-        return cls(**known)
+        return cls(**known)  # type: ignore[arg-type]  # the manifest's values, by field name
 
 
 @dataclass(frozen=True)
@@ -252,8 +252,9 @@ def load_models(directory: str | Path | None = None, *, intra_threads: int = 0, 
         ModelRuntimeError: a missing file, a checksum mismatch, or a file onnxruntime cannot load.
     """
     directory = Path(directory) if directory is not None else default_model_dir()
-    nets = [load_network(directory / name, intra_threads=intra_threads, verify=verify) for name in (BONENET, BONEID)]
-    return MriModels(*nets, limits=MriLimits.from_manifest(directory / "boneid.json"))
+    bonenet = load_network(directory / BONENET, intra_threads=intra_threads, verify=verify)
+    boneid = load_network(directory / BONEID, intra_threads=intra_threads, verify=verify)
+    return MriModels(bonenet, boneid, limits=MriLimits.from_manifest(directory / "boneid.json"))
 
 
 def load_network(path: str | Path, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:

@@ -93,7 +93,7 @@ def region_grid(center: np.ndarray, extent_mm: np.ndarray) -> tuple[tuple[int, i
     shape = np.clip(np.ceil(size / 16).astype(int) * 16, 16, MAX_REGION_VOXELS)
     affine = np.diag([MAP_SPACING_MM] * 3 + [1.0])
     affine[:3, 3] = np.asarray(center, np.float64) - MAP_SPACING_MM * (shape - 1) / 2
-    return tuple(int(s) for s in shape), affine
+    return (int(shape[0]), int(shape[1]), int(shape[2])), affine
 
 
 def principal_axes_of(points: np.ndarray) -> np.ndarray:
@@ -296,4 +296,4 @@ def _box_grid(vertices: np.ndarray, spacing: float) -> tuple[tuple[int, int, int
     shape = np.ceil((vertices.max(axis=0) - lo) / spacing).astype(int) + 3
     affine = np.diag([spacing] * 3 + [1.0])
     affine[:3, 3] = lo
-    return tuple(int(s) for s in shape), affine
+    return (int(shape[0]), int(shape[1]), int(shape[2])), affine

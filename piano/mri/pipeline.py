@@ -34,6 +34,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -545,7 +546,7 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     trusted (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
     fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
     trusted = fitted.surface_mm <= trust.bone_surface_max_mm
-    quality = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
+    quality: dict[str, Any] = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
     quality |= finger_quality(fitted, trusted, trust)
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
@@ -924,7 +925,9 @@ def write_files(
     try:
         (hand,) = run(volume)
     except NoHandFoundError as exc:
-        record = {"input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence}
+        record: dict[str, Any] = {
+            "input": str(path), "error": exc.code, "detail": exc.message, "confidence": exc.confidence
+        }  # fmt: skip
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))
         return record | {"files": [f"{stem}.json"]}
     labels = label_volume(model, hand, volume.shape, volume.affine)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -296,7 +297,10 @@ def _check_image(image: np.ndarray) -> np.ndarray:
 
 
 def detect_palms(
-    image: np.ndarray, palm_model: Infer, min_score: float = _MIN_SCORE, pil_image: Image.Image | None = None,
+    image: np.ndarray,
+    palm_model: Infer,
+    min_score: float = _MIN_SCORE,
+    pil_image: Image.Image | None = None,
     tile_grids: tuple[int, ...] = (),
 ) -> list[PalmDetection]:
     """Run the palm detector on one photo; palms in image pixels, best first.
@@ -393,7 +397,7 @@ def detect_hands(
     # A hand is often found twice: a weaker palm at the same place, turned half round, whose crop gives no
     # hand. Such a duplicate gets its landmark pass only when the stronger palm's crop gives no hand either.
     duplicate_of = _duplicate_of(rois)
-    first: list[tuple | None] = [None] * len(rois)
+    first: list[Any] = [None] * len(rois)  # per crop: run_landmarks' answer, None before it ran
 
     def landmarks_of(crops: list[int]) -> None:
         if crops:

@@ -485,7 +485,7 @@ def process_photo(
     try:
         hands = predict(image, models, model, focal_px=focal_px, exif=exif, context=ctx, side=side)
     except NoHandFoundError as exc:
-        record = {"input": str(path), "error": exc.code, "detail": exc.message}
+        record: dict[str, Any] = {"input": str(path), "error": exc.code, "detail": exc.message}
         (out_dir / f"{stem}.json").write_text(json.dumps(record, indent=1))
         return record | {"files": [f"{stem}.json"]}
     files = [f"{stem}.json", f"{stem}_labels.png", f"{stem}_overlay.png"]

@@ -9,6 +9,8 @@ value = bone id + 1, 0 = background.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from PIL import Image, ImageDraw
 
@@ -118,8 +120,8 @@ def overlay(
     labels: np.ndarray,
     bone_colours: np.ndarray,
     *,
-    skeletons: list[tuple[np.ndarray, list[tuple[int, int]]]] = (),
-    points: list[np.ndarray] = (),
+    skeletons: Sequence[tuple[np.ndarray, list[tuple[int, int]]]] = (),
+    points: Sequence[np.ndarray] = (),
     alpha: float = 0.6,
 ) -> np.ndarray:
     """The photo with the labelled bones blended in, skeleton lines and keypoint dots drawn on top.
@@ -136,7 +138,7 @@ def overlay(
     height, width = out.shape[:2]
     scale = max(1, round(max(height, width) / 600))
     # Work on the region that anything is drawn in: the rest of the photo is copied unchanged.
-    extent = [np.argwhere(labels > 0)[:, ::-1]] if np.any(labels > 0) else []
+    extent: list[np.ndarray] = [np.argwhere(labels > 0)[:, ::-1]] if np.any(labels > 0) else []
     extent += [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p, _ in skeletons]
     extent += [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in points]
     extent = [e for e in extent if len(e)]

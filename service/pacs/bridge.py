@@ -71,13 +71,23 @@ class Bridge:
             log.warning("series %s: attempt %d failed, now %s: %s", record.tag, record.attempts, status, exc)
         except Exception as exc:  # an unexpected failure must not stop the bridge; retried within max_attempts
             status = self.state.fail(record.series_uid, f"internal error: {type(exc).__name__}", retryable=True)
-            log.error("series %s: attempt %d failed, now %s: internal error %s", record.tag, record.attempts,
-                      status, type(exc).__name__)
+            log.error(
+                "series %s: attempt %d failed, now %s: internal error %s",
+                record.tag,
+                record.attempts,
+                status,
+                type(exc).__name__,
+            )
             log.debug("internal error details", exc_info=True)
         else:
             status = "done"
-            log.info("series %s: done in %.1f s, %d SEG(s) and %d SR(s) stored", record.tag,
-                     time.monotonic() - start, len(result.segs), len(result.srs))
+            log.info(
+                "series %s: done in %.1f s, %d SEG(s) and %d SR(s) stored",
+                record.tag,
+                time.monotonic() - start,
+                len(result.segs),
+                len(result.srs),
+            )
         if status in ("done", "failed"):
             self.finished(record)
         return status
@@ -119,8 +129,7 @@ class DicomWebBridge(Bridge):
 
     origin = "dicomweb"
 
-    def __init__(self, settings: PacsSettings, state: StateStore, service: ServiceClient,
-                 pacs: DicomWebClient) -> None:
+    def __init__(self, settings: PacsSettings, state: StateStore, service: ServiceClient, pacs: DicomWebClient) -> None:
         super().__init__(settings, state, service)
         self.pacs = pacs
 
@@ -197,8 +206,9 @@ def make_bridge(settings: PacsSettings) -> Bridge:
     policy = RetryPolicy(settings.max_attempts, settings.backoff_base_s, settings.backoff_max_s)
     state = StateStore(settings.state_db, policy)
     key = settings.service_api_key.get_secret_value() if settings.service_api_key else None
-    service = ServiceClient(settings.service_url, api_key=key, timeout_s=settings.service_timeout_s,
-                            with_sr=settings.send_sr)
+    service = ServiceClient(
+        settings.service_url, api_key=key, timeout_s=settings.service_timeout_s, with_sr=settings.send_sr
+    )
     if settings.mode == "dimse":
         return DimseBridge(settings, state, service)
     pacs = DicomWebClient(

@@ -64,12 +64,21 @@ class InferenceResult:
 class ServiceClient:
     """``POST /v1/mri`` with a zip, then ``GET`` every hand's ``seg_url`` (and ``sr_url`` with ``with_sr``)."""
 
-    def __init__(self, base_url: str, *, api_key: str | None = None, timeout_s: float = 900.0,
-                 transport: httpx.BaseTransport | None = None, with_sr: bool = True) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 900.0,
+        transport: httpx.BaseTransport | None = None,
+        with_sr: bool = True,
+    ) -> None:
         self.with_sr = with_sr
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._http = httpx.Client(
-            base_url=base_url.rstrip("/"), headers=headers, timeout=httpx.Timeout(timeout_s, connect=10.0),
+            base_url=base_url.rstrip("/"),
+            headers=headers,
+            timeout=httpx.Timeout(timeout_s, connect=10.0),
             transport=transport,
         )
 

@@ -50,8 +50,9 @@ class PacsSettings(BaseSettings):
     ae_title: str = Field("PIANO", max_length=16)
     bind_host: str = "127.0.0.1"
     port: int = Field(11112, ge=0, le=65535)
-    incoming_dir: Path = Field(Path("var/pacs/incoming"), description="where received instances wait (deleted "
-                               "once their series is done)")
+    incoming_dir: Path = Field(
+        Path("var/pacs/incoming"), description="where received instances wait (deleted once their series is done)"
+    )
     destination_ae_title: str = Field("ORTHANC", max_length=16)
     destination_host: str = "127.0.0.1"
     destination_port: int = Field(4242, ge=1, le=65535)

@@ -60,15 +60,26 @@ def multipart_body(instances: Sequence[bytes]) -> tuple[bytes, str]:
 class DicomWebClient:
     """QIDO-RS search for series, WADO-RS retrieval of a series, STOW-RS of instances."""
 
-    def __init__(self, base_url: str, *, username: str | None = None, password: str | None = None,
-                 token: str | None = None, timeout_s: float = 120.0, max_series_bytes: int = 2 * 1024**3,
-                 transport: httpx.BaseTransport | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        username: str | None = None,
+        password: str | None = None,
+        token: str | None = None,
+        timeout_s: float = 120.0,
+        max_series_bytes: int = 2 * 1024**3,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
         auth = httpx.BasicAuth(username, password or "") if username else None
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.max_series_bytes = max_series_bytes
         self._http = httpx.Client(
-            base_url=base_url.rstrip("/"), auth=auth, headers=headers,
-            timeout=httpx.Timeout(timeout_s, connect=10.0), transport=transport,
+            base_url=base_url.rstrip("/"),
+            auth=auth,
+            headers=headers,
+            timeout=httpx.Timeout(timeout_s, connect=10.0),
+            transport=transport,
         )
 
     def close(self) -> None:
@@ -94,7 +105,7 @@ class DicomWebClient:
                 study, series = _value(item, STUDY_UID), _value(item, SERIES_UID)
                 if study and series:
                     count = _value(item, N_INSTANCES)
-                    yield SeriesRef(str(study), str(series), int(count) if count else 1)
+                    yield SeriesRef(str(study), str(series), int(str(count)) if count else 1)
             if len(items) < page_size:
                 return
             offset += len(items)
@@ -135,7 +146,7 @@ class DicomWebClient:
             raise BridgeError(
                 f"PACS STOW-RS: HTTP {response.status_code}", retryable=retryable_status(response.status_code)
             )
-        failed = []
+        failed: list[str] = []
         if response.content:
             try:
                 failed = (response.json().get("00081198") or {}).get("Value") or []

@@ -13,6 +13,7 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import pydicom
 from pydicom.uid import (
@@ -31,7 +32,7 @@ from pydicom.uid import (
     RLELossless,
 )
 from pynetdicom import AE, evt
-from pynetdicom.sop_class import (
+from pynetdicom.sop_class import (  # type: ignore[attr-defined]  # generated at import time
     EnhancedMRImageStorage,
     LegacyConvertedEnhancedMRImageStorage,
     MRImageStorage,
@@ -46,9 +47,19 @@ log = logging.getLogger("piano_pacs")
 MR_STORAGE = (MRImageStorage, EnhancedMRImageStorage, LegacyConvertedEnhancedMRImageStorage)
 # Everything piano.io.dicom can decode.
 TRANSFER_SYNTAXES = [
-    ExplicitVRLittleEndian, ImplicitVRLittleEndian, DeflatedExplicitVRLittleEndian, ExplicitVRBigEndian,
-    JPEG2000Lossless, JPEG2000, JPEGLSLossless, JPEGLSNearLossless, RLELossless, JPEGLosslessSV1, JPEGLossless,
-    JPEGBaseline8Bit, JPEGExtended12Bit,
+    ExplicitVRLittleEndian,
+    ImplicitVRLittleEndian,
+    DeflatedExplicitVRLittleEndian,
+    ExplicitVRBigEndian,
+    JPEG2000Lossless,
+    JPEG2000,
+    JPEGLSLossless,
+    JPEGLSNearLossless,
+    RLELossless,
+    JPEGLosslessSV1,
+    JPEGLossless,
+    JPEGBaseline8Bit,
+    JPEGExtended12Bit,
 ]
 SUCCESS, PROCESSING_FAILURE, CANNOT_UNDERSTAND = 0x0000, 0x0110, 0xC000
 
@@ -67,7 +78,7 @@ class StoreReceiver:
         for sop_class in MR_STORAGE:
             self.ae.add_supported_context(sop_class, TRANSFER_SYNTAXES)
         self.ae.add_supported_context(Verification)
-        self._server = None
+        self._server: Any = None  # pynetdicom's ThreadedAssociationServer while serving
 
     def series_dir(self, series_uid: str) -> Path:
         return self.incoming_dir / series_tag(series_uid)

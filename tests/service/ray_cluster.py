@@ -222,8 +222,18 @@ class LocalRayCluster:
         log = (self.base / "piano-serve-ray.log").open("wb")
         proc = subprocess.Popen(
             [
-                sys.executable, "-m", "service.main", "--ray", "--ray-config", str(config_path),
-                "--ray-address", self.address, "--host", "127.0.0.1", "--port", str(head_port),
+                sys.executable,
+                "-m",
+                "service.main",
+                "--ray",
+                "--ray-config",
+                str(config_path),
+                "--ray-address",
+                self.address,
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(head_port),
             ],
             cwd=ROOT,
             env=self.env,
@@ -248,8 +258,9 @@ class LocalRayCluster:
             if all(v >= settle for v in streak.values()):
                 return
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the Serve application did not become ready within {timeout_s} s: {streak}\n"
-                                   + self.logs_tail())
+                raise RuntimeError(
+                    f"the Serve application did not become ready within {timeout_s} s: {streak}\n" + self.logs_tail()
+                )
             time.sleep(0.5)
 
     def logs_tail(self, chars: int = 4000) -> str:

@@ -41,8 +41,11 @@ from tests.service.dicom_series import encode, series_datasets, write_zip
 
 pytestmark = pytest.mark.pacs
 
-PLUGIN_GLOBS = ("/usr/share/orthanc/plugins/libOrthancDicomWeb.so*", "/usr/lib/orthanc/libOrthancDicomWeb.so*",
-                "/usr/lib/*/orthanc/libOrthancDicomWeb.so*")
+PLUGIN_GLOBS = (
+    "/usr/share/orthanc/plugins/libOrthancDicomWeb.so*",
+    "/usr/lib/orthanc/libOrthancDicomWeb.so*",
+    "/usr/lib/*/orthanc/libOrthancDicomWeb.so*",
+)
 
 
 @dataclass
@@ -63,8 +66,9 @@ class Orthanc:
 
     def start(self, timeout_s: float = 30.0) -> None:
         binary = shutil.which("Orthanc") or "/usr/sbin/Orthanc"
-        self.proc = subprocess.Popen([binary, str(self.config)], cwd=self.config.parent,
-                                     stdout=self.log.open("ab"), stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            [binary, str(self.config)], cwd=self.config.parent, stdout=self.log.open("ab"), stderr=subprocess.STDOUT
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -171,8 +175,12 @@ def _settings(tmp_path: Path, orthanc: Orthanc | None = None, **overrides) -> Pa
         "service_timeout_s": 120.0,
     }
     if orthanc is not None:
-        values.update(dicomweb_url=orthanc.dicomweb, destination_port=orthanc.dicom_port,
-                      destination_ae_title="ORTHANC", port=orthanc.scp_port)
+        values.update(
+            dicomweb_url=orthanc.dicomweb,
+            destination_port=orthanc.dicom_port,
+            destination_ae_title="ORTHANC",
+            port=orthanc.scp_port,
+        )
     return PacsSettings(**{**values, **overrides})
 
 
@@ -325,8 +333,9 @@ def _check_seg_in_orthanc(orthanc: Orthanc, server, state: StateStore, series_ui
     labels = httpx.get(f"{server.url}/v1/results/{record.result_id}/labels.nii.gz", timeout=60.0)
     assert labels.status_code == 200
     label_volume = Volume.from_nifti(labels.content)
-    np.testing.assert_array_equal(labels_from_seg(stored, label_volume.shape, label_volume.affine),
-                                  np.asarray(label_volume.data))
+    np.testing.assert_array_equal(
+        labels_from_seg(stored, label_volume.shape, label_volume.affine), np.asarray(label_volume.data)
+    )
     # The joints SR went back beside the SEG, in the same study, with the result's joints.
     from piano.io.dicom_sr import joints_from_sr
 
@@ -345,8 +354,12 @@ def test_bridge_dicomweb_end_to_end(orthanc, server, readiness, tmp_path):
     orthanc.upload(instances)
     series_uid = _series_uid(instances)
     settings = _settings(tmp_path, orthanc)
-    bridge = DicomWebBridge(settings, StateStore(settings.state_db, RetryPolicy(3, 60.0, 60.0)),
-                            ServiceClient(server.url, timeout_s=120.0), DicomWebClient(settings.dicomweb_url))
+    bridge = DicomWebBridge(
+        settings,
+        StateStore(settings.state_db, RetryPolicy(3, 60.0, 60.0)),
+        ServiceClient(server.url, timeout_s=120.0),
+        DicomWebClient(settings.dicomweb_url),
+    )
     try:
         bridge.run_once()
         _finish_or_report(bridge.state, series_uid, readiness)
@@ -362,12 +375,16 @@ def test_bridge_dimse_end_to_end(orthanc, server, readiness, tmp_path):
     orthanc.upload(instances)
     series_uid = _series_uid(instances)
     settings = _settings(tmp_path, orthanc, mode="dimse")
-    bridge = DimseBridge(settings, StateStore(settings.state_db, RetryPolicy(3, 60.0, 60.0)),
-                         ServiceClient(server.url, timeout_s=120.0))
+    bridge = DimseBridge(
+        settings, StateStore(settings.state_db, RetryPolicy(3, 60.0, 60.0)), ServiceClient(server.url, timeout_s=120.0)
+    )
     bridge.start()
     try:
-        response = httpx.post(f"{orthanc.url}/modalities/piano/store",
-                              json={"Resources": [orthanc.series_id(series_uid)], "Synchronous": True}, timeout=120.0)
+        response = httpx.post(
+            f"{orthanc.url}/modalities/piano/store",
+            json={"Resources": [orthanc.series_id(series_uid)], "Synchronous": True},
+            timeout=120.0,
+        )
         assert response.status_code == 200, response.text
         bridge.run_once()
         _finish_or_report(bridge.state, series_uid, readiness)
@@ -386,8 +403,12 @@ def test_bridge_survives_pacs_and_bridge_restarts(orthanc, server, hand_series, 
     settings = _settings(tmp_path, orthanc)
 
     def make() -> DicomWebBridge:
-        return DicomWebBridge(settings, StateStore(settings.state_db, RetryPolicy(5, 0.0, 0.0)),
-                              ServiceClient(server.url, timeout_s=120.0), DicomWebClient(settings.dicomweb_url))
+        return DicomWebBridge(
+            settings,
+            StateStore(settings.state_db, RetryPolicy(5, 0.0, 0.0)),
+            ServiceClient(server.url, timeout_s=120.0),
+            DicomWebClient(settings.dicomweb_url),
+        )
 
     bridge = make()
     bridge.discover()
@@ -458,8 +479,14 @@ def test_cli_one_round_logs_no_patient_data(orthanc, server, hand_series, tmp_pa
         "PIANO_PACS_QIDO_FILTERS": json.dumps({"Modality": "MR", "PatientID": "PIANO-TEST-1"}),
         "PYTHONPATH": str(Path(__file__).resolve().parents[2]),
     }
-    run = subprocess.run([sys.executable, "-m", "service.pacs", "--once", "--log-level", "debug"], env=env,
-                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-m", "service.pacs", "--once", "--log-level", "debug"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     state = StateStore(tmp_path / "cli.sqlite3")
     record = state.get(series_uid)

@@ -161,8 +161,12 @@ def test_resolve_settings_makes_paths_absolute(tmp_path):
 
 
 def test_discover_models_finds_what_exists(tmp_path):
-    settings = Settings(_env_file=None, mri_model_dir=tmp_path / "mri", rgb_model_dir=tmp_path / "rgb",
-                        rgb_detector_dir=tmp_path / "det")
+    settings = Settings(
+        _env_file=None,
+        mri_model_dir=tmp_path / "mri",
+        rgb_model_dir=tmp_path / "rgb",
+        rgb_detector_dir=tmp_path / "det",
+    )
     assert ray_app.discover_models(settings) == {"piano_layer": None}
     (tmp_path / "mri").mkdir()
     (tmp_path / "mri" / "encoder.onnx").write_bytes(b"x")

@@ -87,9 +87,7 @@ def deployed(tmp_path_factory) -> Iterator[Deployed]:
     base = tmp_path_factory.mktemp("ray")
     with moto_server(base) as s3:
         env = {k: v for k, v in s3_settings_env(s3, BUCKET).items()}
-        settings = {
-            key.removeprefix("PIANO_SERVE_").lower(): value for key, value in env.items()
-        } | {
+        settings = {key.removeprefix("PIANO_SERVE_").lower(): value for key, value in env.items()} | {
             "model_path": os.environ["PIANO_MODEL"],
             "layer_onnx": str(ROOT / "artifacts" / "piano_layer.onnx"),
             "worker_threads": 2,

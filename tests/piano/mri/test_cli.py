@@ -66,4 +66,3 @@ def test_a_dicom_series_zip_gives_the_hand_its_nifti_gives(tmp_path: Path, model
     a, b = nib.load(out / "hand_labels.nii.gz"), nib.load(out / "hand_dicom_labels.nii.gz")
     np.testing.assert_allclose(a.affine, b.affine, atol=1e-4)
     assert (np.asarray(a.dataobj) == np.asarray(b.dataobj)).mean() > 0.999
-
