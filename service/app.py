@@ -14,11 +14,11 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from starlette.middleware.cors import CORSMiddleware
 
+from service.api import ROUTERS
 from service.config import Settings
 from service.errors import install_handlers
 from service.limits import BodyLimitMiddleware
 from service.metrics import MetricsMiddleware
-from service.routes import ops_router, v1_router
 from service.state import ServiceState
 
 log = logging.getLogger("piano_serve")
@@ -70,8 +70,8 @@ def create_app(settings: Settings | None = None, *, state: ServiceState | None =
     )
     app.state.service = state
     install_handlers(app)
-    app.include_router(ops_router)
-    app.include_router(v1_router)
+    for router in ROUTERS:
+        app.include_router(router)
     _mount_viewer(app)
     _document_auth(app, bool(settings.api_keys))
     app.add_middleware(BodyLimitMiddleware, settings=settings)  # inside CORS: its refusals carry CORS headers
