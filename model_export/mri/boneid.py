@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from scipy import ndimage
 from torch import nn
 
+from model_export.mri.bonenet import SeedStream, validation_log
 from model_export.synth import forearm, generator, poses
 from model_export.synth.config import TRAINING
 from model_export.synth.scanner import Grid, smooth_field
@@ -299,17 +300,6 @@ def validate(net: nn.Module, val: list[tuple[np.ndarray, np.ndarray]]) -> dict[s
     return {"bone_accuracy": right / max(total, 1), "finger_accuracy": fingers / max(total, 1)}
 
 
-class _Stream(torch.utils.data.IterableDataset):
-    def __init__(self, start: int) -> None:
-        self.start = start
-
-    def __iter__(self):
-        seed = self.start
-        while True:
-            yield sample(seed)
-            seed += 1
-
-
 def train(args: argparse.Namespace) -> Path:
     """AdamW with a one-cycle schedule over ``args.steps``. Each step draws ``args.fresh`` new maps (made in
     a worker process) into a replay buffer of the last ``args.buffer`` and trains on ``args.batch`` maps from
@@ -331,7 +321,7 @@ def train(args: argparse.Namespace) -> Path:
         sched.load_state_dict(state["sched"])
         step = state["step"]
     val = [sample(VAL_SEED + i) for i in range(args.val_samples)]
-    stream = _Stream(SEED_BASE + step * args.fresh)  # a resumed run goes on with new maps
+    stream = SeedStream(SEED_BASE + step * args.fresh, sample)  # a resumed run goes on with new maps
     maps = iter(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=1, prefetch_factor=8))
     buffer: list[tuple[np.ndarray, np.ndarray]] = []
     running: list[float] = []
@@ -375,8 +365,7 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
         dynamic_axes={"points": {0: "batch", 1: "points"}, "logits": {0: "batch", 1: "points"}}, opset_version=17,
         dynamo=False,
     )  # fmt: skip
-    log = checkpoint.parent / "log.jsonl"
-    records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    records = validation_log(checkpoint, "log.jsonl")
     manifest = {
         "file": ONNX_NAME,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),

@@ -150,7 +150,7 @@ def make_sample(
     return mri.normalise(np.asarray(s.volume.data, dtype=np.float32)), (labels > 0).astype(np.float32)
 
 
-class _Stream(torch.utils.data.IterableDataset):
+class SeedStream(torch.utils.data.IterableDataset):
     """Training tensors of consecutive seeds from ``start``: ``tensors(seed)`` is one sample's (inputs...,
     target), without the batch axis."""
 
@@ -228,7 +228,7 @@ def train_patches(
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + np.cos(np.pi * min(s / args.steps, 1.0))))
     for _ in range(step):
         sched.step()
-    stream = _Stream(seed_base + step * args.batch, tensors)  # a resumed run goes on with new samples
+    stream = SeedStream(seed_base + step * args.batch, tensors)  # a resumed run goes on with new samples
     batches = iter(torch.utils.data.DataLoader(stream, batch_size=args.batch, num_workers=args.workers))
     with open(out / "log.jsonl", "a") as log, open(out / "val.jsonl", "a") as vlog:
         if validate_at_start and step == 0:
@@ -313,9 +313,9 @@ def write_onnx(net: nn.Module, channels: dict[str, int], path: Path) -> Path:
     return path
 
 
-def validation_log(checkpoint: Path) -> list[dict]:
-    """The ``val.jsonl`` records beside ``checkpoint``, oldest first."""
-    log = checkpoint.parent / "val.jsonl"
+def validation_log(checkpoint: Path, name: str = "val.jsonl") -> list[dict]:
+    """The records of the log ``name`` beside ``checkpoint``, oldest first."""
+    log = checkpoint.parent / name
     return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
 
 

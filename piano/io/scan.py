@@ -18,7 +18,7 @@ SUFFIXES = (".nii", ".nii.gz", ".zip", ".dcm")
 def scan_stem(path: str | Path) -> str:
     """The file's name without its scan suffix (``hand.nii.gz`` -> ``hand``, ``series.zip`` -> ``series``)."""
     name = Path(path).name
-    for suffix in (".nii.gz", ".nii", ".zip", ".dcm"):
+    for suffix in sorted(SUFFIXES, key=len, reverse=True):  # .nii.gz before .nii
         if name.lower().endswith(suffix):
             return name[: -len(suffix)]
     return name
