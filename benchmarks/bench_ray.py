@@ -279,7 +279,7 @@ class RayMode:
                 deployment("model_piano_layer", 0.2, user_config={"max_batch_size": 32, "batch_wait_timeout_s": 0.002}),
             ]
             from service.config import Settings
-            from service.ray_app import deployment_name, discover_models
+            from service.scale.ray_app import deployment_name, discover_models
 
             for name in discover_models(Settings(**settings)):
                 if name != "piano_layer":
@@ -291,7 +291,7 @@ class RayMode:
                     {
                         "name": "piano",
                         "route_prefix": "/",
-                        "import_path": "service.ray_app:build",
+                        "import_path": "service.scale.ray_app:build",
                         "args": {"models": "auto", "settings": settings},
                         "deployments": deployments,
                     }

@@ -109,8 +109,8 @@ class Settings(BaseSettings):
     memory_budget_bytes: int = Field(
         2048 * MiB,
         ge=64 * MiB,
-        description="estimated peak bytes that MRI jobs in progress may hold together (service.memory); a volume "
-        "needing more answers 413, one not fitting beside the running jobs 503 + Retry-After",
+        description="estimated peak bytes that MRI jobs in progress may hold together (service.runtime.memory); "
+        "a volume needing more answers 413, one not fitting beside the running jobs 503 + Retry-After",
     )
     max_layer_batch: int = Field(64, ge=1, le=64, description="hands per POST /v1/layer request")
 
@@ -120,7 +120,7 @@ class Settings(BaseSettings):
     store_max_bytes: int = Field(2048 * MiB, ge=1)
     tmp_dir: Path | None = Field(None, description="where uploads are spooled; default: store_dir/../tmp")
     store_backend: Literal["local", "s3"] = Field(
-        "local", description="local: store_dir on this machine; s3: a bucket every replica shares (service.store_s3)"
+        "local", description="local: store_dir on this machine; s3: a bucket every replica shares (service.storage.s3)"
     )
     s3_bucket: str | None = Field(None, description="bucket for store_backend=s3")
     s3_prefix: str = Field("piano-results/", description="key prefix inside the bucket")

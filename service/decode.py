@@ -26,9 +26,9 @@ from piano.errors import PianoError
 from piano.io.volume import Volume
 from service.config import Settings
 from service.errors import ServiceError, bad_request, too_large, unprocessable
-from service.memory import dicom_job_bytes, volume_job_bytes
+from service.runtime.memory import dicom_job_bytes, volume_job_bytes
 
-# Reserves an estimated number of bytes for the job before the volume is decompressed (service.memory).
+# Reserves an estimated number of bytes for the job before the volume is decompressed (service.runtime.memory).
 Reserve = Callable[[int], None]
 
 GZIP_MAGIC = b"\x1f\x8b"
@@ -100,7 +100,7 @@ class NiftiHeaderInfo:
 
     @property
     def job_bytes(self) -> int:
-        """The estimated peak memory of an MRI job on this volume (service.memory)."""
+        """The estimated peak memory of an MRI job on this volume (service.runtime.memory)."""
         return volume_job_bytes(self.voxels, self.bytes_per_voxel)
 
 
@@ -356,7 +356,7 @@ def decode_volume(
 ) -> DecodedVolume:
     """Decode an MRI upload (NIfTI-1/2, gzip-compressed NIfTI, zip of a DICOM series, DICOM file).
 
-    ``reserve`` is called with the job's estimated peak memory (service.memory) as soon as the header or the
+    ``reserve`` is called with the job's estimated peak memory (service.runtime.memory) as soon as the header or the
     zip's directory tells it, before the voxels are decompressed; it raises to refuse the volume.
 
     Raises:

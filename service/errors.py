@@ -101,8 +101,8 @@ SHUTDOWN_RETRY_AFTER_S = 5
 def as_service_error(exc: BaseException, retry_after_s: int) -> ServiceError | None:
     """The one mapping of an expected failure to its HTTP error, for synchronous and asynchronous jobs alike
     (None: unexpected, a 500). ``retry_after_s``: the route's estimate, for the retryable refusals."""
-    from service.batcher import BatcherClosedError, QueueFullError  # the batcher does not import this module
-    from service.store import StoreFullError  # nor does the store
+    from service.runtime.batcher import BatcherClosedError, QueueFullError  # the batcher does not import this module
+    from service.storage.store import StoreFullError  # nor does the store
 
     if isinstance(exc, ServiceError):
         return exc
@@ -155,8 +155,8 @@ def install_handlers(app: FastAPI) -> None:
     async def _piano_error(_: Request, exc: PianoError) -> JSONResponse:
         return error_response(from_piano_error(exc))
 
-    from service.batcher import BatcherClosedError, QueueFullError
-    from service.store import StoreFullError
+    from service.runtime.batcher import BatcherClosedError, QueueFullError
+    from service.storage.store import StoreFullError
 
     @app.exception_handler(StoreFullError)
     async def _store_full(_: Request, exc: StoreFullError) -> JSONResponse:

@@ -1,6 +1,6 @@
 """Size and time limits on request bodies other than uploads (JSON for /v1/layer, anything sent elsewhere).
 
-Uploads (``POST /v1/mri``, ``POST /v1/rgb``) are read by :mod:`service.uploads`, which enforces its own
+Uploads (``POST /v1/mri``, ``POST /v1/rgb``) are read by :mod:`service.storage.uploads`, which enforces its own
 limits while streaming. Every other body passes through this middleware: at most ``max_json_bytes``, each
 chunk within ``upload_idle_timeout_s`` and the whole body within ``upload_timeout_s``, so a client can neither
 make the service buffer an endless JSON body nor hold a request open by trickling one.

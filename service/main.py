@@ -18,13 +18,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", help="bind address (default: PIANO_SERVE_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, help="port (default: PIANO_SERVE_PORT or 8000)")
     parser.add_argument("--log-level", help="debug, info, warning, error (default: PIANO_SERVE_LOG_LEVEL or info)")
-    parser.add_argument("--ray", action="store_true", help="run on Ray Serve (service.ray_app; needs the scale extra)")
+    parser.add_argument(
+        "--ray", action="store_true", help="run on Ray Serve (service.scale.ray_app; needs the scale extra)"
+    )
     parser.add_argument("--ray-config", help="Serve config file for --ray (default: deploy/ray/serve_config.yaml)")
     parser.add_argument("--ray-address", help="for --ray: a running cluster (auto, HOST:PORT); default: start one")
     args = parser.parse_args(argv)
     if args.ray:
         try:
-            from service.ray_app import serve_main
+            from service.scale.ray_app import serve_main
         except ImportError as exc:
             parser.error(f"--ray needs the scale extra (pip install 'piano-serve[scale]'): {exc}")
         return serve_main(args.ray_config, host=args.host, port=args.port, address=args.ray_address)

@@ -72,7 +72,7 @@ class Metrics:
         self.route_workers = Gauge("piano_route_workers", "worker processes alive", ["route"], registry=r)
 
     def batch_observer(self, model: str) -> Callable[[int, int, float], None]:
-        """A callback for :class:`service.batcher.DynamicBatcher`'s ``on_batch``."""
+        """A callback for :class:`service.runtime.batcher.DynamicBatcher`'s ``on_batch``."""
         size, requests, seconds = (
             self.batch_size.labels(model),
             self.batch_requests.labels(model),

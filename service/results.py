@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from piano.model import PianoModel
-from piano.result import HandResult
+from piano.result import HandResult, hand_record
 
 log = logging.getLogger("piano_serve")
 
@@ -122,41 +122,6 @@ def measurements_of(model: PianoModel, hand: HandResult) -> dict[str, Any] | Non
     return measure(model, hand.theta, hand.beta)
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray) and value.size <= 256:
-        return value.tolist()
-    raise TypeError(type(value).__name__)
-
-
-def _json_extras(extras: dict[str, Any]) -> dict[str, Any]:
-    """Small, JSON-friendly pipeline extras (keypoints, logits); large arrays (label volumes) are left out."""
-    out: dict[str, Any] = {}
-    for key, value in extras.items():
-        if key.startswith("_"):
-            continue
-        if isinstance(value, np.ndarray):
-            if value.size <= 256 and value.dtype.kind in "biuf":
-                out[key] = value.tolist()
-        elif isinstance(value, bool | int | float | str) or value is None:
-            out[key] = float(value) if isinstance(value, np.floating) else value
-        elif isinstance(value, np.generic):
-            out[key] = value.item()
-        elif isinstance(value, dict) and not key.startswith("_"):
-            try:
-                out[key] = json.loads(json.dumps(value, default=_plain))
-            except (TypeError, ValueError):
-                continue
-        elif isinstance(value, list | tuple) and len(value) <= 256:
-            try:
-                json.dumps(value)
-            except TypeError:
-                continue
-            out[key] = list(value)
-    return out
-
-
 def hand_json(
     model: PianoModel,
     hand: HandResult,
@@ -167,32 +132,9 @@ def hand_json(
     has_labels: bool,
     measurements: dict[str, Any] | None,
 ) -> dict[str, Any]:
-    """One entry of ``hands`` in the response (schema :class:`service.schemas.Hand`)."""
-    joints = np.asarray(hand.joints, dtype=np.float64)
-    names = model.joint_names
-    doc: dict[str, Any] = {
-        "side": hand.side,
-        "confidence": float(np.clip(hand.confidence, 0.0, 1.0)),
-        "beta": np.asarray(hand.beta, dtype=np.float64).tolist(),
-        "theta": np.asarray(hand.theta, dtype=np.float64).reshape(-1, 3).tolist(),
-        "translation_mm": np.asarray(hand.translation_mm, dtype=np.float64).tolist(),
-        "joints": [
-            {
-                "name": names[j],
-                "parent": names[int(model.parents[j])] if model.parents[j] >= 0 else None,
-                "position_mm": joints[j].tolist(),
-            }
-            for j in range(len(names))
-        ],
-        "measurements": measurements,
-        "frame": hand.frame,
-        "mirror": np.asarray(hand.mirror, dtype=np.float64).tolist(),
-        **hand_urls(result_id, index, kind, has_labels),
-    }
-    extras = _json_extras(hand.extras)
-    if extras:
-        doc["extras"] = extras
-    return doc
+    """One entry of ``hands`` in the response (schema :class:`service.schemas.Hand`): the hand's document
+    (:func:`piano.result.hand_record`, as ``piano mri`` / ``piano rgb`` write it) and its files' URLs."""
+    return hand_record(hand, model, measurements) | hand_urls(result_id, index, kind, has_labels)
 
 
 def hand_npz(hand: HandResult) -> bytes:

@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 Vec3 = list[float]
 
-# Parameter ranges the layer accepts (beyond them no hand is plausible; see service.layer.check_params).
+# Parameter ranges the layer accepts (beyond them no hand is plausible; see service.runtime.layer.check_params).
 MAX_BETA = 1e4
 MAX_TRANSLATION_MM = 1e6
 MAX_ANGLE_RAD = 12.566  # 4 pi
@@ -62,7 +62,9 @@ class Hand(BaseModel):
     )
     overlay_url: str | None = Field(None, description="photo: the bones drawn over the photo (PNG)")
     extras: dict[str, Any] | None = Field(
-        None, description="pipeline details: photo keypoints (px), camera, fit errors; MRI side logit, crop"
+        None,
+        description="how the hand was found and how sure the pipeline is (piano.result.Diagnostics): photo "
+        "keypoints (px), camera, fit errors; MRI refinement, side source, fingers_uncertain, joint_sigma_mm",
     )
 
 

@@ -18,17 +18,17 @@ from typing import Any
 
 from piano.errors import PianoError
 from piano.model import PianoModel
-from service.batcher import DynamicBatcher
 from service.config import Settings
 from service.errors import ServiceError, as_service_error, model_unavailable
-from service.layer import load_layer
-from service.memory import MemoryBudget
 from service.metrics import Metrics
-from service.pipelines import Pipelines
 from service.results import result_url
 from service.runtime.admission import RouteAdmission
-from service.store import LocalDiskStore, ResultStore
-from service.uploads import sweep_orphan_uploads
+from service.runtime.batcher import DynamicBatcher
+from service.runtime.layer import load_layer
+from service.runtime.memory import MemoryBudget
+from service.runtime.pipelines import Pipelines
+from service.storage.store import LocalDiskStore, ResultStore
+from service.storage.uploads import sweep_orphan_uploads
 
 log = logging.getLogger("piano_serve")
 
@@ -67,7 +67,7 @@ class Job:
 def open_store(settings: Settings) -> ResultStore:
     """The configured result store: local disk (the embedded default) or an S3-compatible bucket."""
     if settings.store_backend == "s3":
-        from service.store_s3 import S3Store  # boto3 is needed only when an S3 store is configured
+        from service.storage.s3 import S3Store  # boto3 is needed only when an S3 store is configured
 
         return S3Store.from_settings(settings)
     return LocalDiskStore(settings.store_dir, ttl_s=settings.store_ttl_s, max_bytes=settings.store_max_bytes)
@@ -209,14 +209,15 @@ class ServiceState:
             raise model_unavailable(self.load_errors[route])
 
     def run_pipeline(self, route: str, job: Job, args: tuple, name: str | None = None) -> Future:
-        """Start the job ``name`` (:data:`service.jobs.PIPELINE_JOBS`; default: the route's own) on ``args`` (the
-        input file's path first) where ``route``'s pipeline runs; a future of its :class:`service.jobs.Outcome`.
+        """Start the job ``name`` (:data:`service.runtime.jobs.PIPELINE_JOBS`; default: the route's own) on ``args``
+        (the input file's path first) where ``route``'s pipeline runs; a future of its
+        :class:`service.runtime.jobs.Outcome`.
         Process mode: in one of the route's workers; thread mode: in the job thread pool."""
         name = name or route
         pool = self.pools.get(route)
         if pool is not None:
             return pool.submit(job.id, (name, *args), job.update)
-        from service.jobs import PIPELINE_JOBS
+        from service.runtime.jobs import PIPELINE_JOBS
 
         assert self.job_pool is not None, "start() first"
         return self.job_pool.submit(PIPELINE_JOBS[name], self, job.id, *args, job.update)

@@ -13,7 +13,7 @@ USER root
 # The pins are those of pyproject.toml's `scale` extra: keep them in step.
 RUN apt-get update && apt-get install -y --no-install-recommends wget && rm -rf /var/lib/apt/lists/* \
  && pip install "ray[serve]==2.61.0" "boto3==1.44.23" \
- && python -c "import service.ray_app, sys; sys.exit('torch' in sys.modules)"
+ && python -c "import service.scale.ray_app, sys; sys.exit('torch' in sys.modules)"
 # The Serve config travels with the image for `piano-serve --ray --ray-config /app/deploy/ray/serve_config.yaml`.
 COPY deploy/ray/serve_config.yaml /app/deploy/ray/serve_config.yaml
 # Results must be shared between replicas: S3 by default here (bucket and endpoint come from the deployment).

@@ -22,7 +22,7 @@ spec:
     applications:
       - name: piano
         route_prefix: /
-        import_path: service.ray_app:build
+        import_path: service.scale.ray_app:build
         runtime_env:
           env_vars:
             OMP_NUM_THREADS: "1"

@@ -1,4 +1,4 @@
-# piano-serve on Ray Serve (CPU-only). Application builder: service.ray_app:build.
+# piano-serve on Ray Serve (CPU-only). Application builder: service.scale.ray_app:build.
 #
 #   piano-serve --ray                                   # local Ray instance, this file, http://127.0.0.1:8000
 #   piano-serve --ray --ray-address auto --host 0.0.0.0 # on a node of a running cluster
@@ -19,7 +19,7 @@ http_options:
 applications:
   - name: piano
     route_prefix: /
-    import_path: service.ray_app:build
+    import_path: service.scale.ray_app:build
     runtime_env:
       env_vars:
         OMP_NUM_THREADS: "1"       # one onnxruntime/numpy thread per replica: scale with replicas, not threads

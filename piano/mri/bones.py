@@ -41,7 +41,7 @@ from piano.fitting import FitResult, Fitter, ParamDerivative, ParamResidual
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import N_BONES, PianoModel
-from piano.result import HandResult
+from piano.result import Artifacts, Diagnostics, HandResult
 from piano.rotations import axis_angle_to_matrix
 
 SPACING_MM = 2.0
@@ -621,7 +621,8 @@ def binned_sigma(surface_mm: np.ndarray, edges_mm: tuple[float, ...], sigma_mm: 
     return np.repeat(np.asarray(sigma_mm, np.float64)[bins][:, None], 3, axis=1)
 
 
-def world_result(fit: FitResult, mirrored: bool, confidence: float, extras: dict) -> HandResult:
+def world_result(fit: FitResult, mirrored: bool, confidence: float, extras: Diagnostics,
+                 artifacts: Artifacts | None = None) -> HandResult:  # fmt: skip
     """A layer-frame fit as the :class:`HandResult` of an MRI scan: joints and vertices in world RAS mm, a left
     hand (``mirrored``) with x negated and its ``mirror``."""
     sign = layer_sign(mirrored)
@@ -636,4 +637,5 @@ def world_result(fit: FitResult, mirrored: bool, confidence: float, extras: dict
         frame="world_ras_mm",
         mirror=np.diag([-1.0, 1.0, 1.0, 1.0]) if mirrored else np.eye(4),
         extras=extras,
+        artifacts=artifacts if artifacts is not None else {},
     )

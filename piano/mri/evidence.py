@@ -44,7 +44,7 @@ from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri.bones import BoneFit, BoneFitResult, BoneMap, binned_sigma, joint_surface_mm, world_result
 from piano.mri.geometry import MIN_VISIBLE_SHARE, CentroidFit, bone_centroids, hand_map, identify, region_grid
 from piano.mri.pipeline import encoder_resolution, find_hand, label_volume, load_bonenet, map_image, write_files
-from piano.result import HandResult, result_record
+from piano.result import HandResult, result_to_json
 from piano.runtime import Infer, OnnxModel
 
 __all__ = ["MriFitters", "MriLimits", "MriModels", "bone_map", "label_volume", "load_models", "predict"]
@@ -265,18 +265,6 @@ def load_network(path: str | Path, *, intra_threads: int = 0, verify: bool = Tru
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
     return load_bonenet(path, intra_threads=intra_threads, verify=verify)
-
-
-RESULT_EXTRAS = (
-    "refinement", "side_source", "bone_surface_mm", "finger_surface_mm", "fingers_uncertain", "joint_sigma_mm",
-    "labels_source",
-)  # fmt: skip
-
-
-def result_to_json(result: HandResult, model: PianoModel) -> dict:
-    """A JSON-ready dict of one MRI result (mm, world RAS; arrays as nested lists): :func:`piano.result.result_record`'s
-    fields plus how the estimate was made and how sure it is (:data:`RESULT_EXTRAS`, see :func:`predict`)."""
-    return result_record(result, model, RESULT_EXTRAS)
 
 
 def process_file(

@@ -60,7 +60,7 @@ from piano.mri.bones import (
 )  # fmt: skip
 from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri.geometry import principal_axes_of
-from piano.result import HandResult, result_record
+from piano.result import Diagnostics, HandResult, result_to_json
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel, check_manifest
 
@@ -454,7 +454,7 @@ def predict(
         bone_fit = bone_fit or BoneFit(model, fitter)
         bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer, trust)
-        kept_bones = bones
+        kept_bones: BoneMap | None = bones
         if est.surface_mm > trust.side_check_surface_mm and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
@@ -466,7 +466,8 @@ def predict(
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred, trust) >= trust.min_confidence
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source, kept_bones = alt, "bone_fit", bones
-        est = dataclasses.replace(est, bone_quality={**est.bone_quality, "_bone_map": kept_bones})
+    else:
+        kept_bones = None
     pred = est.pred
     return [
         HandResult(
@@ -488,6 +489,7 @@ def predict(
                 "joint_sigma_mm": np.full((N_JOINTS, 3), trust.encoder_joint_sigma_mm),  # replaced by a bone fit's
                 **est.bone_quality,
             },
+            artifacts={"bone_map": kept_bones} if kept_bones is not None else {},
         )
     ]
 
@@ -504,7 +506,7 @@ class _Estimate:
     trans: np.ndarray
     out: PianoOutput  # the layer's output for (theta, beta, trans)
     refinement: str = "joints"
-    bone_quality: dict = dataclasses.field(default_factory=dict)
+    bone_quality: Diagnostics = dataclasses.field(default_factory=lambda: Diagnostics())
 
     @property
     def surface_mm(self) -> float:
@@ -546,8 +548,8 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     trusted (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
     fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
     trusted = fitted.surface_mm <= trust.bone_surface_max_mm
-    quality: dict[str, Any] = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage}
-    quality |= finger_quality(fitted, trusted, trust)
+    quality: Diagnostics = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage,
+                            **finger_quality(fitted, trusted, trust)}  # fmt: skip
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
     quality["joint_sigma_mm"] = trust.joint_sigma(bone_fit.model, fitted)
@@ -580,7 +582,7 @@ JOINT_SIGMA_MM = (2.05, 3.84, 9.13, 13.3)
 ENCODER_JOINT_SIGMA_MM = 20.92
 
 
-def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None = None) -> dict:
+def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None = None) -> Diagnostics:
     """``finger_surface_mm`` (finger name -> mean mm of its visible bones from the mask's boundaries, ``None``
     outside the field of view) and ``fingers_uncertain``: the fingers a reader should not rely on. Those
     outside the field of view, those above :attr:`MriTrust.finger_surface_trust_mm`, and all five when the fit as a
@@ -617,7 +619,7 @@ def refit(
     bone_fit: BoneFit | None = None,
     trust: MriTrust | None = None,
 ) -> HandResult:
-    """``result`` fitted again to the bone map it was refined on (``extras["_bone_map"]`` of :func:`predict`,
+    """``result`` fitted again to the bone map it was refined on (``artifacts["bone_map"]`` of :func:`predict`,
     kept by the service) with a person's corrections: ``joints`` (joint index -> where it is, world RAS mm)
     held with :data:`piano.mri.bones.JOINT_TARGET_WEIGHT`, and for each of ``reject_fingers`` the bone voxels
     within :data:`REJECT_RADIUS_MM` of that finger's bones set aside, then the finger searched for again.
@@ -649,8 +651,8 @@ def refit(
             "bone_coverage": fitted.coverage,
             **finger_quality(fitted, True, trust),
             "joint_sigma_mm": trust.joint_sigma(model, fitted),
-            "_bone_map": bones,
         },
+        {"bone_map": bones},
     )
 
 
@@ -859,20 +861,6 @@ def _load_checked(
                 "views (see piano.mri.pipeline.canonical_crop): train it again with model_export.mri"
             )
     return OnnxModel(path, intra_threads=intra_threads)
-
-
-def result_to_json(result: HandResult, model: PianoModel) -> dict:
-    """A JSON-ready dict of one MRI result (mm, world RAS; arrays as nested lists).
-
-    Besides :func:`piano.result.result_record`'s fields: how the estimate was made, ``refinement`` ("bones":
-    fitted to the bone net's mask, or "joints": the encoder's), the side's source (``side_source``: encoder /
-    bone_fit / request) and how far the fitted bones lie from the mask (``bone_surface_mm``, when fitted), per
-    finger too, with the fingers not to rely on (``finger_surface_mm``, ``fingers_uncertain``: :func:`finger_quality`),
-    and each joint's standard deviation per world axis (``joint_sigma_mm [25, 3]``, mm).
-    """
-    extras = ("refinement", "side_source", "bone_surface_mm", "finger_surface_mm", "fingers_uncertain",
-              "joint_sigma_mm")  # fmt: skip
-    return result_record(result, model, extras)
 
 
 def process_file(

@@ -34,7 +34,7 @@ from piano.anatomy import SHAPE_LIMIT, limit_excess, theta_to_angles
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import FitResult, Fitter, Priors
 from piano.model import FINGER_NAMES, PianoModel
-from piano.result import HandResult, result_record
+from piano.result import Diagnostics, HandResult, result_to_json
 from piano.rgb.camera import Camera, camera_for_image, exif_tags
 from piano.rgb.detect import HandKeypoints, detect_hands
 from piano.rgb.fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
@@ -180,7 +180,7 @@ def predict(
         max_hands: at most this many hands (best palm scores first).
         side: ``"auto"`` (the landmark model's handedness), or force ``"left"``/``"right"`` for every hand.
         refine_roi: a second landmark pass on crops centred on the first pass's keypoints.
-        render: compute the label image and overlay (``extras["label_image"]``, ``extras["overlay"]``).
+        render: compute the label image and overlay (``artifacts["label_image"]``, ``artifacts["overlay"]``).
 
     Returns:
         One :class:`HandResult` per hand, ``frame="camera_mm"``, best palm score first. ``extras``:
@@ -191,11 +191,11 @@ def predict(
         :func:`piano.rgb.fit.joint_sigma_mm`; depth dominates), ``reprojection_error_px`` (mean),
         ``reprojection_error_px_at_256`` (scaled to a 256 px hand box), ``hand_box_px``, ``right_score``,
         ``palm_score``, ``camera`` (fx, fy, cx, cy, width, height, focal_source), ``anatomy``
-        (largest joint-limit excess in degrees, largest ``|beta| / beta_sigma``), ``fit_iterations`` and, with
-        ``render``: ``label_image [H, W] uint8`` (bone id + 1, 0 background), ``inverse_depth_image [H, W]
-        float32`` (1 / depth in mm of the drawn bone surface, 0 elsewhere; :func:`label_image` uses it to
-        combine hands) and ``overlay [H, W, 3] uint8`` (this hand's bones over the photo; :func:`draw_overlay`
-        draws all hands at once).
+        (largest joint-limit excess in degrees, largest ``|beta| / beta_sigma``), ``fit_iterations``
+        (:class:`piano.result.Diagnostics`); ``artifacts``, with ``render``: ``label_image [H, W] uint8`` (bone
+        id + 1, 0 background), ``inverse_depth_image [H, W] float32`` (1 / depth in mm of the drawn bone
+        surface, 0 elsewhere; :func:`label_image` uses it to combine hands) and ``overlay [H, W, 3] uint8``
+        (this hand's bones over the photo; :func:`draw_overlay` draws all hands at once).
 
     Raises:
         NoHandFoundError: ``no_hand_detected`` when the detector finds no hand.
@@ -255,7 +255,7 @@ def _hand_result(
     box = evidence.box
     excess = limit_excess(theta_to_angles(ctx.fitter.frames, fit.theta), ctx.fitter.limits)
     height, width = image.shape[:2]
-    extras: dict[str, Any] = {
+    extras: Diagnostics = {
         "keypoints_2d_px": evidence.keypoints_px,
         "fitted_keypoints_2d_px": camera.project(kmap(joints)),
         "joints_2d_px": camera.project(joints),
@@ -297,9 +297,9 @@ def _hand_result(
     if render:
         # the mirrored mesh of a left hand has its winding reversed
         labels, depth = rasterize(vertices, model.faces, ctx.face_values, camera, cull=-1 if hand_side == "left" else 1)
-        extras["label_image"] = labels
-        extras["inverse_depth_image"] = depth
-        extras["overlay"] = draw_overlay(image, [result], model, ctx, labels=labels)
+        result.artifacts["label_image"] = labels
+        result.artifacts["inverse_depth_image"] = depth
+        result.artifacts["overlay"] = draw_overlay(image, [result], model, ctx, labels=labels)
     return result
 
 
@@ -374,8 +374,8 @@ def label_image(results: list[HandResult], model: PianoModel, camera: Camera | N
     """One label image for all hands of a photo (nearest bone per pixel across hands), ``[H, W]`` uint8."""
     layers = []
     for r in results:
-        if "inverse_depth_image" in r.extras:
-            layers.append((r.extras["label_image"], r.extras["inverse_depth_image"]))
+        if "inverse_depth_image" in r.artifacts:
+            layers.append((r.artifacts["label_image"], r.artifacts["inverse_depth_image"]))
         else:
             cam = camera or _camera_of(r)
             values = (model.vertex_bone[model.faces[:, 0]] + 1).astype(np.uint8)
@@ -403,20 +403,6 @@ def draw_overlay(
     skeletons = [(r.extras["joints_2d_px"], ctx.bone_edges) for r in results]
     points = [r.extras["keypoints_2d_px"] for r in results]
     return overlay(image, labels, model.bone_colours, skeletons=skeletons, points=points)
-
-
-# what a photo result's JSON carries besides result_record's fields (see predict for their meaning)
-JSON_EXTRAS = (
-    "keypoints_2d_px", "fitted_keypoints_2d_px", "joints_2d_px", "world_keypoints_mm", "joint_sigma_mm",
-    "reprojection_error_px",
-    "reprojection_error_px_at_256", "hand_box_px", "camera", "anatomy",
-)  # fmt: skip
-
-
-def result_to_json(result: HandResult, model: PianoModel) -> dict:
-    """A JSON-ready dict of one photo result: :func:`piano.result.result_record` (``camera_mm``) plus the 2D
-    keypoints (MediaPipe order), the PIANO joints projected, the reprojection error, camera and anatomy checks."""
-    return result_record(result, model, JSON_EXTRAS)
 
 
 def read_photo(path: str | Path) -> tuple[np.ndarray, dict[int, Any]]:

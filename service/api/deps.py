@@ -10,8 +10,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service import jobs
 from service.errors import ServiceError
+from service.runtime import jobs
 from service.schemas import ErrorBody
 from service.state import ServiceState
 

@@ -9,17 +9,18 @@ from typing import Annotated, Any
 from fastapi import Body, Query, Request
 from fastapi.responses import Response
 
-from service import jobs, results
+from service import results
 from service.api.deps import ERRORS, MULTIPART_BODY, get_state, v1_router
 from service.api.results import not_found, result_doc, stored_artifact
 from service.api.running import admit_upload, run_job, run_pipeline, side_of
-from service.batcher import QueueFullError
 from service.errors import ServiceError
-from service.layer import layer_inputs
+from service.runtime import jobs
+from service.runtime.batcher import QueueFullError
+from service.runtime.layer import layer_inputs
 from service.schemas import JobStatus, LayerBatch, LayerRequest, RefitRequest, ResultDoc
 from service.state import Job, ServiceState
-from service.store import valid_id
-from service.uploads import spool_bytes
+from service.storage.store import valid_id
+from service.storage.uploads import spool_bytes
 
 router = v1_router()
 

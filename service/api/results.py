@@ -19,7 +19,7 @@ from service.api.deps import ERRORS, get_state, v1_router
 from service.errors import ServiceError
 from service.schemas import JobStatus, ResultDoc
 from service.state import ServiceState
-from service.store import StoreFullError, valid_id
+from service.storage.store import StoreFullError, valid_id
 
 router = v1_router()
 

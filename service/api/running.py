@@ -10,12 +10,13 @@ from collections.abc import Awaitable, Callable
 from fastapi import Request
 from fastapi.responses import JSONResponse, Response
 
-from service import jobs, results
+from service import results
 from service.errors import ServiceError, as_service_error, error_body
+from service.runtime import jobs
 from service.runtime.admission import Ticket
 from service.state import Job, ServiceState
-from service.store import JOB_MARKER, new_result_id
-from service.uploads import Upload, receive_upload
+from service.storage.store import JOB_MARKER, new_result_id
+from service.storage.uploads import Upload, receive_upload
 
 log = logging.getLogger("piano_serve")
 

@@ -2,9 +2,9 @@
 
 Started by :class:`service.runtime.workers.WorkerPool` (``spawn``: a fresh interpreter, no state shared with
 the API process). It gets jobs as ``(result_id, (job name, *args))`` over its pipe (the job one of
-:data:`service.jobs.PIPELINE_JOBS`: the route's own, or its refit), where ``args`` name the input by file path
+:data:`service.runtime.jobs.PIPELINE_JOBS`: the route's own, or its refit), where ``args`` name the input by file path
 (uploads are on disk already; a scan is never pickled), and answers ``progress``, then ``done`` with the
-:class:`service.jobs.Outcome` or ``failed`` with the HTTP error, mapped here by the one mapping
+:class:`service.runtime.jobs.Outcome` or ``failed`` with the HTTP error, mapped here by the one mapping
 (:func:`service.errors.as_service_error`). Its own onnxruntime sessions sit behind its own dynamic batchers.
 It exits when the pipe closes (the API process went away) or on a ``None`` message.
 """
@@ -22,11 +22,11 @@ from typing import Any
 
 from piano.errors import PianoError
 from piano.model import PianoModel
-from service.batcher import DynamicBatcher
 from service.config import Settings
 from service.errors import as_service_error, model_unavailable
-from service.memory import MemoryBudget
-from service.pipelines import Pipelines
+from service.runtime.batcher import DynamicBatcher
+from service.runtime.memory import MemoryBudget
+from service.runtime.pipelines import Pipelines
 
 log = logging.getLogger("piano_serve")
 
@@ -34,7 +34,7 @@ _PR_SET_PDEATHSIG, _PR_SET_NAME = 1, 15
 
 
 class WorkerContext:
-    """What :mod:`service.jobs` needs to run a job here: the settings, the PIANO model and the pipelines."""
+    """What :mod:`service.runtime.jobs` needs to run a job here: the settings, the PIANO model and the pipelines."""
 
     def __init__(self, settings: Settings, route: str) -> None:
         self.settings = settings
@@ -90,8 +90,8 @@ def worker_main(conn: Connection, settings: Settings, route: str, name: str) -> 
     logging.basicConfig(
         level=settings.log_level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    from service.jobs import PIPELINE_JOBS
     from service.log_privacy import keep_identifiers_out_of_logs
+    from service.runtime.jobs import PIPELINE_JOBS
 
     keep_identifiers_out_of_logs(logging.getLogger().level)  # this process decodes and writes the DICOM
 

@@ -104,7 +104,7 @@ class WorkerPool:
         return sum(1 for w in self._workers if w is not None and w.process.is_alive())
 
     def submit(self, result_id: str, args: tuple, progress: Progress) -> Future:
-        """Queue a job; the future resolves to its :class:`service.jobs.Outcome` or fails with its error."""
+        """Queue a job; the future resolves to its :class:`service.runtime.jobs.Outcome` or fails with its error."""
         task = _Task(result_id, args, progress)
         if self._closed:
             task.future.set_exception(ServiceError(503, "shutting_down", "the service is shutting down"))

@@ -159,7 +159,7 @@ def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
     """Headers that pass the voxel and size limits (512^3 int16 and float64 in under 1 MiB): the file is too small
     for the data it announces at the ratio limit, so it is refused from its header, before it takes any memory from
     the budget; a stream that lies about its length is stopped by the ratio after a few MiB of output."""
-    from service.memory import MemoryBudget
+    from service.runtime.memory import MemoryBudget
 
     settings = default_limits(tmp_path)
     budget = MemoryBudget(settings.memory_budget_bytes, settings.retry_after_s)
@@ -178,7 +178,7 @@ def test_gzip_bombs_within_the_size_limits_stop_early(tmp_path):
 
 def test_memory_estimate_over_the_budget(tmp_path):
     """A 256x256x64 int16 volume of noise (not a bomb) needs about 106 MiB: refused by a 96 MiB budget."""
-    from service.memory import MemoryBudget
+    from service.runtime.memory import MemoryBudget
 
     settings = default_limits(tmp_path)
     budget = MemoryBudget(96 * MiB, retry_after_s=1)
@@ -196,7 +196,7 @@ def test_zip_of_many_small_bomb_entries(tmp_path):
 
 
 def test_memory_budget_admits_what_fits_beside_running_jobs():
-    from service.memory import MemoryBudget, volume_job_bytes
+    from service.runtime.memory import MemoryBudget, volume_job_bytes
 
     budget = MemoryBudget(1024 * MiB, retry_after_s=3)
     need = volume_job_bytes(256 * 256 * 200, 2)  # a 256x256x200 int16 volume

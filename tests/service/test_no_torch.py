@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 PROGRAM = """
 import sys
-import service.app, service.main, service.jobs, service.pipelines, service.decode, service.preview
+import service.app, service.main, service.runtime.jobs, service.runtime.pipelines, service.decode, service.preview
 app = service.app.create_app(service.config.Settings(store_dir=sys.argv[1], _env_file=None))
 from fastapi.testclient import TestClient
 with TestClient(app) as client:

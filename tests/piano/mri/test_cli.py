@@ -12,6 +12,7 @@ from nibabel.testing import data_path
 
 from piano.mri import cli as mri_cli
 from piano.mri import pipeline as mri
+from piano.result import joints_by_name
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -62,7 +63,9 @@ def test_a_dicom_series_zip_gives_the_hand_its_nifti_gives(tmp_path: Path, model
     out = tmp_path / "out"
     nifti, dicom = (json.loads((out / f"{s}.json").read_text())["hands"][0] for s in ("hand", "hand_dicom"))
     assert dicom["side"] == nifti["side"]
-    np.testing.assert_allclose(list(dicom["joints"].values()), list(nifti["joints"].values()), atol=0.05)  # mm
+    np.testing.assert_allclose(
+        list(joints_by_name(dicom).values()), list(joints_by_name(nifti).values()), atol=0.05
+    )  # mm
     a, b = nib.load(out / "hand_labels.nii.gz"), nib.load(out / "hand_dicom_labels.nii.gz")
     np.testing.assert_allclose(a.affine, b.affine, atol=1e-4)
     assert (np.asarray(a.dataobj) == np.asarray(b.dataobj)).mean() > 0.999

@@ -29,6 +29,7 @@ from piano.mri.geometry import (
     canonical_view,
     principal_frame,
 )
+from piano.result import joints_by_name
 
 from .test_pipeline import _phantom as _scan
 
@@ -121,7 +122,7 @@ def test_oracle_networks_recover_the_hand_and_its_side(model, demo_poses, side: 
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)
     np.testing.assert_allclose(result.mirror[0, 0], -1.0 if side == "left" else 1.0)
-    record = evidence.result_to_json(result, model)
+    record = evidence.result_to_json(result, model)["extras"]
     assert list(record["finger_surface_mm"]) == ["thumb", "index", "middle", "ring", "little"]
     assert np.asarray(record["joint_sigma_mm"]).shape == (25, 3)
 
@@ -206,8 +207,8 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path, mo
     written = json.loads((tmp_path / "out" / "scan.json").read_text())
     (hand,) = written["hands"]
     assert hand["side"] == "left" and hand["frame"] == "world_ras_mm"
-    assert hand["refinement"] == "bones" and hand["labels_source"] == "piano_fit"
-    assert np.linalg.norm(np.array(hand["joints"]["dis2_end"]) - joints[9]) < 6.0
+    assert hand["extras"]["refinement"] == "bones" and hand["extras"]["labels_source"] == "piano_fit"
+    assert np.linalg.norm(np.array(joints_by_name(hand)["dis2_end"]) - joints[9]) < 6.0
     assert (tmp_path / "out" / "scan.glb").read_bytes()[:4] == b"glTF"
     labels = Volume.from_nifti(tmp_path / "out" / "scan_labels.nii.gz")
     np.testing.assert_allclose(labels.affine, volume.affine, atol=1e-4)

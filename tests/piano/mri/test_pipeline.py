@@ -17,6 +17,7 @@ from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.mri import pipeline as mri
+from piano.result import joints_by_name
 from piano.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 MX = np.array([-1.0, 1.0, 1.0])
@@ -265,8 +266,8 @@ def test_process_file_writes_json_glb_and_labels(model, demo_poses, tmp_path) ->
     written = json.loads((tmp_path / "out" / "scan.json").read_text())
     (hand,) = written["hands"]
     assert hand["side"] == "left" and hand["frame"] == "world_ras_mm"
-    assert hand["refinement"] == "joints" and hand["side_source"] == "encoder"  # no bone net here
-    np.testing.assert_allclose(hand["joints"]["dis2_end"], joints[9], atol=1e-2)
+    assert hand["extras"]["refinement"] == "joints" and hand["extras"]["side_source"] == "encoder"  # no bone net here
+    np.testing.assert_allclose(joints_by_name(hand)["dis2_end"], joints[9], atol=1e-2)
     assert (tmp_path / "out" / "scan.glb").read_bytes()[:4] == b"glTF"
     labels = Volume.from_nifti(tmp_path / "out" / "scan_labels.nii.gz")
     np.testing.assert_allclose(labels.affine, volume.affine, atol=1e-4)
@@ -376,7 +377,7 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert result.extras["bone_surface_mm"] < 1.5
     # Every finger sits on its bones: none is reported uncertain; the JSON says so per finger.
     assert result.extras["fingers_uncertain"] == []
-    record = mri.result_to_json(result, model)
+    record = mri.result_to_json(result, model)["extras"]
     assert list(record["finger_surface_mm"]) == ["thumb", "index", "middle", "ring", "little"]
     assert max(record["finger_surface_mm"].values()) < mri.FINGER_SURFACE_TRUST_MM
     assert record["fingers_uncertain"] == []
@@ -387,13 +388,13 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     # A person drags the index fingertip 8 mm: the refit on the same bone map holds it there, the rest stays.
     tip = model.joint_names.index("dis2_end")
     target = result.joints[tip] + np.array([0.0, 6.0, -5.0])
-    again = mri.refit(result.extras["_bone_map"], result, model, joints={tip: target})
+    again = mri.refit(result.artifacts["bone_map"], result, model, joints={tip: target})
     assert np.linalg.norm(again.joints[tip] - target) < 2.0
     thumb = [j for j in range(25) if model.finger_of_joint(j) == 1]
     assert np.abs(again.joints[thumb] - result.joints[thumb]).max() < 2.0
     assert again.side == result.side and again.extras["refinement"] == "bones"
     with pytest.raises(InvalidInputError, match="unknown finger"):
-        mri.refit(result.extras["_bone_map"], result, model, reject_fingers=("toe",))
+        mri.refit(result.artifacts["bone_map"], result, model, reject_fingers=("toe",))
     # Limits are passed, never patched: a stricter trust limit keeps the encoder's estimate.
     centres.clear()
     encoder.calls = 0

@@ -13,6 +13,7 @@ import trimesh
 from PIL import Image, ImageOps
 
 from piano import cli
+from piano.result import joints_by_name
 from piano.rgb import cli as rgb_cli
 from piano.rgb import pipeline as rgb
 
@@ -78,16 +79,16 @@ def test_hand_files(results, model) -> None:
     assert Image.open(out / "photo1_overlay.png").size == (width, height)
     for k, hand in enumerate(record["hands"]):
         assert hand["side"] == "right" and hand["frame"] == "camera_mm"
-        assert list(hand["joints"]) == list(model.joint_names)
-        kp = np.array(hand["keypoints_2d_px"])
-        assert kp.shape == (21, 2) and np.array(hand["joints_2d_px"]).shape == (25, 2)
-        assert hand["reprojection_error_px_at_256"] < 6.0
+        assert list(joints_by_name(hand)) == list(model.joint_names)
+        kp = np.array(hand["extras"]["keypoints_2d_px"])
+        assert kp.shape == (21, 2) and np.array(hand["extras"]["joints_2d_px"]).shape == (25, 2)
+        assert hand["extras"]["reprojection_error_px_at_256"] < 6.0
         # the hand's bones are drawn where its keypoints are
         (x0, y0), (x1, y1) = kp.min(0).astype(int), kp.max(0).astype(int)
         assert (labels[y0 : y1 + 1, x0 : x1 + 1] > 0).mean() > 0.05
         # its GLB holds the bones in camera space, in metres
         scene = trimesh.load(out / f"photo1_hand{k}.glb", force="scene", process=False)
-        joints_m = np.array(list(hand["joints"].values())) / 1000.0
+        joints_m = np.array(list(joints_by_name(hand).values())) / 1000.0
         assert np.allclose(scene.bounds.mean(axis=0), joints_m.mean(axis=0), atol=0.03)
 
 

@@ -63,7 +63,7 @@ def _check_hand(hand, image: np.ndarray, model) -> None:
     assert e["joint_sigma_mm"].shape == (25, 3) and np.all(e["joint_sigma_mm"] > 0)
     assert hand.joints.shape == (25, 3) and hand.vertices.shape == (3345, 3)
     assert np.all(hand.joints[:, 2] > 100.0)  # in front of the camera, at a plausible distance
-    labels = e["label_image"]
+    labels = hand.artifacts["label_image"]
     assert labels.shape == image.shape[:2] and labels.dtype == np.uint8
     drawn = labels > 0
     assert drawn.sum() > 200 and labels.max() <= 20
@@ -74,7 +74,8 @@ def _check_hand(hand, image: np.ndarray, model) -> None:
     ys, xs = np.nonzero(drawn)
     inside = (xs >= lo[0] - pad) & (xs <= hi[0] + pad) & (ys >= lo[1] - pad) & (ys <= hi[1] + pad)
     assert inside.mean() > 0.98
-    assert e["overlay"].shape == image.shape and e["overlay"].dtype == np.uint8
+    overlay = hand.artifacts["overlay"]
+    assert overlay.shape == image.shape and overlay.dtype == np.uint8
 
 
 def test_photo1_two_hands_fitted(photo1_hands, model):
@@ -147,7 +148,7 @@ def test_combined_label_image(photo1_hands, model):
     labels = rgb.label_image(hands, model)
     assert labels.shape == image.shape[:2]
     for hand in hands:  # every hand's pixels are labelled in the combined image (occlusion aside)
-        mine = hand.extras["label_image"] > 0
+        mine = hand.artifacts["label_image"] > 0
         assert (labels[mine] > 0).mean() > 0.99
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from piano.errors import InvalidInputError
-from service.batcher import BatcherClosedError, DynamicBatcher, QueueFullError
+from service.runtime.batcher import BatcherClosedError, DynamicBatcher, QueueFullError
 
 
 class RecordingModel:

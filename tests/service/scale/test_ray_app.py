@@ -1,4 +1,4 @@
-"""service.ray_app without a cluster: batching helpers, the handle-backed model, settings and the shipped config.
+"""service.scale.ray_app without a cluster: batching helpers, the handle-backed model, settings and the shipped config.
 
 The application across real Ray nodes is tests/service/test_ray_multinode.py.
 """
@@ -23,12 +23,12 @@ from ray.serve.exceptions import BackPressureError
 from ray.serve.schema import ServeDeploySchema
 
 from piano.errors import InvalidInputError
-from service import ray_app
-from service.batcher import QueueFullError
 from service.config import Settings
 from service.errors import ServiceError
+from service.runtime.batcher import QueueFullError
+from service.scale import ray_app
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def doubling(inputs):
@@ -180,7 +180,7 @@ def test_shipped_serve_config_is_valid_and_names_real_deployments():
     config = yaml.safe_load((ROOT / "deploy" / "ray" / "serve_config.yaml").read_text())
     schema = ServeDeploySchema.model_validate(config)
     (application,) = schema.applications
-    assert application.import_path == "service.ray_app:build"
+    assert application.import_path == "service.scale.ray_app:build"
     built = ray_app.build(application.args)
     names = {built._bound_deployment.name}
     names |= {h._bound_deployment.name for h in built._bound_deployment.init_args[1].values()}
@@ -189,11 +189,19 @@ def test_shipped_serve_config_is_valid_and_names_real_deployments():
     assert {"PianoIngress", "model_piano_layer"} <= configured
 
 
+def test_earlier_import_path_still_builds_the_application():
+    from ray.serve._private.utils import import_attr
+
+    # Serve configs written before the move name service.ray_app:build; they must keep deploying.
+    assert import_attr("service.ray_app.build") is ray_app.build
+    assert import_attr("service.scale.ray_app.build") is ray_app.build
+
+
 def test_job_progress_is_published_for_other_replicas(tmp_path):
     import json
 
     from service import results
-    from service.store import new_result_id
+    from service.storage.store import new_result_id
 
     settings = Settings(_env_file=None, store_dir=tmp_path / "results", tmp_dir=tmp_path / "tmp")
     state = ray_app.RayServiceState(settings, handles={}, paths={})
@@ -221,7 +229,7 @@ def test_importing_the_ray_app_does_not_import_torch():
     import subprocess
     import sys
 
-    program = "import sys, service.ray_app; print(sorted(m for m in sys.modules if m.split('.')[0] == 'torch'))"
+    program = "import sys, service.scale.ray_app; print(sorted(m for m in sys.modules if m.split('.')[0] == 'torch'))"
     out = subprocess.run([sys.executable, "-c", program], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"

@@ -60,7 +60,7 @@ def serve_config(head: RayNode, settings: dict) -> dict:
             {
                 "name": "piano",
                 "route_prefix": "/",
-                "import_path": "service.ray_app:build",
+                "import_path": "service.scale.ray_app:build",
                 "args": {"models": ["piano_layer"], "settings": settings},
                 "deployments": [
                     deployment("PianoIngress"),

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from service.errors import ServiceError
-from service.store import new_result_id
+from service.storage.store import new_result_id
 from tests.service.conftest import free_port, start_server
 
 if os.environ.get("CI"):  # in CI the scale extra and moto are installed: a missing one is a failure, not a skip
@@ -25,7 +25,7 @@ else:
     pytest.importorskip("boto3", reason="needs the scale extra (boto3)")
     pytest.importorskip("moto", reason="needs moto[server] (dev extra)")
 
-from service.store_s3 import MARKER, S3Store
+from service.storage.s3 import MARKER, S3Store
 from tests.service.moto_server import CREDENTIALS, moto_server, s3_settings_env
 
 

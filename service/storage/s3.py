@@ -1,6 +1,6 @@
 """An S3-compatible result store, shared by every replica and node of a scaled-out service.
 
-Same interface and names as :class:`service.store.LocalDiskStore`: a result is a set of blobs stored as objects
+Same interface and names as :class:`service.storage.store.LocalDiskStore`: a result is a set of blobs stored as objects
 ``{prefix}{id}/{name}``, plus a marker ``{prefix}{id}/.meta`` written by :meth:`S3Store.create` (blob names
 cannot start with a dot, so the marker never clashes). Any S3-compatible server works (AWS S3, MinIO, Ceph
 RGW, SeaweedFS, moto); a result posted through one node is fetched through any other.
@@ -15,7 +15,8 @@ Expiry, three ways, because object stores have no cheap "list with metadata":
 
 The size cap is enforced against the total listed by the last sweep plus what this process wrote since: other
 replicas' writes are counted at their next sweep, so across a cluster the cap holds to within one sweep period.
-Ids are made by the service (:func:`service.store.new_result_id`, 128 random bits); this module only checks them.
+Ids are made by the service (:func:`service.storage.store.new_result_id`, 128 random bits); this module only
+checks them.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from service.errors import ServiceError
-from service.store import FINAL_BLOBS, NAME_PATTERN, ResultStore, valid_id
+from service.storage.store import FINAL_BLOBS, NAME_PATTERN, ResultStore, valid_id
 
 if TYPE_CHECKING:
     from service.config import Settings

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from service.store import LocalDiskStore, StoreFullError, new_result_id, valid_id
+from service.storage.store import LocalDiskStore, StoreFullError, new_result_id, valid_id
 
 
 def test_ids_are_unguessable_and_validated():

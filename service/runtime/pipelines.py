@@ -241,7 +241,7 @@ class Pipelines:
     def rgb_overlay_raw(self, hand: HandResult) -> bytes | None:
         """The photo with this hand's bones drawn over it as a raw ``.npy`` (PNG-encoded on first GET: encoding
         a megapixel PNG costs more than the whole fit, so it stays out of the request)."""
-        overlay = hand.extras.get("overlay")
+        overlay = hand.artifacts.get("overlay")
         if not isinstance(overlay, np.ndarray) or overlay.ndim != 3:
             return None
         from service.results import npy_bytes
@@ -250,7 +250,7 @@ class Pipelines:
 
     def rgb_labels_png(self, hand: HandResult, rgb: np.ndarray) -> bytes | None:
         """The pipeline's per-pixel bone label image (photo size) as PNG, if it made one."""
-        labels = hand.extras.get("label_image")
+        labels = hand.artifacts.get("label_image")
         if not isinstance(labels, np.ndarray) or labels.shape != rgb.shape[:2]:
             return None
         from service.preview import label_png

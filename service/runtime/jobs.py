@@ -13,21 +13,21 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
 from piano.errors import InvalidInputError
 from piano.io.volume import Volume
 from piano.model import PianoModel
-from piano.result import HandResult
+from piano.result import Diagnostics, HandResult
 from service import preview, results
 from service.decode import decode_image, decode_volume
 from service.errors import ServiceError
-from service.layer import LEFT_MIRROR, check_params, place
-from service.pipelines import Pipelines
+from service.runtime.layer import LEFT_MIRROR, check_params, place
+from service.runtime.pipelines import Pipelines
 from service.state import Job, ServiceState
-from service.store import ResultStore
+from service.storage.store import ResultStore
 
 SIDES = ("auto", "left", "right")
 Progress = Callable[[str, float], None]
@@ -245,7 +245,7 @@ def compute_mri(
     srs: dict[int, bytes] = {}
     extra: dict[str, bytes] = {}
     for i, hand in enumerate(hands):
-        if (bones := hand.extras.get("_bone_map")) is not None:
+        if (bones := hand.artifacts.get("bone_map")) is not None:
             extra[results.bones_name(i)] = results.npz_bytes(**bones.arrays())
         label_volume = pipelines.mri_labels(hand, volume)
         labels[i] = Volume(label_volume, volume.affine).to_nifti_bytes(dtype=np.uint8)
@@ -349,7 +349,9 @@ class Refit:
 
 def hand_from_doc(doc: dict[str, Any], vertices: np.ndarray) -> HandResult:
     """A hand of a stored result document back as a :class:`HandResult` (its vertices from the result's npz)."""
-    extras = {k: np.asarray(v) if isinstance(v, list) else v for k, v in (doc.get("extras") or {}).items()}
+    extras = cast(
+        Diagnostics, {k: np.asarray(v) if isinstance(v, list) else v for k, v in (doc.get("extras") or {}).items()}
+    )
     return HandResult(
         side=doc["side"], confidence=float(doc["confidence"]), beta=np.asarray(doc["beta"], np.float64),
         theta=np.asarray(doc["theta"], np.float64), translation_mm=np.asarray(doc["translation_mm"], np.float64),

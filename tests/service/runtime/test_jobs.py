@@ -7,9 +7,10 @@ import typing
 import pytest
 from fastapi.testclient import TestClient
 
-from service import jobs, results
+from service import results
 from service.app import create_app
 from service.config import Settings
+from service.runtime import jobs
 from tests.service.conftest import layer_only_settings
 
 
