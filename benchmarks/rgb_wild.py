@@ -241,6 +241,8 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
                 s["side_checked"] += 1
                 s["side_right"] += int(r["sides"][i] == h["side"])
             v = verdicts.get((p["id"], j))
+            if v is not None and int(v.get("hand", i)) != i:  # the verdict was on another reported hand
+                v = None
             s["verdicts"][v["verdict"] if v else "not_reviewed"] += 1
     return s
 
@@ -433,7 +435,11 @@ def main(argv: list[str] | None = None) -> int:
     results = run_photos(photos, paths, args.out, args.artifacts)
     verdicts, stale = load_review(args.review, meta["code"])
     for pid, r in results.items():
-        r["verdicts"] = {j: v["verdict"] for (p, j), v in verdicts.items() if p == pid}
+        r["verdicts"] = {}
+        for i, j in enumerate(r["box_of_hand"]):
+            v = verdicts.get((pid, j)) if j is not None else None
+            if v is not None and int(v.get("hand", i)) == i:
+                r["verdicts"][j] = v["verdict"]
     per_split = {name: score([p for p in photos if p["split"] == name], results, verdicts)
                  for name in SPLITS if any(p["split"] == name for p in photos)}  # fmt: skip
     per_split["all"] = score(photos, results, verdicts)

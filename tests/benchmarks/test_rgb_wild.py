@@ -140,3 +140,13 @@ def test_missing_or_changed_photo_is_named(tmp_path: Path):
     good.write_bytes(b"two")
     with pytest.raises(SystemExit, match="sha256"):
         rgb_wild.check_photos(photos[:1], tmp_path)
+
+
+def test_verdict_on_another_reported_hand_is_not_used():
+    photos = [_photo("a", [{"box": BOX_A, "side": None, "tags": []}])]
+    results = {"a": {"centres": [[300, 300], [50, 50]], "sides": ["right", "left"], "seconds": 0.1}}
+    # the box now matches reported hand 1; the verdict was recorded for hand 0
+    s = rgb_wild.score(photos, results, {("a", 0): {"verdict": "on_hand", "hand": 0}})
+    assert s["verdicts"] == {"not_reviewed": 1}
+    s = rgb_wild.score(photos, results, {("a", 0): {"verdict": "on_hand", "hand": 1}})
+    assert s["verdicts"] == {"on_hand": 1}
