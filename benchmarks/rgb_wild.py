@@ -25,8 +25,10 @@ annotated, and the time per photo (``predict`` with rendering, wall clock, p50/p
 Bones on the hand: every overlay written to ``--out`` (the bones, the PIANO skeleton in white, the detector's
 keypoints in red, the annotated boxes in green and each reported hand's index) is looked at, and the verdict per
 found hand is recorded in ``benchmarks/rgb_wild_review.json`` (``on_hand``, ``partly`` or ``off_hand``, why, and
-the code revision reviewed: :func:`code_revision`). A verdict recorded for another code revision, or a found hand
-without a verdict, counts as not reviewed, never as on the hand.
+the code revision and the overlay's digest reviewed: :func:`code_revision`, :func:`overlay_digest`). A verdict
+holds while the photo's overlay is the same drawing (the same fits) or the code revision is the one reviewed; any
+other verdict, or a found hand without one, counts as not reviewed, never as on the hand. Each reported hand's fit
+quality flags (``extras.quality``) are counted against the verdicts.
 """
 
 from __future__ import annotations
@@ -192,15 +194,29 @@ def head_commit(root: Path = ROOT) -> str:
         return "unknown"
 
 
-def load_review(path: Path, revision: str) -> tuple[dict[tuple[str, int], dict], int]:
-    """Verdicts per (photo id, box index) recorded for ``revision``, and how many were recorded for another."""
+def overlay_digest(overlay: np.ndarray) -> str:
+    """The sha256 of a photo's overlay as drawn (bones, skeleton, keypoints; before the benchmark's boxes): the
+    same digest means the same fits, so a verdict on it still holds."""
+    return hashlib.sha256(np.ascontiguousarray(overlay, dtype=np.uint8).tobytes()).hexdigest()
+
+
+def load_review(
+    path: Path, revision: str, overlays: dict[str, str] | None = None
+) -> tuple[dict[tuple[str, int], dict], int]:
+    """Verdicts per (photo id, box index) that still hold, and how many do not: a verdict holds when it was
+    recorded for ``revision`` (committed), or for an overlay with the digest the photo's overlay has now
+    (``overlays``: photo id -> :func:`overlay_digest`)."""
     if not path.is_file():
         return {}, 0
     verdicts, stale = {}, 0
     for r in json.loads(path.read_text())["reviews"]:
         if r["verdict"] not in VERDICTS:
             raise ValueError(f"{path}: {r['photo']} box {r['box']}: unknown verdict {r['verdict']!r}")
-        if r["code"] != revision or revision.endswith("+dirty"):
+        same_code = r["code"] == revision and not revision.endswith("+dirty")
+        same_overlay = (
+            overlays is not None and r.get("overlay") is not None and overlays.get(r["photo"]) == r["overlay"]
+        )
+        if not (same_code or same_overlay):
             stale += 1
             continue
         verdicts[(r["photo"], int(r["box"]))] = r
@@ -212,7 +228,7 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
     s: dict = dict.fromkeys(("visible", "found", "false", "duplicate", "ignored", "no_hand_photos",
                              "no_hand_photos_reported", "side_checked", "side_right"), 0)  # fmt: skip
     s.update(photos=len(photos), misses=[], false_hands=[], tag_visible=Counter(), tag_found=Counter(),
-             verdicts=Counter(), seconds=[])  # fmt: skip
+             verdicts=Counter(), flagged=Counter(), seconds=[])  # fmt: skip
     for p in photos:
         r = results[p["id"]]
         boxes = [h["box"] for h in p["hands"]]
@@ -222,7 +238,10 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
         if not boxes:
             s["no_hand_photos"] += 1
             s["no_hand_photos_reported"] += int("false" in m.kind)
+        flags = r.get("flags") or [[] for _ in m.kind]
         for i, k in enumerate(m.kind):
+            if k in ("false", "duplicate"):
+                s["flagged"][k] += int(bool(flags[i]))
             if k == "false":
                 s["false"] += 1
                 s["false_hands"].append((p["id"], i))
@@ -243,7 +262,9 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
             v = verdicts.get((p["id"], j))
             if v is not None and int(v.get("hand", i)) != i:  # the verdict was on another reported hand
                 v = None
-            s["verdicts"][v["verdict"] if v else "not_reviewed"] += 1
+            verdict = v["verdict"] if v else "not_reviewed"
+            s["verdicts"][verdict] += 1
+            s["flagged"][verdict] += int(bool(flags[i]))
     return s
 
 
@@ -273,7 +294,8 @@ def table(manifest: dict, split: str, results: dict, per_split: dict[str, dict],
         "one hand per box; in a box already matched it is a duplicate; in no box but in an ignore region of the "
         "manifest (a hand there too small, blurred or hidden to count as visible) it is ignored; anywhere else it is "
         "a false hand. Bones on the hand: "
-        "the verdicts of `benchmarks/rgb_wild_review.json`, from looking at every overlay of this code revision; "
+        "the verdicts of `benchmarks/rgb_wild_review.json`, from looking at every overlay, used where the photo's "
+        "overlay is still the one looked at (same sha256 of the drawing) or the code revision is the one reviewed; "
         "a found hand without one counts as not reviewed. Time: `piano.rgb.predict` per photo with rendering, "
         "wall clock.",
         "",
@@ -300,6 +322,19 @@ def table(manifest: dict, split: str, results: dict, per_split: dict[str, dict],
             "",
             f"{stale} recorded verdicts are for another code revision (or uncommitted code) and were not used.",
         ]
+    lines += ["", "## Fit quality flags", "",
+              "How many reported hands `extras.quality` flags (piano.rgb.quality: fingers_collapsed, "
+              "keypoints_inconsistent, overlaps_hand), by what they are. A flag should be raised on the hands with "
+              "bones partly or not on the hand, on false hands and on duplicates, and not on the others.", "",
+              "| split | on the hand: flagged | partly: flagged | off the hand: flagged | not reviewed: flagged "
+              "| false hands: flagged | duplicates: flagged |",
+              "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for name in rows:
+        s, f = per_split[name], per_split[name]["flagged"]
+        v = s["verdicts"]
+        lines.append(f"| {name} | {_ratio(f['on_hand'], v['on_hand'])} | {_ratio(f['partly'], v['partly'])} | "
+                     f"{_ratio(f['off_hand'], v['off_hand'])} | {_ratio(f['not_reviewed'], v['not_reviewed'])} | "
+                     f"{_ratio(f['false'], s['false'])} | {_ratio(f['duplicate'], s['duplicate'])} |")  # fmt: skip
     lines += ["", "## Found per tag", "", "A hand may carry several tags; `plain` is a hand without any.", "",
               "| tag | meaning | " + " | ".join(f"{n}: found / visible" for n in rows) + " |",
               "|---|---|" + "---:|" * len(rows)]  # fmt: skip
@@ -334,9 +369,11 @@ def table(manifest: dict, split: str, results: dict, per_split: dict[str, dict],
         m = match_hands([np.asarray(c, dtype=float) for c in r["centres"]], [h["box"] for h in p["hands"]],
                         p.get("ignore", []))  # fmt: skip
         cells = []
+        flags = r.get("flags") or [[] for _ in r["centres"]]
         for j, i in enumerate(m.hand_of_box):
             v = r["verdicts"].get(j)
-            cells.append(f"{j}: -" if i is None else f"{j}: h{i} {r['sides'][i]}, {v or 'not reviewed'}")
+            flag = f" [{', '.join(flags[i])}]" if i is not None and flags[i] else ""
+            cells.append(f"{j}: -" if i is None else f"{j}: h{i} {r['sides'][i]}, {v or 'not reviewed'}{flag}")
         extra = f"{m.kind.count('false')} / {m.kind.count('duplicate')} / {m.kind.count('ignored')}"
         lines.append(f"| {p['id']} | {p['split']} | {p['repo']} | {len(p['hands'])} | {len(r['centres'])} | "
                      f"{'; '.join(cells) or 'no hand visible'} | {extra} | {r['seconds']:.2f} |")  # fmt: skip
@@ -389,6 +426,7 @@ def run_photos(photos: list[dict], paths: list[Path], out_dir: Path, artifacts: 
         centres = [np.asarray(h.extras["keypoints_2d_px"], dtype=float).mean(axis=0) for h in hands]
         m = match_hands(centres, [h["box"] for h in p["hands"]], p.get("ignore", []))
         overlay = rgb.draw_overlay(image, hands, model, ctx) if hands else image
+        flags = [list(h.extras.get("quality", {}).get("flags", [])) for h in hands]
         Image.fromarray(_draw(overlay, p, centres, m.kind, [h.side for h in hands])).save(out_dir / f"{p['id']}.png")
         results[p["id"]] = {
             "centres": [c.tolist() for c in centres],
@@ -396,6 +434,8 @@ def run_photos(photos: list[dict], paths: list[Path], out_dir: Path, artifacts: 
             "confidence": [float(h.confidence) for h in hands],
             "kind": m.kind,
             "box_of_hand": m.box_of_hand,
+            "flags": flags,
+            "overlay": overlay_digest(overlay),
             "seconds": seconds,
         }
         print(f"[{k + 1}/{len(photos)}] {p['id']}: {len(hands)} reported, {m.kind.count('found')} of "
@@ -433,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpu": cpu_description(), "cores": os.cpu_count(), "python": platform.python_version(),
             "ort": onnxruntime.__version__, "load": os.getloadavg()[0]}  # fmt: skip
     results = run_photos(photos, paths, args.out, args.artifacts)
-    verdicts, stale = load_review(args.review, meta["code"])
+    verdicts, stale = load_review(args.review, meta["code"], {pid: r["overlay"] for pid, r in results.items()})
     for pid, r in results.items():
         r["verdicts"] = {}
         for i, j in enumerate(r["box_of_hand"]):

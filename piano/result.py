@@ -37,6 +37,18 @@ class AnatomyCheck(TypedDict):
     beta_over_sigma_max: float
 
 
+class FitQuality(TypedDict):
+    """Whether a photo fit is to be trusted (:mod:`piano.rgb.quality`): ``ok`` when no flag is raised;
+    ``flags`` among fingers_collapsed, keypoints_inconsistent, overlaps_hand; and the numbers behind them."""
+
+    ok: bool
+    flags: list[str]
+    presence: float
+    finger_ratio_min: float
+    keypoint_fit_mm: float
+    overlap: float
+
+
 class Diagnostics(TypedDict, total=False):
     """How a hand was found and how sure the pipeline is, per key (all optional; arrays become nested lists).
 
@@ -54,7 +66,8 @@ class Diagnostics(TypedDict, total=False):
     ``fitted_keypoints_2d_px [21, 2]``, ``joints_2d_px [25, 2]``, ``world_keypoints_mm [21, 3]`` (the
     detector's metric keypoints, camera axes, centred), ``reprojection_error_px`` (mean) and
     ``reprojection_error_px_at_256`` (scaled to a 256 px hand box), ``hand_box_px``, ``right_score``,
-    ``palm_score``, ``camera``, ``anatomy``, ``fit_iterations``, ``contrast_stretched``.
+    ``palm_score``, ``camera``, ``anatomy``, ``fit_iterations``, ``contrast_stretched``, ``quality``
+    (:class:`FitQuality`: flags for fits not to be trusted).
     """
 
     joint_sigma_mm: np.ndarray
@@ -85,6 +98,7 @@ class Diagnostics(TypedDict, total=False):
     anatomy: AnatomyCheck
     fit_iterations: int
     contrast_stretched: bool
+    quality: FitQuality
 
 
 class ArrayBundle(Protocol):

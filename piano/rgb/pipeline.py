@@ -40,6 +40,7 @@ from piano.rgb.detect import HandKeypoints, detect_hands
 from piano.rgb.fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.rgb.keypoint_map import KeypointMap
 from piano.rgb.lift import lift
+from piano.rgb.quality import fit_quality, mark_overlaps
 from piano.rgb.render import composite, overlay, rasterize
 from piano.runtime import Infer, OnnxModel, check_manifest
 
@@ -191,8 +192,9 @@ def predict(
         :func:`piano.rgb.fit.joint_sigma_mm`; depth dominates), ``reprojection_error_px`` (mean),
         ``reprojection_error_px_at_256`` (scaled to a 256 px hand box), ``hand_box_px``, ``right_score``,
         ``palm_score``, ``camera`` (fx, fy, cx, cy, width, height, focal_source), ``anatomy``
-        (largest joint-limit excess in degrees, largest ``|beta| / beta_sigma``), ``fit_iterations``
-        (:class:`piano.result.Diagnostics`); ``artifacts``, with ``render``: ``label_image [H, W] uint8`` (bone
+        (largest joint-limit excess in degrees, largest ``|beta| / beta_sigma``), ``fit_iterations``,
+        ``quality`` (flags for fits not to be trusted: :mod:`piano.rgb.quality`); all typed in
+        :class:`piano.result.Diagnostics`; ``artifacts``, with ``render``: ``label_image [H, W] uint8`` (bone
         id + 1, 0 background), ``inverse_depth_image [H, W] float32`` (1 / depth in mm of the drawn bone
         surface, 0 elsewhere; :func:`label_image` uses it to combine hands) and ``overlay [H, W, 3] uint8``
         (this hand's bones over the photo; :func:`draw_overlay` draws all hands at once).
@@ -227,6 +229,7 @@ def predict(
         evidence = _Evidence(hand.keypoints_px, hand.box_size(), hand.right_score, hand.palm_score, hand.presence,
                              stretched is not None)  # fmt: skip
         results.append(_hand_result(image, model, ctx, kmap, camera, fit, kp, world, hand_side, evidence, render))
+    mark_overlaps([r.extras["quality"] for r in results], [hand.keypoints_px for hand in hands])
     return results
 
 
@@ -281,6 +284,7 @@ def _hand_result(
         },
         "fit_iterations": fit.iterations,
         "contrast_stretched": evidence.contrast_stretched,
+        "quality": fit_quality(world, kmap(fit.joints), evidence.presence),
     }
     result = HandResult(
         side=hand_side,

@@ -101,6 +101,31 @@ def test_review_of_another_revision_is_not_used(tmp_path: Path):
     assert rgb_wild.load_review(tmp_path / "none.json", "rev1") == ({}, 0)
 
 
+def test_review_holds_while_the_overlay_is_the_same_drawing(tmp_path: Path):
+    drawn = np.zeros((4, 4, 3), np.uint8)
+    digest = rgb_wild.overlay_digest(drawn)
+    review = tmp_path / "review.json"
+    rows = [
+        {"photo": p, "box": 0, "hand": 0, "verdict": "on_hand", "why": "x", "code": "rev0", "overlay": digest}
+        for p in ("a", "b")
+    ]
+    review.write_text(json.dumps({"reviews": rows}))
+    redrawn = drawn.copy()
+    redrawn[0, 0] = 1  # photo b's fits changed: its overlay is another drawing
+    verdicts, stale = rgb_wild.load_review(review, "rev1+dirty", {"a": digest, "b": rgb_wild.overlay_digest(redrawn)})
+    assert set(verdicts) == {("a", 0)} and stale == 1
+
+
+def test_quality_flags_are_counted_by_verdict_and_kind():
+    photos = [_photo("a", [{"box": BOX_A, "side": None, "tags": []}, {"box": BOX_B, "side": None, "tags": []}])]
+    # hand 0 on box A (reviewed partly, flagged), hand 1 on box B (on the hand, not flagged), hand 2 a false hand
+    results = {"a": {"centres": [[50, 50], [150, 50], [900, 900]], "sides": ["right"] * 3, "seconds": 0.1,
+                     "flags": [["keypoints_inconsistent"], [], ["fingers_collapsed"]]}}  # fmt: skip
+    verdicts = {("a", 0): {"verdict": "partly", "hand": 0}, ("a", 1): {"verdict": "on_hand", "hand": 1}}
+    s = rgb_wild.score(photos, results, verdicts)
+    assert s["flagged"]["partly"] == 1 and s["flagged"]["on_hand"] == 0 and s["flagged"]["false"] == 1
+
+
 def test_split_is_a_hash_of_the_sha256_and_the_manifest_is_checked(tmp_path: Path):
     sha = hashlib.sha256(b"photo").hexdigest()
     entry = {"id": "a", "sha256": sha, "split": rgb_wild.split_of(sha), "width": 100, "height": 100,
