@@ -77,6 +77,22 @@ _PALM_ROI_SCALE, _PALM_ROI_SHIFT_Y = 2.6, -0.5
 _LM_ROI_SCALE, _LM_ROI_SHIFT_Y = 2.0, -0.1
 _LM_ROI_POINTS = (0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18)  # wrist, thumb base joints, finger MCP and PIP joints
 
+# Greyscale captures. The palm detector leans on skin colour: on a greyscale photo its scores drop (hands of the
+# tuning photos from 0.7-0.9 to 0.3-0.6 or nothing), while the landmark model still scores the same crops 0.95+.
+# So a greyscale photo is searched twice, as it is and with its brightness painted in an average skin colour
+# (R:G:B below; on the tuning photos it finds 16 hands where the grey photo gives 5), and palms down to
+# GREY_MIN_PALM_SCORE are tried; one under the usual threshold is kept only when the landmark model is sure of
+# a hand in its crop (RESCUE_MIN_PRESENCE; the false palms' crops scored below 0.5 there).
+SKIN_TINT = (1.0, 0.7, 0.55)
+GREY_MIN_PALM_SCORE = 0.25
+RESCUE_MIN_PRESENCE = 0.9
+# At most this many palms under the usual threshold go to the landmark model (a busy greyscale street scene
+# gives a dozen, each crop a landmark pass; the rescued hands of the tuning photos were among the first four).
+RESCUE_MAX = 4
+# A photo whose channels differ by no more than this (99th percentile of |R-G| + |G-B|) is greyscale: JPEG
+# chroma noise of greyscale captures stays under 8, colour photos of the tuning set reach 60 or more.
+GREY_MAX_CHROMA = 12
+
 
 @dataclass(frozen=True)
 class PalmDetection:
@@ -302,24 +318,57 @@ def detect_palms(
     min_score: float = _MIN_SCORE,
     pil_image: Image.Image | None = None,
     tile_grids: tuple[int, ...] = (),
+    views: tuple[np.ndarray, ...] = (),
 ) -> list[PalmDetection]:
     """Run the palm detector on one photo; palms in image pixels, best first.
 
     ``tile_grids``: also run it on each tile of an ``n x n`` grid of overlapping tiles (:func:`tiles`) for each
     ``n``, and merge every palm found by MediaPipe's weighted NMS: the detector sees the whole photo at 192 px,
-    where a hand smaller than about a tenth of the photo's longer side has too few pixels to be found."""
+    where a hand smaller than about a tenth of the photo's longer side has too few pixels to be found.
+    ``views``: other renderings of the same photo (same size, e.g. :func:`skin_tinted`), searched whole and
+    merged with the photo's palms; with views, only the last view is tiled (a pass costs as much as the
+    rest of a one-hand photo's work: each tiling is paid once)."""
     image = _check_image(image)
     palms = _palms_in(image, palm_model, min_score, pil_image)
-    for n in tile_grids:
-        for y, x, h, w in tiles(image.shape[0], image.shape[1], n):
-            found = _palms_in(np.ascontiguousarray(image[y : y + h, x : x + w]), palm_model, min_score)
-            shift = np.array([x, y], dtype=np.float64)
-            palms += [PalmDetection(p.score, np.concatenate([p.box[:2] + shift, p.box[2:]]), p.keypoints + shift)
-                      for p in found]  # fmt: skip
-    if not tile_grids or not palms:
+    for view in views:
+        view = _check_image(view)
+        if view.shape != image.shape:
+            raise InvalidInputError(f"a view of {list(view.shape)} px is not the photo's {list(image.shape)}")
+        palms += _palms_in(view, palm_model, min_score)
+    if tile_grids:
+        source = views[-1] if views else image
+        for n in tile_grids:
+            for y, x, h, w in tiles(image.shape[0], image.shape[1], n):
+                found = _palms_in(np.ascontiguousarray(source[y : y + h, x : x + w]), palm_model, min_score)
+                shift = np.array([x, y], dtype=np.float64)
+                palms += [PalmDetection(p.score, np.concatenate([p.box[:2] + shift, p.box[2:]]),
+                                        p.keypoints + shift) for p in found]  # fmt: skip
+    if not (tile_grids or views) or not palms:
         return palms
     return _weighted_nms(np.array([p.score for p in palms]), np.stack([p.box for p in palms]),
                          np.stack([p.keypoints for p in palms]))  # fmt: skip
+
+
+def sample_pixels(image: np.ndarray, side: int = 128) -> np.ndarray:
+    """A regular subsample of the photo's pixels, at most ``side`` per axis (a view, not a copy)."""
+    h, w = image.shape[:2]
+    return image[:: -(-h // side), :: -(-w // side)]
+
+
+def is_greyscale(image: np.ndarray) -> bool:
+    """True for a greyscale capture stored as RGB: its channels agree to within :data:`GREY_MAX_CHROMA`
+    (99th percentile of ``|R - G| + |G - B|`` over :func:`sample_pixels`)."""
+    sub = sample_pixels(image).astype(np.int16)
+    chroma = np.abs(sub[..., 0] - sub[..., 1]) + np.abs(sub[..., 1] - sub[..., 2])
+    return bool(np.percentile(chroma, 99) <= GREY_MAX_CHROMA)
+
+
+def skin_tinted(image: np.ndarray) -> np.ndarray:
+    """The photo's brightness painted in :data:`SKIN_TINT` (uint8 RGB of the same size): gives a greyscale
+    capture back the skin colour the palm detector expects (everything else turns skin-coloured too; the
+    landmark model, which does not need the colour, decides which crops hold a hand)."""
+    grey = np.asarray(image, dtype=np.float32).mean(axis=2, keepdims=True)
+    return np.clip(grey * np.asarray(SKIN_TINT, dtype=np.float32), 0, 255).astype(np.uint8)
 
 
 def tiles(height: int, width: int, n: int, overlap: float = TILE_OVERLAP) -> list[tuple[int, int, int, int]]:
@@ -375,12 +424,18 @@ def detect_hands(
     min_presence: float = 0.5,
     refine_roi: bool = True,
     tile_grids: tuple[int, ...] | None = None,
+    greyscale: bool | None = None,
 ) -> list[HandKeypoints]:
     """Every hand in the photo with its 21 keypoints, best palm score first (may be empty).
 
     ``tile_grids``: the tilings :func:`detect_palms` also searches; None: :data:`TILE_GRIDS` for photos whose
     longer side is at least :data:`TILE_MIN_SIDE_PX`, none for smaller ones. Palms found only in a tile are
     kept when the landmark model finds a hand in their crop (``min_presence``), as every palm is.
+
+    ``greyscale`` (None: :func:`is_greyscale`): the palm detector also searches the :func:`skin_tinted`
+    photo, and palms from :data:`GREY_MIN_PALM_SCORE` up are tried, those under ``min_palm_score`` kept only
+    when the landmark model's presence reaches :data:`RESCUE_MIN_PRESENCE`. The landmark model always sees
+    the photo itself. Each hand's ``extras["greyscale"]`` says whether this search was used.
 
     ``refine_roi`` runs the landmark model a second time on the crop centred on the first pass's keypoints.
     Hands whose keypoint boxes overlap by more than half (the same hand found from two palms) are merged
@@ -390,9 +445,15 @@ def detect_hands(
     pil_image = Image.fromarray(image)  # converted once for all crops
     if tile_grids is None:
         tile_grids = TILE_GRIDS if max(image.shape[:2]) >= TILE_MIN_SIDE_PX else ()
-    # Tiles find more palms, some of them not hands: more candidates go to the landmark model, which decides.
-    candidates = max_hands * (2 if tile_grids else 1)
-    palms = detect_palms(image, palm_model, min_palm_score, pil_image, tile_grids)[:candidates]
+    if greyscale is None:
+        greyscale = is_greyscale(image)
+    views = (skin_tinted(image),) if greyscale else ()
+    lowest_palm_score = min(min_palm_score, GREY_MIN_PALM_SCORE) if greyscale else min_palm_score
+    # Tiles and views find more palms, some of them not hands: more candidates go to the landmark model.
+    candidates = max_hands * (2 if tile_grids or views else 1)
+    palms = detect_palms(image, palm_model, lowest_palm_score, pil_image, tile_grids, views)
+    dropped = set([k for k, p in enumerate(palms) if p.score < min_palm_score][RESCUE_MAX:])
+    palms = [p for k, p in enumerate(palms) if k not in dropped][:candidates]
     rois = [roi_from_palm(p) for p in palms]
     # A hand is often found twice: a weaker palm at the same place, turned half round, whose crop gives no
     # hand. Such a duplicate gets its landmark pass only when the stronger palm's crop gives no hand either.
@@ -406,8 +467,12 @@ def detect_hands(
                 first[k] = r
 
     landmarks_of([k for k, d in enumerate(duplicate_of) if d is None])
-    landmarks_of([k for k, d in enumerate(duplicate_of) if d is not None and first[d][3] < min_presence])
-    keep = [k for k, r in enumerate(first) if r is not None and r[3] >= min_presence]
+
+    def sure(k: int, presence: float) -> bool:
+        return presence >= min_presence and (palms[k].score >= min_palm_score or presence >= RESCUE_MIN_PRESENCE)
+
+    landmarks_of([k for k, d in enumerate(duplicate_of) if d is not None and not sure(d, first[d][3])])
+    keep = [k for k, r in enumerate(first) if r is not None and sure(k, r[3])]
     palms, rois, results = [palms[k] for k in keep], [rois[k] for k in keep], [first[k] for k in keep]
     if refine_roi and results:
         rois2 = [roi_from_keypoints(r[0]) for r in results]
@@ -424,6 +489,7 @@ def detect_hands(
             right_score=right,
             palm_score=palm.score,
             roi=roi,
+            extras={"greyscale": greyscale},
         )
         for palm, roi, (px, depth, world, presence, right) in zip(palms, rois, results, strict=True)
     ]
@@ -448,10 +514,31 @@ def _box(kp: np.ndarray) -> np.ndarray:
     return np.concatenate([(lo + hi) / 2, hi - lo])
 
 
+# A hand whose keypoint box lies mostly (this share of its area) inside the box of a hand at least twice its
+# size is a hand-like pattern found on that hand (a finger, a knuckle), not a second hand: a hand in front of
+# another is nearer the camera and so not the smaller one.
+_NESTED_SHARE = 0.6
+_NESTED_SIZE_RATIO = 0.5
+
+
+def _nested(box: np.ndarray, other: np.ndarray) -> bool:
+    """``box`` (centre, size) small and mostly inside ``other``."""
+    if max(box[2:]) > _NESTED_SIZE_RATIO * max(other[2:]):
+        return False
+    lo = np.maximum(box[:2] - box[2:] / 2, other[:2] - other[2:] / 2)
+    hi = np.minimum(box[:2] + box[2:] / 2, other[:2] + other[2:] / 2)
+    inter = float(np.prod(np.clip(hi - lo, 0.0, None)))
+    return inter > _NESTED_SHARE * max(float(np.prod(box[2:])), 1e-12)
+
+
 def _dedupe(hands: list[HandKeypoints]) -> list[HandKeypoints]:
+    """Hands whose keypoint boxes overlap by more than half merged into the likelier one (presence), and hands
+    nested in a much larger hand (:func:`_nested`) dropped."""
     kept: list[HandKeypoints] = []
     for hand in sorted(hands, key=lambda h: -h.presence):
         box = _box(hand.keypoints_px)
         if all(_iou(box, _box(other.keypoints_px)[None])[0] <= 0.5 for other in kept):
             kept.append(hand)
+    boxes = [_box(h.keypoints_px) for h in kept]
+    kept = [h for h, b in zip(kept, boxes, strict=True) if not any(_nested(b, other) for other in boxes)]
     return sorted(kept, key=lambda h: -h.palm_score)

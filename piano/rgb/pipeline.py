@@ -36,7 +36,7 @@ from piano.fitting import FitResult, Fitter, Priors
 from piano.model import FINGER_NAMES, PianoModel
 from piano.result import HandResult, result_record
 from piano.rgb.camera import Camera, camera_for_image, exif_tags
-from piano.rgb.detect import HandKeypoints, detect_hands
+from piano.rgb.detect import HandKeypoints, detect_hands, is_greyscale, sample_pixels
 from piano.rgb.fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.rgb.keypoint_map import KeypointMap
 from piano.rgb.lift import lift
@@ -133,8 +133,10 @@ def stretch_contrast(image: np.ndarray) -> np.ndarray | None:
     """``image`` with its brightness range (1st to 99th percentile of the channel mean) stretched to 0..255,
     the same gain for every channel (hues kept); None when the photo already spans :data:`LOW_CONTRAST_RANGE`.
     The detectors were trained on well exposed photos; under-exposed or washed-out ones lose hands to them."""
-    grey = image.mean(axis=2)
-    lo, hi = np.percentile(grey[:: max(1, grey.shape[0] // 256), :: max(1, grey.shape[1] // 256)], [1, 99])
+    # percentiles of a subsample of at most 128 x 128 pixels: every photo pays for this check, and the whole
+    # photo's brightness costs a few milliseconds, a tenth of a palm detector pass
+    grey = sample_pixels(image).mean(axis=2)
+    lo, hi = np.percentile(grey, [1, 99])
     if hi - lo >= LOW_CONTRAST_RANGE:
         return None
     gain = 255.0 / max(hi - lo, 1.0)
@@ -210,7 +212,9 @@ def predict(
     hands = detect_hands(image, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi)
     stretched = None if hands else stretch_contrast(image)
     if stretched is not None:  # a dark or washed-out capture: the detectors see it with its range stretched
-        hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi)
+        # greyscale as the photo is: the gain multiplies its JPEG chroma noise too
+        hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi,
+                             greyscale=is_greyscale(image))  # fmt: skip
     if not hands:
         raise NoHandFoundError("no hand detected in the photo", code="no_hand_detected", confidence=0.0)
 

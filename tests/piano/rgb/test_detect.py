@@ -152,3 +152,76 @@ def test_a_palm_found_twice_gets_one_landmark_pass(monkeypatch):
     presence[keys[0]] = 0.1
     hands = hd.detect_hands(image, None, None, refine_roi=False)
     assert calls == [[0, 2], [1]] and len(hands) == 2
+
+
+def test_greyscale_is_told_from_colour():
+    rng = np.random.default_rng(1)
+    grey = np.repeat(rng.integers(0, 256, size=(300, 400, 1), dtype=np.uint8), 3, axis=2)
+    assert hd.is_greyscale(grey)
+    # JPEG chroma noise of a few levels keeps a greyscale capture greyscale
+    noisy = np.clip(grey.astype(int) + rng.integers(-2, 3, size=grey.shape), 0, 255).astype(np.uint8)
+    assert hd.is_greyscale(noisy)
+    colour = grey.copy()
+    colour[100:200, 100:300, 0] = np.minimum(colour[100:200, 100:300, 0].astype(int) + 60, 255)  # a reddish patch
+    assert not hd.is_greyscale(colour)
+
+
+def test_skin_tint_keeps_brightness_order_in_skin_colour():
+    grey = np.repeat(np.arange(0, 256, dtype=np.uint8).reshape(16, 16, 1), 3, axis=2)
+    tinted = hd.skin_tinted(grey)
+    assert tinted.shape == grey.shape and tinted.dtype == np.uint8
+    r, g, b = (tinted[..., k].astype(int) for k in range(3))
+    assert np.all(r >= g) and np.all(g >= b)  # red over green over blue, as skin
+    assert np.all(np.diff(r.ravel()) >= 0)  # brighter stays brighter
+    assert not hd.is_greyscale(tinted)
+
+
+def _fake_landmarks(presence: dict):
+    """A landmark model stand-in: keypoints scattered around each crop's centre, presence from ``presence``
+    (keyed by the rounded crop centre)."""
+
+    def run(image, rois, model, pil_image=None):
+        rng = np.random.default_rng(0)
+        return [
+            (r.center + rng.normal(size=(21, 2)) * 20.0, np.zeros(21), np.zeros((21, 3)),
+             presence[tuple(np.round(r.center, 1))], 0.9)
+            for r in rois
+        ]  # fmt: skip
+
+    return run
+
+
+def test_greyscale_photo_tries_weaker_palms_when_the_landmark_model_is_sure(monkeypatch):
+    # a strong palm, a weak palm whose crop the landmark model is sure of, a weak palm it is unsure of
+    palms = [_palm_at(200, 300, 0.8), _palm_at(500, 300, 0.3), _palm_at(800, 300, 0.3)]
+    keys = [tuple(np.round(hd.roi_from_palm(p).center, 1)) for p in palms]
+    presence = dict(zip(keys, (0.95, 0.97, 0.7), strict=True))
+    asked: list[tuple] = []
+
+    def fake_palms(image, model, min_score, pil_image=None, tile_grids=(), views=()):
+        asked.append((min_score, len(views)))
+        return [p for p in palms if p.score >= min_score]
+
+    monkeypatch.setattr(hd, "detect_palms", fake_palms)
+    monkeypatch.setattr(hd, "run_landmarks", _fake_landmarks(presence))
+    image = np.full((600, 1000, 3), 128, np.uint8)
+    grey = hd.detect_hands(image, None, None, refine_roi=False)
+    assert asked[-1] == (hd.GREY_MIN_PALM_SCORE, 1)  # the skin-tinted photo is searched as well
+    assert [round(h.palm_score, 1) for h in grey] == [0.8, 0.3]  # the unsure weak palm is not a hand
+    assert all(h.extras["greyscale"] for h in grey)
+    colour = hd.detect_hands(image, None, None, refine_roi=False, greyscale=False)
+    assert asked[-1] == (0.5, 0) and [round(h.palm_score, 1) for h in colour] == [0.8]
+
+
+def test_a_small_hand_inside_a_large_one_is_dropped():
+    def hand(centre, size, presence):
+        pts = np.array(centre) + np.random.default_rng(0).uniform(-size / 2, size / 2, size=(21, 2))
+        roi = hd.HandRoi(center=np.array(centre, float), size=2.0 * size, rotation=0.0)
+        return hd.HandKeypoints(pts, np.zeros(21), np.zeros((21, 3)), presence, 0.9, 0.8, roi)
+
+    big, small_inside, small_apart = hand((300, 300), 200, 0.95), hand((330, 280), 40, 0.99), hand((700, 300), 40, 0.9)
+    kept = [id(h) for h in hd._dedupe([big, small_inside, small_apart])]
+    assert sorted(kept) == sorted([id(big), id(small_apart)])
+    # two hands of similar size that overlap (touching hands) both stay
+    neighbour = hand((420, 300), 180, 0.9)
+    assert len(hd._dedupe([big, neighbour])) == 2

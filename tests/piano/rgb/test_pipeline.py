@@ -106,6 +106,33 @@ def test_underexposed_photo_is_stretched_for_the_detectors(models, model, contex
     assert np.median(offset) < 0.05 * well_exposed[0].extras["hand_box_px"], offset
 
 
+def test_greyscale_copy_of_a_photo_still_gives_its_hand(models, model, context):
+    """photo3 as a greyscale capture: the palm detector, without the skin colour it leans on, scores the hand
+    under its threshold and the plain search finds nothing; the greyscale search finds the same hand as the
+    colour photo, and nothing else."""
+    from piano.rgb import detect as hd
+
+    image, exif = _photo("photo3.jpg")
+    grey = np.repeat(np.asarray(Image.fromarray(image).convert("L"))[:, :, None], 3, axis=2)
+    assert hd.is_greyscale(grey) and not hd.is_greyscale(image)
+    assert hd.detect_hands(grey, models.palm, models.landmarks, greyscale=False) == []
+    (colour,) = rgb.predict(image, models, model, exif=exif, context=context)
+    (found,) = rgb.predict(grey, models, model, exif=exif, context=context)
+    _check_hand(found, grey, model)
+    offset = np.linalg.norm(found.extras["keypoints_2d_px"] - colour.extras["keypoints_2d_px"], axis=1)
+    assert np.median(offset) < 0.05 * colour.extras["hand_box_px"], offset
+    # photo1's greyscale copy keeps a hand of the colour photo and reports none elsewhere
+    image1, exif1 = _photo("photo1.jpg")
+    grey1 = np.repeat(np.asarray(Image.fromarray(image1).convert("L"))[:, :, None], 3, axis=2)
+    in_colour = rgb.predict(image1, models, model, exif=exif1, context=context, render=False)
+    colour1 = [h.extras["keypoints_2d_px"].mean(axis=0) for h in in_colour]
+    hands1 = rgb.predict(grey1, models, model, exif=exif1, context=context, render=False)
+    assert len(hands1) >= 1
+    for hand in hands1:
+        centre = hand.extras["keypoints_2d_px"].mean(axis=0)
+        assert min(np.linalg.norm(centre - c) for c in colour1) < 0.1 * hand.extras["hand_box_px"]
+
+
 def test_result_reproduces_through_the_layer(photo1_hands, model):
     _, hands = photo1_hands
     layer = NumpyPiano(model, 10)
