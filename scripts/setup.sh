@@ -38,7 +38,9 @@ mkdir -p artifacts
 .venv/bin/piano export-layer --out artifacts/piano_layer.onnx --n-shape 10
 # MediaPipe Hands' palm detector and landmark model (from the mediapipe==0.10.14 wheel on PyPI, cached in
 # ~/.cache/piano/mediapipe) converted to ONNX and checked against the TFLite originals.
-[ -f artifacts/rgb/manifest.json ] || .venv/bin/python -m model_export.rgb.convert --out artifacts/rgb
+# Converted again when the converter's version (model_export.rgb.convert.CONVERTER_VERSION) has changed.
+grep -q '"converter_version": 2,' artifacts/rgb/manifest.json 2>/dev/null \
+  || .venv/bin/python -m model_export.rgb.convert --out artifacts/rgb
 
 if [ $dev = 1 ] && command -v npm >/dev/null 2>&1; then
   (cd tools/gltf && npm ci --silent --no-audit --no-fund)

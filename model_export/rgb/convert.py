@@ -41,6 +41,9 @@ MODELS = {
 # Largest |onnx - tflite| allowed, relative to max(1, largest |tflite output|) of that output.
 TOLERANCE = 1e-4
 MANIFEST = "manifest.json"
+# Bumped when the translation changes what set-up builds (2: PRelu as max/min/mul/add, a fifth faster);
+# scripts/setup.sh converts again when the manifest has another version.
+CONVERTER_VERSION = 2
 
 
 def _sha256(data: bytes) -> str:
@@ -143,6 +146,7 @@ def convert(out: Path, wheel: Path | None = None, cache: Path | None = None, *, 
         "source": origin,
         "mediapipe_version": MEDIAPIPE_VERSION,
         "converter": "model_export.rgb.tflite_onnx",
+        "converter_version": CONVERTER_VERSION,
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "tolerance_rel": TOLERANCE,
         "models": {},

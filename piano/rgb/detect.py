@@ -65,10 +65,16 @@ LM_INPUT, LM_SCREEN, LM_PRESENCE, LM_HANDEDNESS, LM_WORLD = (
 
 _MIN_SCORE = 0.5
 # Photos with a longer side of at least this many pixels (the detector sees them at 1/7 or less) are also
-# searched tile by tile (2x2 and 3x3 grids, neighbours overlapping by a quarter): small hands in large scenes.
+# searched tile by tile (three tiles along the longer side, :func:`tiles`; neighbours overlapping by a quarter):
+# small hands in large scenes. On the large tuning photos 2x2 grids found 1 of the hands that only tiles find,
+# 3x3 grids 3, and 2x2 with 3x3 (13 detector passes) nothing more than 3x3 alone (9); 3x2 grids on 16:9
+# photos (6 passes, tiles seen larger) found 3 as well, one of them another.
 TILE_MIN_SIDE_PX = 1280
-TILE_GRIDS = (2, 3)
+TILE_GRIDS = (3,)
 TILE_OVERLAP = 0.25
+# A palm box of this share of the photo's longer side (a hand of about a sixth of it) makes the photo a close-up:
+# no tiles (on the tuning photos: the two hands of a portrait, 0.1 s of tiles saved, nothing lost).
+CLOSE_UP_PALM = 1 / 16
 _NMS_IOU = 0.3
 # Palm crops whose centres lie closer than this fraction of the crop size find the same hand (two distinct
 # hands' crops lie at least ~0.7 crop sizes apart in the sample photos; duplicates 0.03-0.05).
@@ -324,7 +330,8 @@ def detect_palms(
 
     ``tile_grids``: also run it on each tile of an ``n x n`` grid of overlapping tiles (:func:`tiles`) for each
     ``n``, and merge every palm found by MediaPipe's weighted NMS: the detector sees the whole photo at 192 px,
-    where a hand smaller than about a tenth of the photo's longer side has too few pixels to be found.
+    where a hand smaller than about a tenth of the photo's longer side has too few pixels to be found. The
+    tiles are skipped when the whole photo shows a close-up hand (:func:`_close_up`).
     ``views``: other renderings of the same photo (same size, e.g. :func:`skin_tinted`), searched whole and
     merged with the photo's palms; with views, only the last view is tiled (a pass costs as much as the
     rest of a one-hand photo's work: each tiling is paid once)."""
@@ -335,7 +342,7 @@ def detect_palms(
         if view.shape != image.shape:
             raise InvalidInputError(f"a view of {list(view.shape)} px is not the photo's {list(image.shape)}")
         palms += _palms_in(view, palm_model, min_score)
-    if tile_grids:
+    if tile_grids and not _close_up(palms, image.shape[:2]):
         source = views[-1] if views else image
         for n in tile_grids:
             for y, x, h, w in tiles(image.shape[0], image.shape[1], n):
@@ -347,6 +354,12 @@ def detect_palms(
         return palms
     return _weighted_nms(np.array([p.score for p in palms]), np.stack([p.box for p in palms]),
                          np.stack([p.keypoints for p in palms]))  # fmt: skip
+
+
+def _close_up(palms: list[PalmDetection], shape: tuple[int, int]) -> bool:
+    """A palm of the usual score whose box spans :data:`CLOSE_UP_PALM` of the photo's longer side or more: a
+    close-up, where another hand small enough to need tiles would be a background one."""
+    return any(p.score >= _MIN_SCORE and max(p.box[2:]) >= CLOSE_UP_PALM * max(shape) for p in palms)
 
 
 def sample_pixels(image: np.ndarray, side: int = 128) -> np.ndarray:
@@ -372,12 +385,20 @@ def skin_tinted(image: np.ndarray) -> np.ndarray:
 
 
 def tiles(height: int, width: int, n: int, overlap: float = TILE_OVERLAP) -> list[tuple[int, int, int, int]]:
-    """``(y, x, h, w)`` of an ``n x n`` grid of tiles covering the photo, neighbours overlapping by
-    ``overlap`` of a tile (so that a hand on a tile border lies whole in one of them)."""
-    th = int(np.ceil(height / (n - (n - 1) * overlap)))
-    tw = int(np.ceil(width / (n - (n - 1) * overlap)))
-    ys = np.linspace(0, height - th, n).round().astype(int)
-    xs = np.linspace(0, width - tw, n).round().astype(int)
+    """``(y, x, h, w)`` of a grid of tiles covering the photo, ``n`` along its longer side and as few along
+    the shorter as keep the tiles no longer that way than the other, neighbours overlapping by ``overlap`` of
+    a tile (so that a hand on a tile border lies whole in one of them).
+
+    The detector letterboxes each tile into a square: square-ish tiles waste none of its input, so a 16:9
+    photo takes a 3x2 grid, whose tiles the detector sees at a larger scale than those of a 3x3 grid."""
+    long_side, short_side = max(height, width), min(height, width)
+    t_long = long_side / (n - (n - 1) * overlap)
+    m = max(1, int(np.ceil((short_side / t_long - overlap) / (1 - overlap) - 1e-9)))
+    rows, cols = (n, m) if height >= width else (m, n)
+    th = int(np.ceil(height / (rows - (rows - 1) * overlap)))
+    tw = int(np.ceil(width / (cols - (cols - 1) * overlap)))
+    ys = np.linspace(0, height - th, rows).round().astype(int)
+    xs = np.linspace(0, width - tw, cols).round().astype(int)
     return [(int(y), int(x), th, tw) for y in ys for x in xs]
 
 

@@ -212,9 +212,10 @@ def predict(
     hands = detect_hands(image, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi)
     stretched = None if hands else stretch_contrast(image)
     if stretched is not None:  # a dark or washed-out capture: the detectors see it with its range stretched
-        # greyscale as the photo is: the gain multiplies its JPEG chroma noise too
+        # Greyscale as the photo is (the gain multiplies JPEG chroma noise too), and the whole photo only: the
+        # tiles of a large photo cost nine detector passes, paid once.
         hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi,
-                             greyscale=is_greyscale(image))  # fmt: skip
+                             tile_grids=(), greyscale=is_greyscale(image))  # fmt: skip
     if not hands:
         raise NoHandFoundError("no hand detected in the photo", code="no_hand_detected", confidence=0.0)
 

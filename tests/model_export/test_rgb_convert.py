@@ -40,6 +40,9 @@ needs_converted = pytest.mark.skipif(
 def test_manifest_matches_files():
     manifest = json.loads((ARTIFACTS / convert.MANIFEST).read_text())
     assert manifest["mediapipe_version"] == convert.MEDIAPIPE_VERSION
+    assert manifest["converter_version"] == convert.CONVERTER_VERSION  # else set-up converts again
+    setup = (ROOT / "scripts" / "setup.sh").read_text()
+    assert f'"converter_version": {convert.CONVERTER_VERSION},' in setup
     for name, entry in manifest["models"].items():
         data = (ARTIFACTS / entry["file"]).read_bytes()
         assert hashlib.sha256(data).hexdigest() == entry["sha256"], name

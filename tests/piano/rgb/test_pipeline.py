@@ -235,19 +235,47 @@ def test_small_hand_in_a_large_scene_is_found_through_tiles(models):
     assert np.all(centre > corner) and np.all(centre < corner + np.array([hand.width, hand.height]))
 
 
+def test_a_close_up_in_a_large_photo_is_not_tiled(models):
+    """photo3 enlarged to 2048 px: its hand spans a sixth of the photo, and the tiles (nine more detector
+    passes) are skipped; the hand is the enlarged photo3's."""
+    from piano.rgb import detect as hd
+
+    calls: list[int] = []
+
+    def counted(inputs):
+        calls.append(len(inputs[hd.PALM_INPUT]))
+        return models.palm(inputs)
+
+    small = Image.open(PHOTOS / "photo3.jpg").convert("RGB")
+    large = np.asarray(small.resize((2048, round(2048 * small.height / small.width))))
+    assert max(large.shape[:2]) >= hd.TILE_MIN_SIDE_PX
+    (found,) = hd.detect_hands(large, counted, models.landmarks)
+    assert calls == [1]  # the whole photo only
+    (reference,) = hd.detect_hands(np.asarray(small), models.palm, models.landmarks)
+    scale = 2048 / small.width
+    assert np.median(np.linalg.norm(found.keypoints_px / scale - reference.keypoints_px, axis=1)) < 0.05 * (
+        reference.box_size()
+    )
+
+
 def test_tiles_cover_the_photo_with_overlap():
     from piano.rgb import detect as hd
 
-    for n in (2, 3):
-        grid = hd.tiles(1366, 2048, n)
-        assert len(grid) == n * n
-        covered = np.zeros((1366, 2048), bool)
+    for (height, width), n, grid_shape in (((1366, 2048), 3, (2, 3)), ((1366, 2048), 2, (2, 2)),
+                                           ((1600, 1200), 3, (3, 3)), ((1280, 720), 3, (3, 2))):  # fmt: skip
+        grid = hd.tiles(height, width, n)
+        assert len(grid) == grid_shape[0] * grid_shape[1]
+        covered = np.zeros((height, width), bool)
         for y, x, h, w in grid:
-            assert y >= 0 and x >= 0 and y + h <= 1366 and x + w <= 2048
+            assert y >= 0 and x >= 0 and y + h <= height and x + w <= width
+            assert h <= w + 1 if width >= height else w <= h + 1  # never longer across the photo's long side
             covered[y : y + h, x : x + w] = True
         assert covered.all()
-        (_, x0, _, w0), (_, x1, _, _) = grid[0], grid[1]
-        assert x0 + w0 - x1 >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
+        (y0, x0, h0, w0) = grid[0]
+        right, below = grid[1], grid[grid_shape[1]] if grid_shape[0] > 1 else None
+        assert x0 + w0 - right[1] >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
+        if below is not None:
+            assert y0 + h0 - below[0] >= 0.25 * h0 - 1
 
 
 def test_refit_holds_a_dragged_joint_and_keeps_the_rest(models, model, context):
