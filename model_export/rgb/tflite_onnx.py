@@ -75,7 +75,9 @@ class _Converter:
         const = None
         buf = self.model.Buffers(t.Buffer())
         if buf is not None and buf.DataLength() > 0:
-            const = np.frombuffer(buf.DataAsNumpy().tobytes(), dtype=dtype).reshape(shape).copy()
+            values = np.frombuffer(buf.DataAsNumpy().tobytes(), dtype=dtype)
+            sparsity = t.Sparsity()
+            const = _densify(values, sparsity, shape) if sparsity is not None else values.reshape(shape).copy()
         return _Tensor(name=f"t{i}", shape=shape, dtype=dtype, const=const)
 
     def _fresh(self, stem: str) -> str:
@@ -351,7 +353,69 @@ class _Converter:
             raise UnsupportedTfliteError("only DEQUANTIZE of constant float16 weights is supported")
         self.tensors[out].const = self.tensors[x].const.astype(np.float32)
 
-    def convert(self, graph_name: str) -> onnx.ModelProto:
+    def _live(self, outputs: list[str]) -> tuple[list[onnx.NodeProto], list[onnx.TensorProto]]:
+        """The nodes and initialisers the named outputs depend on, in order (outputs left out of the
+        conversion take the branches only they need with them)."""
+        needed = set(outputs)
+        live = []
+        for node in reversed(self.nodes):
+            if any(o in needed for o in node.output):
+                live.append(node)
+                needed.update(i for i in node.input if i)
+        return live[::-1], [t for t in self.initializers if t.name in needed]
+
+    def _densify_op(self, op) -> None:
+        # the sparse constant was expanded when it was read (_densify): DENSIFY only passes it on
+        x, out = op.Inputs(0), op.Outputs(0)
+        if self.tensors[x].const is None:
+            raise UnsupportedTfliteError("only DENSIFY of constant weights is supported")
+        self.tensors[out].const = self.tensors[x].const
+
+    def _strided_slice(self, op) -> None:
+        x, b, e, st = (op.Inputs(k) for k in range(4))
+        out = op.Outputs(0)
+        opts = self._options(op, tflite.StridedSliceOptions)
+        if opts.EllipsisMask() or opts.NewAxisMask() or opts.ShrinkAxisMask():
+            raise UnsupportedTfliteError("STRIDED_SLICE with ellipsis, new-axis or shrink masks is not supported")
+        consts = [self.tensors[k].const for k in (b, e, st)]
+        if any(c is None for c in consts):
+            raise UnsupportedTfliteError("STRIDED_SLICE needs constant begin, end and strides")
+        shape = self.tensors[x].shape
+        begin, end, strides = (np.asarray(c, dtype=np.int64).copy() for c in consts)
+        big = np.iinfo(np.int64).max
+        for axis in range(len(shape)):
+            if opts.BeginMask() >> axis & 1:
+                begin[axis] = 0 if strides[axis] > 0 else big
+            if opts.EndMask() >> axis & 1:
+                end[axis] = big if strides[axis] > 0 else -big
+        whole = [begin[a] == 0 and end[a] >= shape[a] and strides[a] == 1 for a in range(len(shape))]
+        if not whole[0]:
+            raise UnsupportedTfliteError("STRIDED_SLICE across the batch axis is not supported")
+        axes = [a for a in range(1, len(shape)) if not whole[a]]
+        nchw = x in self.nchw
+        onnx_axes = [_NHWC_TO_NCHW_AXIS[a] if nchw else a for a in axes]
+        src = self._value(x) if nchw else self._nhwc(x)
+        if not axes:
+            self.nodes.append(helper.make_node("Identity", [src], [self.tensors[out].name]))
+        else:
+            inputs = [src] + [self._init(v[axes], stem) for v, stem in ((begin, "starts"), (end, "ends"))]
+            inputs += [self._init(np.array(onnx_axes, np.int64), "axes"), self._init(strides[axes], "steps")]
+            self.nodes.append(helper.make_node("Slice", inputs, [self.tensors[out].name]))
+        if nchw:
+            self.nchw.add(out)
+
+    def _depth_to_space(self, op) -> None:
+        # TensorFlow's depth_to_space on NHWC is ONNX's DepthToSpace in DCR order on NCHW
+        x, out = op.Inputs(0), op.Outputs(0)
+        if x not in self.nchw:
+            raise UnsupportedTfliteError("DEPTH_TO_SPACE of a tensor outside the 4-D image layout")
+        block = self._options(op, tflite.DepthToSpaceOptions).BlockSize()
+        self.nodes.append(
+            helper.make_node("DepthToSpace", [self._value(x)], [self.tensors[out].name], blocksize=block, mode="DCR")
+        )
+        self.nchw.add(out)
+
+    def convert(self, graph_name: str, keep_outputs: tuple[str, ...] | None = None) -> onnx.ModelProto:
         g = self.graph
         (input_index,) = [g.Inputs(k) for k in range(g.InputsLength())]
         t_in = self.tensors[input_index]
@@ -377,6 +441,9 @@ class _Converter:
                 helper.make_node("Sigmoid", [self._value(op.Inputs(0))], [self.tensors[op.Outputs(0)].name])
             ),
             "DEQUANTIZE": self._dequantize,
+            "DENSIFY": self._densify_op,
+            "STRIDED_SLICE": self._strided_slice,
+            "DEPTH_TO_SPACE": self._depth_to_space,
         }
         for k in range(g.OperatorsLength()):
             op = g.Operators(k)
@@ -391,24 +458,79 @@ class _Converter:
         for k in range(g.OutputsLength()):
             i = g.Outputs(k)
             out_name = g.Tensors(i).Name().decode()
+            if keep_outputs is not None and out_name not in keep_outputs:
+                continue
             self.nodes.append(helper.make_node("Identity", [self._nhwc(i)], [out_name]))
             shape = ["N", *self.tensors[i].shape[1:]]
             outputs.append(helper.make_tensor_value_info(out_name, TensorProto.FLOAT, shape))
+        if keep_outputs is not None and len(outputs) != len(keep_outputs):
+            raise UnsupportedTfliteError(
+                f"the model has no output(s) {sorted(set(keep_outputs) - {o.name for o in outputs})}"
+            )
+        nodes, initializers = self._live([o.name for o in outputs])
         inputs = [helper.make_tensor_value_info(in_name, TensorProto.FLOAT, ["N", *t_in.shape[1:]])]
-        graph = helper.make_graph(self.nodes, graph_name, inputs, outputs, self.initializers)
+        graph = helper.make_graph(nodes, graph_name, inputs, outputs, initializers)
         model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="piano-serve")
         model.ir_version = 8
         onnx.checker.check_model(model)
         return model
 
 
-def tflite_to_onnx(data: bytes, graph_name: str = "tflite") -> onnx.ModelProto:
-    """Translate a float TFLite model (bytes of the ``.tflite`` file) to an ONNX model with a dynamic batch axis.
+def _index_vector(table, kind: int) -> np.ndarray:
+    """A sparse dimension's segments or indices (a union of int32, uint16 and uint8 vectors)."""
+    cls = {1: tflite.Int32Vector, 2: tflite.Uint16Vector, 3: tflite.Uint8Vector}.get(kind)
+    if cls is None or table is None:
+        raise UnsupportedTfliteError(f"sparse index vector of type {kind} is not supported")
+    vec = cls()
+    vec.Init(table.Bytes, table.Pos)
+    return np.asarray(vec.ValuesAsNumpy(), dtype=np.int64)
+
+
+def _densify(values: np.ndarray, sparsity, shape: tuple[int, ...]) -> np.ndarray:
+    """The dense array of a TFLite sparse constant (TACO-style: a traversal order over the dimensions and
+    their blocks, each traversed dimension dense or compressed (CSR segments and indices)), as TFLite's own
+    ``FormatConverter`` expands it for the DENSIFY op."""
+    order = [int(v) for v in sparsity.TraversalOrderAsNumpy()]
+    block_map = [int(v) for v in sparsity.BlockMapAsNumpy()] if sparsity.BlockMapLength() else []
+    rank = len(shape)
+    levels = []
+    for k in range(sparsity.DimMetadataLength()):
+        dm = sparsity.DimMetadata(k)
+        if dm.Format() == 0:  # DENSE
+            levels.append((int(dm.DenseSize()), None, None))
+        else:  # SPARSE_CSR
+            levels.append((0, _index_vector(dm.ArraySegments(), dm.ArraySegmentsType()),
+                           _index_vector(dm.ArrayIndices(), dm.ArrayIndicesType())))  # fmt: skip
+    block_size = {block_map[j]: levels[order.index(rank + j)][0] for j in range(len(block_map))}
+    dense = np.zeros(shape, dtype=values.dtype)
+
+    def walk(level: int, position: int, coords: dict[int, int]) -> None:
+        if level == len(order):
+            index = tuple(coords[d] * block_size.get(d, 1) + coords.get(rank + block_map.index(d), 0)
+                          if d in block_size else coords[d] for d in range(rank))  # fmt: skip
+            dense[index] = values[position]
+            return
+        size, segments, indices = levels[level]
+        dim = order[level]
+        if segments is None:
+            for i in range(size):
+                walk(level + 1, position * size + i, {**coords, dim: i})
+        else:
+            for k in range(int(segments[position]), int(segments[position + 1])):
+                walk(level + 1, k, {**coords, dim: int(indices[k])})
+
+    walk(0, 0, {})
+    return dense
+
+
+def tflite_to_onnx(data: bytes, graph_name: str = "tflite", outputs: tuple[str, ...] | None = None) -> onnx.ModelProto:
+    """Translate a float TFLite model (bytes of the ``.tflite`` file) to an ONNX model with a dynamic batch axis;
+    ``outputs``: only these of the model's outputs (by TFLite name), and only what they need (default: all).
 
     Raises:
         UnsupportedTfliteError: the model uses an op, option or data type outside the translated set.
     """
-    return _Converter(data).convert(graph_name)
+    return _Converter(data).convert(graph_name, outputs)
 
 
 def input_output_names(data: bytes) -> tuple[list[str], list[str]]:

@@ -77,6 +77,37 @@ def test_batched_inference_matches_single():
                 assert np.allclose(batched[out][k], value[0], atol=1e-4), (name, out)
 
 
+def test_body_models_match_tflite(tmp_path):
+    """MediaPipe Holistic's pose detector (sparse float16 weights, depth-to-space), full pose landmark model
+    (landmark, presence and world outputs) and hand re-crop model (strided slices) convert, and match the
+    TFLite interpreter within the tolerance of the hand models."""
+    pytest.importorskip("ai_edge_litert", reason="ai-edge-litert (train extra) is needed to run the TFLite originals")
+    wheels = sorted(CACHE.glob(f"mediapipe-{convert.MEDIAPIPE_VERSION}-*.whl"))
+    if not wheels and importlib.util.find_spec("mediapipe") is None:
+        pytest.skip("the mediapipe wheel is neither installed nor cached in ~/.cache/piano/mediapipe")
+    manifest = convert.convert(tmp_path, wheels[-1] if wheels else None, CACHE, require_fidelity=True, body=True)
+    for name in convert.BODY_MODELS:
+        entry = manifest["models"][name]
+        assert (tmp_path / entry["file"]).is_file()
+        assert entry["fidelity_vs_tflite"], name
+        for output, diff in entry["fidelity_vs_tflite"].items():
+            assert diff["max_rel_diff"] < convert.TOLERANCE, (name, output, diff)
+    assert list(manifest["models"]["pose_landmark_full"]["fidelity_vs_tflite"]) == list(
+        convert.OUTPUTS["pose_landmark_full"]
+    )
+    from piano.runtime import OnnxModel
+
+    # the dynamic batch axis holds for them too: two crops at once give what each gives alone
+    rng = np.random.default_rng(1)
+    for name, size in (("pose_detection", 224), ("pose_landmark_full", 256), ("hand_recrop", 256)):
+        session = OnnxModel(tmp_path / f"{name}.onnx", intra_threads=1)
+        x = rng.random((2, size, size, 3), dtype=np.float32)
+        batched = session({"input_1": x})
+        for k in range(2):
+            for out, value in session({"input_1": x[k : k + 1]}).items():
+                assert np.allclose(batched[out][k], value[0], atol=1e-4, rtol=1e-4), (name, out)
+
+
 def test_wrong_checksum_rejected(tmp_path):
     import zipfile
 
