@@ -20,7 +20,7 @@ WORKDIR /src
 COPY . .
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN pip install ".[convert]" \
- && python -m model_export.rgb.convert --out artifacts/rgb \
+ && python -m model_export.rgb.convert --out artifacts/rgb --body \
  && pip wheel --no-deps --wheel-dir /wheels .
 
 FROM python:3.11-slim AS runtime

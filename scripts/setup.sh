@@ -36,11 +36,12 @@ echo "PIANO model: $PIANO_MODEL"
 
 mkdir -p artifacts
 .venv/bin/piano export-layer --out artifacts/piano_layer.onnx --n-shape 10
-# MediaPipe Hands' palm detector and landmark model (from the mediapipe==0.10.14 wheel on PyPI, cached in
-# ~/.cache/piano/mediapipe) converted to ONNX and checked against the TFLite originals.
+# MediaPipe Hands' palm detector and landmark model, and Holistic's pose detector, pose landmark and hand re-crop
+# models (from the mediapipe==0.10.14 wheel on PyPI, cached in ~/.cache/piano/mediapipe) converted to ONNX and
+# checked against the TFLite originals.
 # Converted again when the converter's version (model_export.rgb.convert.CONVERTER_VERSION) has changed.
-grep -q '"converter_version": 2,' artifacts/rgb/manifest.json 2>/dev/null \
-  || .venv/bin/python -m model_export.rgb.convert --out artifacts/rgb
+grep -q '"converter_version": 3,' artifacts/rgb/manifest.json 2>/dev/null \
+  || .venv/bin/python -m model_export.rgb.convert --out artifacts/rgb --body
 
 if [ $dev = 1 ] && command -v npm >/dev/null 2>&1; then
   (cd tools/gltf && npm ci --silent --no-audit --no-fund)

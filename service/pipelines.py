@@ -195,11 +195,21 @@ class Pipelines:
         except (OSError, ValueError) as exc:  # a missing or malformed keypoint map / regressor
             self.errors["rgb"] = f"the photo pipeline's models cannot be loaded: {exc}"
             return
+        body = None
+        if models.body is not None:  # the hand proposals from the body, when set-up built their models
+            from piano.rgb.body import BodyModels
+
+            body = BodyModels(
+                pose=self.make_batcher(models.body.pose, "rgb_pose"),
+                pose_landmarks=self.make_batcher(models.body.pose_landmarks, "rgb_pose_landmarks"),
+                recrop=self.make_batcher(models.body.recrop, "rgb_recrop"),
+            )
         self._rgb_models = rgb.RgbModels(
             palm=self.make_batcher(models.palm, "rgb_palm"),
             landmarks=self.make_batcher(models.landmarks, "rgb_landmarks"),
             lift=self.make_batcher(models.lift, "rgb_lift"),
             keypoint_map=models.keypoint_map,
+            body=body,
         )
         self.info["rgb_detector"] = {
             "palm": _describe(self.settings.rgb_detector_dir / rgb.PALM_FILE),

@@ -43,7 +43,7 @@ MODELS = {
 # MediaPipe Holistic's body models, for hand proposals from a person's arm (issue 30): the pose detector, the
 # full pose landmark model (only its landmark, presence and world-landmark outputs: the segmentation mask and
 # the heatmap are not used, and their decoder is most of the model's work) and the hand re-crop model.
-# Converted with ``--body``; not yet built at set-up, since no pipeline reads them yet.
+# Converted with ``--body`` (set-up does; piano.rgb.body reads them).
 BODY_MODELS = {
     "pose_detection": (
         "mediapipe/modules/pose_detection/pose_detection.tflite",
@@ -63,9 +63,9 @@ OUTPUTS = {"pose_landmark_full": ("Identity", "Identity_1", "Identity_4")}
 # Largest |onnx - tflite| allowed, relative to max(1, largest |tflite output|) of that output.
 TOLERANCE = 1e-4
 MANIFEST = "manifest.json"
-# Bumped when the translation changes what set-up builds (2: PRelu as max/min/mul/add, a fifth faster);
-# scripts/setup.sh converts again when the manifest has another version.
-CONVERTER_VERSION = 2
+# Bumped when the translation changes what set-up builds (2: PRelu as max/min/mul/add, a fifth faster; 3: the
+# body models, --body); scripts/setup.sh converts again when the manifest has another version.
+CONVERTER_VERSION = 3
 
 
 def _sha256(data: bytes) -> str:

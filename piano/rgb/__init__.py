@@ -3,6 +3,7 @@
 Modules, in the order the data flows:
 
 - :mod:`piano.rgb.detect`: palm detection and the 21 2D hand landmarks (MediaPipe's models, converted to ONNX);
+- :mod:`piano.rgb.body`: hand proposals from a person's arms (MediaPipe Holistic's pose and re-crop models);
 - :mod:`piano.rgb.lift`: the 2D landmarks lifted to 3D joints (the learned lift);
 - :mod:`piano.rgb.keypoint_map`: MediaPipe's 21 landmarks against PIANO's 25 joints;
 - :mod:`piano.rgb.fit`: PIANO fitted to the lifted joints and the landmarks (camera frame);

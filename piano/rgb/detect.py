@@ -517,6 +517,12 @@ def detect_hands(
     return _dedupe(hands)[:max_hands]
 
 
+def merge_hands(hands: list[HandKeypoints]) -> list[HandKeypoints]:
+    """Hands found more than once (by palms, tiles, views or the body) merged: keypoint boxes overlapping by more
+    than half keep the likelier hand, hands nested in a much larger one are dropped; best palm score first."""
+    return _dedupe(hands)
+
+
 def _duplicate_of(rois: list[HandRoi]) -> list[int | None]:
     """For each crop (strongest palm first), the stronger crop it duplicates (centres closer than
     :data:`_DUPLICATE_CENTRE` of the larger crop's size), or None."""

@@ -35,8 +35,9 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import FitResult, Fitter, Priors
 from piano.model import FINGER_NAMES, PianoModel
 from piano.result import HandResult, result_record
+from piano.rgb.body import BodyModels, arm_proposals, hands_from_body
 from piano.rgb.camera import Camera, camera_for_image, exif_tags
-from piano.rgb.detect import HandKeypoints, detect_hands, is_greyscale, sample_pixels
+from piano.rgb.detect import HandKeypoints, detect_hands, is_greyscale, merge_hands, sample_pixels
 from piano.rgb.fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.rgb.keypoint_map import KeypointMap
 from piano.rgb.lift import lift
@@ -46,6 +47,7 @@ from piano.runtime import Infer, OnnxModel, check_manifest
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[2] / "models" / "rgb"
 DEFAULT_DETECTOR_DIR = Path(__file__).resolve().parents[2] / "artifacts" / "rgb"  # built by scripts/setup.sh
 PALM_FILE, LANDMARK_FILE = "palm_detection_full.onnx", "hand_landmark_full.onnx"
+BODY_FILES = ("pose_detection.onnx", "pose_landmark_full.onnx", "hand_recrop.onnx")
 LIFT_FILE, KEYPOINT_MAP_FILE = "keypoint_lift.onnx", "keypoint_map.json"
 REFERENCE_BOX_PX = 256.0  # reprojection errors are also reported scaled to a hand box of this size
 # The fit is the maximum a posteriori hand: the data term whitened by the detector's noise (keypoint_fit), the
@@ -59,12 +61,14 @@ _FLIP = np.array([-1.0, 1.0, 1.0])
 
 @dataclass(frozen=True)
 class RgbModels:
-    """The networks and the keypoint map of the RGB path."""
+    """The networks and the keypoint map of the RGB path; ``body``: the hand proposals from the body
+    (:mod:`piano.rgb.body`), None when set-up did not build them."""
 
     palm: Infer
     landmarks: Infer
     lift: Infer
     keypoint_map: KeypointMap
+    body: BodyModels | None = None
 
 
 def load_models(
@@ -87,11 +91,15 @@ def load_models(
             )
     if (models_dir / LIFT_FILE).is_file():
         check_manifest(models_dir / LIFT_FILE, models_dir / "manifest.json")
+    body = None
+    if all((artifacts_dir / f).is_file() for f in BODY_FILES):
+        body = BodyModels(*(OnnxModel(artifacts_dir / f, intra_threads=intra_threads) for f in BODY_FILES))
     return RgbModels(
         palm=OnnxModel(artifacts_dir / PALM_FILE, intra_threads=intra_threads),
         landmarks=OnnxModel(artifacts_dir / LANDMARK_FILE, intra_threads=intra_threads),
         lift=OnnxModel(models_dir / LIFT_FILE, intra_threads=intra_threads),
         keypoint_map=KeypointMap.load(models_dir / KEYPOINT_MAP_FILE),
+        body=body,
     )
 
 
@@ -125,6 +133,9 @@ def _check_image(image: np.ndarray) -> np.ndarray:
     return image
 
 
+# The hand landmark model's presence for a hand the body proposes (MediaPipe's hand threshold): on the tuning
+# photos the body found 5 hands the palm detector missed (presence 0.70-1.0), none off a hand in the overlays.
+BODY_MIN_PRESENCE = 0.5
 # A photo whose 1st-99th percentile range of brightness spans less than this (of 255) is low in contrast.
 LOW_CONTRAST_RANGE = 160
 
@@ -169,6 +180,7 @@ def predict(
     side: str = "auto",
     refine_roi: bool = False,
     render: bool = True,
+    body: bool = True,
 ) -> list[HandResult]:
     """Run the RGB pipeline on one decoded photo.
 
@@ -183,6 +195,8 @@ def predict(
         side: ``"auto"`` (the landmark model's handedness), or force ``"left"``/``"right"`` for every hand.
         refine_roi: a second landmark pass on crops centred on the first pass's keypoints.
         render: compute the label image and overlay (``extras["label_image"]``, ``extras["overlay"]``).
+        body: also take the hands the body proposes (:mod:`piano.rgb.body`) where ``models.body`` is set: one per
+            visible wrist without a found hand, kept at a landmark presence of :data:`BODY_MIN_PRESENCE`.
 
     Returns:
         One :class:`HandResult` per hand, ``frame="camera_mm"``, best palm score first. ``extras``:
@@ -216,6 +230,11 @@ def predict(
         # tiles of a large photo cost nine detector passes, paid once.
         hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi,
                              tile_grids=(), greyscale=is_greyscale(image))  # fmt: skip
+    if models.body is not None and body:
+        seen = stretched if stretched is not None else image
+        proposals = arm_proposals(seen, models.body.pose, models.body.pose_landmarks, models.body.recrop)
+        hands = merge_hands(hands + hands_from_body(seen, hands, proposals, models.landmarks, BODY_MIN_PRESENCE))
+        hands = hands[:max_hands]
     if not hands:
         raise NoHandFoundError("no hand detected in the photo", code="no_hand_detected", confidence=0.0)
 

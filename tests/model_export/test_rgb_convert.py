@@ -46,7 +46,7 @@ def test_manifest_matches_files():
     for name, entry in manifest["models"].items():
         data = (ARTIFACTS / entry["file"]).read_bytes()
         assert hashlib.sha256(data).hexdigest() == entry["sha256"], name
-        assert entry["tflite_sha256"] == convert.MODELS[name][1]
+        assert entry["tflite_sha256"] == {**convert.MODELS, **convert.BODY_MODELS}[name][1]
 
 
 @needs_converted

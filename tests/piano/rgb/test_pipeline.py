@@ -116,8 +116,9 @@ def test_greyscale_copy_of_a_photo_still_gives_its_hand(models, model, context):
     grey = np.repeat(np.asarray(Image.fromarray(image).convert("L"))[:, :, None], 3, axis=2)
     assert hd.is_greyscale(grey) and not hd.is_greyscale(image)
     assert hd.detect_hands(grey, models.palm, models.landmarks, greyscale=False) == []
-    (colour,) = rgb.predict(image, models, model, exif=exif, context=context)
-    (found,) = rgb.predict(grey, models, model, exif=exif, context=context)
+    # the palm path alone (the body proposes photo3's second, crossed hand: another test)
+    (colour,) = rgb.predict(image, models, model, exif=exif, context=context, body=False)
+    (found,) = rgb.predict(grey, models, model, exif=exif, context=context, body=False)
     _check_hand(found, grey, model)
     offset = np.linalg.norm(found.extras["keypoints_2d_px"] - colour.extras["keypoints_2d_px"], axis=1)
     assert np.median(offset) < 0.05 * colour.extras["hand_box_px"], offset
@@ -131,6 +132,22 @@ def test_greyscale_copy_of_a_photo_still_gives_its_hand(models, model, context):
     for hand in hands1:
         centre = hand.extras["keypoints_2d_px"].mean(axis=0)
         assert min(np.linalg.norm(centre - c) for c in colour1) < 0.1 * hand.extras["hand_box_px"]
+
+
+def test_the_body_proposes_the_second_of_two_crossed_hands(models, model, context):
+    """photo3's two hands cross; the palm detector finds one. The person's other wrist has no hand, and the
+    hand the body proposes there is a second hand: its keypoints are not the first hand's."""
+    if models.body is None:
+        pytest.skip("set-up did not build the body models (python -m model_export.rgb.convert --body)")
+    image, exif = _photo("photo3.jpg")
+    (palm_only,) = rgb.predict(image, models, model, exif=exif, context=context, body=False)
+    hands = rgb.predict(image, models, model, exif=exif, context=context)
+    assert len(hands) == 2
+    _check_hand(hands[1], image, model)
+    first, second = (h.extras["keypoints_2d_px"] for h in hands)
+    assert np.allclose(first, palm_only.extras["keypoints_2d_px"])
+    assert hands[1].extras["palm_score"] == 0.0  # found through the body, not by a palm
+    assert np.median(np.linalg.norm(second - first, axis=1)) > 0.2 * palm_only.extras["hand_box_px"]
 
 
 def test_result_reproduces_through_the_layer(photo1_hands, model):
