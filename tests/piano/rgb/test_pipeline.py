@@ -107,6 +107,50 @@ def test_underexposed_photo_is_stretched_for_the_detectors(models, model, contex
     assert np.median(offset) < 0.05 * well_exposed[0].extras["hand_box_px"], offset
 
 
+def test_greyscale_copy_of_a_photo_still_gives_its_hand(models, model, context):
+    """photo3 as a greyscale capture: the palm detector, without the skin colour it leans on, scores the hand
+    under its threshold and the plain search finds nothing; the greyscale search finds the same hand as the
+    colour photo, and nothing else."""
+    from piano.rgb import detect as hd
+
+    image, exif = _photo("photo3.jpg")
+    grey = np.repeat(np.asarray(Image.fromarray(image).convert("L"))[:, :, None], 3, axis=2)
+    assert hd.is_greyscale(grey) and not hd.is_greyscale(image)
+    assert hd.detect_hands(grey, models.palm, models.landmarks, greyscale=False) == []
+    # the palm path alone (the body proposes photo3's second, crossed hand: another test)
+    (colour,) = rgb.predict(image, models, model, exif=exif, context=context, body=False)
+    (found,) = rgb.predict(grey, models, model, exif=exif, context=context, body=False)
+    _check_hand(found, grey, model)
+    offset = np.linalg.norm(found.extras["keypoints_2d_px"] - colour.extras["keypoints_2d_px"], axis=1)
+    assert np.median(offset) < 0.05 * colour.extras["hand_box_px"], offset
+    # photo1's greyscale copy keeps a hand of the colour photo and reports none elsewhere
+    image1, exif1 = _photo("photo1.jpg")
+    grey1 = np.repeat(np.asarray(Image.fromarray(image1).convert("L"))[:, :, None], 3, axis=2)
+    in_colour = rgb.predict(image1, models, model, exif=exif1, context=context, render=False)
+    colour1 = [h.extras["keypoints_2d_px"].mean(axis=0) for h in in_colour]
+    hands1 = rgb.predict(grey1, models, model, exif=exif1, context=context, render=False)
+    assert len(hands1) >= 1
+    for hand in hands1:
+        centre = hand.extras["keypoints_2d_px"].mean(axis=0)
+        assert min(np.linalg.norm(centre - c) for c in colour1) < 0.1 * hand.extras["hand_box_px"]
+
+
+def test_the_body_proposes_the_second_of_two_crossed_hands(models, model, context):
+    """photo3's two hands cross; the palm detector finds one. The person's other wrist has no hand, and the
+    hand the body proposes there is a second hand: its keypoints are not the first hand's."""
+    if models.body is None:
+        pytest.skip("set-up did not build the body models (python -m model_export.rgb.convert --body)")
+    image, exif = _photo("photo3.jpg")
+    (palm_only,) = rgb.predict(image, models, model, exif=exif, context=context, body=False)
+    hands = rgb.predict(image, models, model, exif=exif, context=context)
+    assert len(hands) == 2
+    _check_hand(hands[1], image, model)
+    first, second = (h.extras["keypoints_2d_px"] for h in hands)
+    assert np.allclose(first, palm_only.extras["keypoints_2d_px"])
+    assert hands[1].extras["palm_score"] == 0.0  # found through the body, not by a palm
+    assert np.median(np.linalg.norm(second - first, axis=1)) > 0.2 * palm_only.extras["hand_box_px"]
+
+
 def test_result_reproduces_through_the_layer(photo1_hands, model):
     _, hands = photo1_hands
     layer = NumpyPiano(model, 10)
@@ -209,19 +253,47 @@ def test_small_hand_in_a_large_scene_is_found_through_tiles(models):
     assert np.all(centre > corner) and np.all(centre < corner + np.array([hand.width, hand.height]))
 
 
+def test_a_close_up_in_a_large_photo_is_not_tiled(models):
+    """photo3 enlarged to 2048 px: its hand spans a sixth of the photo, and the tiles (nine more detector
+    passes) are skipped; the hand is the enlarged photo3's."""
+    from piano.rgb import detect as hd
+
+    calls: list[int] = []
+
+    def counted(inputs):
+        calls.append(len(inputs[hd.PALM_INPUT]))
+        return models.palm(inputs)
+
+    small = Image.open(PHOTOS / "photo3.jpg").convert("RGB")
+    large = np.asarray(small.resize((2048, round(2048 * small.height / small.width))))
+    assert max(large.shape[:2]) >= hd.TILE_MIN_SIDE_PX
+    (found,) = hd.detect_hands(large, counted, models.landmarks)
+    assert calls == [1]  # the whole photo only
+    (reference,) = hd.detect_hands(np.asarray(small), models.palm, models.landmarks)
+    scale = 2048 / small.width
+    assert np.median(np.linalg.norm(found.keypoints_px / scale - reference.keypoints_px, axis=1)) < 0.05 * (
+        reference.box_size()
+    )
+
+
 def test_tiles_cover_the_photo_with_overlap():
     from piano.rgb import detect as hd
 
-    for n in (2, 3):
-        grid = hd.tiles(1366, 2048, n)
-        assert len(grid) == n * n
-        covered = np.zeros((1366, 2048), bool)
+    for (height, width), n, grid_shape in (((1366, 2048), 3, (2, 3)), ((1366, 2048), 2, (2, 2)),
+                                           ((1600, 1200), 3, (3, 3)), ((1280, 720), 3, (3, 2))):  # fmt: skip
+        grid = hd.tiles(height, width, n)
+        assert len(grid) == grid_shape[0] * grid_shape[1]
+        covered = np.zeros((height, width), bool)
         for y, x, h, w in grid:
-            assert y >= 0 and x >= 0 and y + h <= 1366 and x + w <= 2048
+            assert y >= 0 and x >= 0 and y + h <= height and x + w <= width
+            assert h <= w + 1 if width >= height else w <= h + 1  # never longer across the photo's long side
             covered[y : y + h, x : x + w] = True
         assert covered.all()
-        (_, x0, _, w0), (_, x1, _, _) = grid[0], grid[1]
-        assert x0 + w0 - x1 >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
+        (y0, x0, h0, w0) = grid[0]
+        right, below = grid[1], grid[grid_shape[1]] if grid_shape[0] > 1 else None
+        assert x0 + w0 - right[1] >= 0.25 * w0 - 1  # neighbours overlap by a quarter of a tile
+        if below is not None:
+            assert y0 + h0 - below[0] >= 0.25 * h0 - 1
 
 
 def test_refit_holds_a_dragged_joint_and_keeps_the_rest(models, model, context):
