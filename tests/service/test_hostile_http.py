@@ -16,8 +16,8 @@ import pytest
 from tests.service import inputs
 from tests.service.conftest import start_server
 from tests.service.dicom_series import series_datasets, series_zip
-from tests.service.test_dicom_upload import _right_handed_sample
 from tests.service.storage.test_uploads_http import assert_clean, expect_error, post_file, trickle_head
+from tests.service.test_dicom_upload import _right_handed_sample
 
 MiB = 1024 * 1024
 
