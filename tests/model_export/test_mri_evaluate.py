@@ -28,7 +28,9 @@ def test_committed_table_reproduces():
         assert row["side_pred"] == want["side_pred"] and row["refinement"] == want["refinement"]
         assert row["joint_mm"] == pytest.approx(want["joint_mm"], abs=0.05), row["seed"]
         assert row["mean_dice"] == pytest.approx(want["mean_dice"], abs=0.01), row["seed"]
-        assert np.allclose(row["joint_errors"], want["joint_errors"], atol=0.2)
+        # A fit ends a few tenths of a millimetre apart on CPUs with other vector extensions (AVX2 / AVX-512: 0.39 mm
+        # at one fingertip of 5000009), the mean within hundredths.
+        assert np.allclose(row["joint_errors"], want["joint_errors"], atol=0.5)
         assert row["joint_uncertain"] == want["joint_uncertain"], row["seed"]
 
 

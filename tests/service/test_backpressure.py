@@ -21,7 +21,7 @@ def test_queue_full_is_503_with_retry_after(tmp_path):
     )
     gate = threading.Event()
     with TestClient(create_app(settings)) as client:
-        batcher = client.app.state.service.runtime.layer
+        batcher = client.app.state.service.layer
         real = batcher.infer
 
         def held(inputs):

@@ -12,7 +12,7 @@ from tests.service.conftest import layer_only_settings
 
 def test_closed_batcher_is_503_shutting_down_sync_and_async(tmp_path):
     with TestClient(create_app(layer_only_settings(tmp_path))) as client:
-        client.app.state.service.runtime.layer.close()  # as at shutdown, with requests still arriving
+        client.app.state.service.layer.close()  # as at shutdown, with requests still arriving
         sync = client.post("/v1/layer", json={})
         assert sync.status_code == 503 and sync.json()["error"] == "shutting_down"
         assert int(sync.headers["retry-after"]) >= 1

@@ -135,9 +135,9 @@ def test_store_cap_near_or_below_one_result(tmp_path):
 
 
 def test_ttl_counts_from_the_finished_result(tmp_path):
-    """STORE_TTL_S=1 with MRI jobs taking longer: sync and async both answer the result, which then lives about
-    a TTL; no result id reaches the log."""
-    srv = start_server(tmp_path, {"PIANO_SERVE_STORE_TTL_S": "1"})
+    """STORE_TTL_S=0.3 with MRI jobs taking longer (0.7 s and more on a fast CPU): sync and async both answer the
+    result, which then lives about a TTL; no result id reaches the log."""
+    srv = start_server(tmp_path, {"PIANO_SERVE_STORE_TTL_S": "0.3"})
     try:
         if not mri_available(srv):
             pytest.skip("the service has no MRI model")
@@ -145,7 +145,7 @@ def test_ttl_counts_from_the_finished_result(tmp_path):
         with srv.client() as http:
             sync = post_file(http, "/v1/mri", hand, "h.nii.gz")
             assert sync.status_code == 200, sync.text[:300]
-            assert sync.json()["timings_ms"]["total"] > 1000.0  # the job outlived the TTL
+            assert sync.json()["timings_ms"]["total"] > 300.0  # the job outlived the TTL
             assert http.get(sync.json()["result_url"]).status_code == 200
             accepted = post_file(http, "/v1/mri", hand, "h.nii.gz", **{"async": "true"})
             status_url = accepted.json()["status_url"]
