@@ -243,6 +243,32 @@ def test_untrusted_result_shows_its_warning(server, readiness, page, mri_file):
     assert "Do not rely" in text and "bone fit was not used" in text and "β0 = -1625" in text
 
 
+def test_flagged_photo_hand_shows_its_quality_warning(server, readiness, page):
+    """A photo hand whose fit quality is flagged (extras.quality, as piano.rgb.quality raises it on merged or
+    collapsed fits) is shown with a caution and the flag named: the result document is altered on its way."""
+    if "rgb_detector" not in readiness["models"]:
+        pytest.fail(f"the photo pipeline is not loaded: {readiness['models']['unavailable'].get('rgb')}")
+
+    def flagged(route):
+        response = route.fetch()
+        if response.status != 200 or "application/json" not in response.headers.get("content-type", ""):
+            return route.fulfill(response=response)
+        doc = response.json()
+        for hand in doc.get("hands", []):
+            hand["extras"]["quality"] = hand["extras"]["quality"] | {"ok": False, "flags": ["overlaps_hand"]}
+            hand["confidence"] = 0.99
+        route.fulfill(response=response, json=doc)
+
+    page.route("**/v1/results/*", flagged)
+    _run_upload(page, server.url, PHOTOS / "photo3.jpg", "web_flagged")
+    assert page.get_attribute("#trust", "data-trust") == "caution"
+    assert "overlaps another reported hand" in page.inner_text("#trust")
+    shown = page.eval_on_selector_all(
+        "#hand-info dt", "els => els.filter(e => e.textContent === 'fit quality').map(e => e.nextSibling.textContent)"
+    )
+    assert shown == ["overlaps_hand"]
+
+
 def test_two_hand_photo_shows_each_hand_through_the_picker(server, readiness, page):
     if "rgb_detector" not in readiness["models"]:
         pytest.fail(f"the photo pipeline is not loaded: {readiness['models']['unavailable'].get('rgb')}")

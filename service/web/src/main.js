@@ -115,8 +115,20 @@ function buildToggles(bones, uncertain) {
 
 // How far to trust a result, from what it says about itself: "untrusted" (the MRI bone fit was not used, or
 // every finger is uncertain), "caution" (some fingers uncertain, a shape outside its usual range, a low
-// confidence) or "trusted".
+// confidence, a photo fit's quality flag) or "trusted".
 const BETA_USUAL = 1000; // |beta_k| beyond this: more than about 20 % from the mean hand (beta0 = 500 is 10 %)
+
+// Photo hands carry extras.quality (piano.rgb.quality): flags raised on fits not to be trusted.
+const QUALITY_FLAGS = {
+  fingers_collapsed: "fingers collapsed: a finger is far shorter than a hand's (a fist, or a bad detection)",
+  keypoints_inconsistent: "the detector's keypoints fit no PIANO hand well (bunched or misplaced fingers)",
+  overlaps_hand: "overlaps another reported hand: a duplicate, or two hands merged into one",
+};
+
+function qualityFlags(hand) {
+  const flags = hand.extras?.quality?.flags;
+  return Array.isArray(flags) ? flags : null;
+}
 
 function trustOf(doc, hand) {
   const reasons = [];
@@ -133,6 +145,7 @@ function trustOf(doc, hand) {
     raise(1, `shape outside its usual range: ${outside.map(([k, b]) => `β${k} = ${Math.round(b)}`).join(", ")}`);
   }
   if (Number(hand.confidence) < 0.5) raise(1, `low confidence (${Number(hand.confidence).toFixed(2)})`);
+  for (const flag of qualityFlags(hand) || []) raise(1, QUALITY_FLAGS[flag] || `fit quality: ${flag}`);
   return { state: ["trusted", "caution", "untrusted"][level], reasons };
 }
 
@@ -178,6 +191,8 @@ function showInfo(doc, hand) {
   ];
   const uncertain = uncertainFingers(hand);
   if (uncertain) rows.push(["uncertain fingers", uncertain.length ? uncertain.join(", ") : "none"]);
+  const flags = qualityFlags(hand);
+  if (flags) rows.push(["fit quality", flags.length ? flags.join(", ") : "no flags"]);
   for (const [k, v] of rows) info.append(Object.assign(document.createElement("dt"), { textContent: k }),
     Object.assign(document.createElement("dd"), { textContent: v }));
 }
