@@ -55,6 +55,7 @@ MANIFEST = ROOT / "benchmarks" / "rgb_wild_manifest.json"
 REVIEW = ROOT / "benchmarks" / "rgb_wild_review.json"
 TABLE = ROOT / "benchmarks" / "results" / "rgb_wild.md"
 SPLITS = ("dev", "holdout")
+SIDE_FLAG = "side_disagrees_with_arm"  # a flag on the side, not on the bones: counted against the sides
 TAGS = {
     "plain": "nothing in the way: palm and fingers in clear view",
     "two_hands": "one of two hands of a person that are both visible",
@@ -226,7 +227,8 @@ def load_review(
 def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str, int], dict]) -> dict:
     """The figures of one split: ``results[id]`` has ``centres`` (per reported hand), ``sides`` and ``seconds``."""
     s: dict = dict.fromkeys(("visible", "found", "false", "duplicate", "ignored", "no_hand_photos",
-                             "no_hand_photos_reported", "side_checked", "side_right"), 0)  # fmt: skip
+                             "no_hand_photos_reported", "side_checked", "side_right", "side_wrong_flagged",
+                             "side_right_flagged"), 0)  # fmt: skip
     s.update(photos=len(photos), misses=[], false_hands=[], tag_visible=Counter(), tag_found=Counter(),
              verdicts=Counter(), flagged=Counter(), seconds=[])  # fmt: skip
     for p in photos:
@@ -238,7 +240,8 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
         if not boxes:
             s["no_hand_photos"] += 1
             s["no_hand_photos_reported"] += int("false" in m.kind)
-        flags = r.get("flags") or [[] for _ in m.kind]
+        every_flag = r.get("flags") or [[] for _ in m.kind]
+        flags = [[f for f in fl if f != SIDE_FLAG] for fl in every_flag]  # the flags on the fit itself
         for i, k in enumerate(m.kind):
             if k in ("false", "duplicate"):
                 s["flagged"][k] += int(bool(flags[i]))
@@ -258,7 +261,9 @@ def score(photos: list[dict], results: dict[str, dict], verdicts: dict[tuple[str
             s["tag_found"].update(tags)
             if h.get("side") in ("left", "right"):
                 s["side_checked"] += 1
-                s["side_right"] += int(r["sides"][i] == h["side"])
+                right = r["sides"][i] == h["side"]
+                s["side_right"] += int(right)
+                s["side_right_flagged" if right else "side_wrong_flagged"] += int(SIDE_FLAG in every_flag[i])
             v = verdicts.get((p["id"], j))
             if v is not None and int(v.get("hand", i)) != i:  # the verdict was on another reported hand
                 v = None
@@ -325,16 +330,19 @@ def table(manifest: dict, split: str, results: dict, per_split: dict[str, dict],
     lines += ["", "## Fit quality flags", "",
               "How many reported hands `extras.quality` flags (piano.rgb.quality: fingers_collapsed, "
               "keypoints_inconsistent, overlaps_hand), by what they are. A flag should be raised on the hands with "
-              "bones partly or not on the hand, on false hands and on duplicates, and not on the others.", "",
+              "bones partly or not on the hand, on false hands and on duplicates, and not on the others. "
+              f"`{SIDE_FLAG}` is counted against the annotated sides instead (last two columns).", "",
               "| split | on the hand: flagged | partly: flagged | off the hand: flagged | not reviewed: flagged "
-              "| false hands: flagged | duplicates: flagged |",
-              "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+              "| false hands: flagged | duplicates: flagged | side wrong: flagged | side right: flagged |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for name in rows:
         s, f = per_split[name], per_split[name]["flagged"]
         v = s["verdicts"]
         lines.append(f"| {name} | {_ratio(f['on_hand'], v['on_hand'])} | {_ratio(f['partly'], v['partly'])} | "
                      f"{_ratio(f['off_hand'], v['off_hand'])} | {_ratio(f['not_reviewed'], v['not_reviewed'])} | "
-                     f"{_ratio(f['false'], s['false'])} | {_ratio(f['duplicate'], s['duplicate'])} |")  # fmt: skip
+                     f"{_ratio(f['false'], s['false'])} | {_ratio(f['duplicate'], s['duplicate'])} | "
+                     f"{_ratio(s['side_wrong_flagged'], s['side_checked'] - s['side_right'])} | "
+                     f"{_ratio(s['side_right_flagged'], s['side_right'])} |")  # fmt: skip
     lines += ["", "## Found per tag", "", "A hand may carry several tags; `plain` is a hand without any.", "",
               "| tag | meaning | " + " | ".join(f"{n}: found / visible" for n in rows) + " |",
               "|---|---|" + "---:|" * len(rows)]  # fmt: skip

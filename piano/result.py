@@ -39,7 +39,8 @@ class AnatomyCheck(TypedDict):
 
 class FitQuality(TypedDict):
     """Whether a photo fit is to be trusted (:mod:`piano.rgb.quality`): ``ok`` when no flag is raised;
-    ``flags`` among fingers_collapsed, keypoints_inconsistent, overlaps_hand; and the numbers behind them."""
+    ``flags`` among fingers_collapsed, keypoints_inconsistent, overlaps_hand, side_disagrees_with_arm; and the
+    numbers behind them."""
 
     ok: bool
     flags: list[str]
@@ -67,7 +68,9 @@ class Diagnostics(TypedDict, total=False):
     detector's metric keypoints, camera axes, centred), ``reprojection_error_px`` (mean) and
     ``reprojection_error_px_at_256`` (scaled to a 256 px hand box), ``hand_box_px``, ``right_score``,
     ``palm_score``, ``camera``, ``anatomy``, ``fit_iterations``, ``contrast_stretched``, ``quality``
-    (:class:`FitQuality`: flags for fits not to be trusted).
+    (:class:`FitQuality`: flags for fits not to be trusted), ``side_source`` (landmarks: the landmark model's
+    handedness / request), ``arm_side`` (the person's side of the arm the body puts the hand on, ``None`` where
+    no body is seen at the hand; checked against the side in ``quality``).
     """
 
     joint_sigma_mm: np.ndarray
@@ -99,6 +102,7 @@ class Diagnostics(TypedDict, total=False):
     fit_iterations: int
     contrast_stretched: bool
     quality: FitQuality
+    arm_side: str | None
 
 
 class ArrayBundle(Protocol):

@@ -204,6 +204,18 @@ def hands_from_body(
     return found
 
 
+def arm_of(hand: HandKeypoints, proposals: list[ArmProposal]) -> str | None:
+    """The side of the body (``"left"``/``"right"`` of the person) of the arm this hand is on: the arm whose
+    wrist lies nearest the hand's wrist keypoint and within half the hand's size (as :func:`hands_from_body`
+    matches them), the arm a body-proposed hand came from, or None when no body is seen there."""
+    if "arm" in hand.extras:
+        return str(hand.extras["arm"])
+    dist = [float(np.linalg.norm(hand.keypoints_px[0] - p.wrist_px)) for p in proposals]
+    if not dist or min(dist) > 0.5 * hand.box_size():
+        return None
+    return proposals[int(np.argmin(dist))].side
+
+
 def arm_proposals(image: np.ndarray, pose_model: Infer, pose_landmark_model: Infer, recrop_model: Infer,
                   pil_image: Image.Image | None = None, max_people: int = MAX_PEOPLE) -> list[ArmProposal]:  # fmt: skip
     """A hand crop for each visible wrist of each person in the photo (at most ``max_people``)."""

@@ -35,13 +35,13 @@ from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
 from piano.fitting import FitResult, Fitter, Priors
 from piano.model import FINGER_NAMES, PianoModel
 from piano.result import Diagnostics, HandResult, result_to_json
-from piano.rgb.body import BodyModels, arm_proposals, hands_from_body
+from piano.rgb.body import ArmProposal, BodyModels, arm_of, arm_proposals, hands_from_body
 from piano.rgb.camera import Camera, camera_for_image, exif_tags
 from piano.rgb.detect import HandKeypoints, detect_hands, is_greyscale, merge_hands, sample_pixels
 from piano.rgb.fit import DetectorNoise, fit_keypoints, joint_sigma_mm, reprojection_error_px
 from piano.rgb.keypoint_map import KeypointMap
 from piano.rgb.lift import lift
-from piano.rgb.quality import fit_quality, mark_overlaps
+from piano.rgb.quality import fit_quality, mark_overlaps, mark_side
 from piano.rgb.render import composite, overlay, rasterize
 from piano.runtime import Infer, OnnxModel, check_manifest
 
@@ -232,6 +232,7 @@ def predict(
         # tiles of a large photo cost nine detector passes, paid once.
         hands = detect_hands(stretched, models.palm, models.landmarks, max_hands=max_hands, refine_roi=refine_roi,
                              tile_grids=(), greyscale=is_greyscale(image))  # fmt: skip
+    proposals: list[ArmProposal] = []
     if models.body is not None and body:
         seen = stretched if stretched is not None else image
         proposals = arm_proposals(seen, models.body.pose, models.body.pose_landmarks, models.body.recrop)
@@ -240,6 +241,10 @@ def predict(
     if not hands:
         raise NoHandFoundError("no hand detected in the photo", code="no_hand_detected", confidence=0.0)
 
+    # The side is the landmark model's handedness, checked against the arm the body puts the hand on (flagged
+    # where they disagree): the arm is not taken instead, since the pose model gives a wrist near two people's
+    # hands to either of them (photo1: a girl's thumbs-up as the woman's left wrist).
+    arms = [arm_of(hand, proposals) for hand in hands]
     sides = [hand.side if side == "auto" else side for hand in hands]
     prepared = [_prepare(hand, camera, s) for hand, s in zip(hands, sides, strict=True)]
     init = lift(
@@ -253,6 +258,9 @@ def predict(
         evidence = _Evidence(hand.keypoints_px, hand.box_size(), hand.right_score, hand.palm_score, hand.presence,
                              stretched is not None)  # fmt: skip
         results.append(_hand_result(image, model, ctx, kmap, camera, fit, kp, world, hand_side, evidence, render))
+        results[-1].extras["side_source"] = "request" if side != "auto" else "landmarks"
+        results[-1].extras["arm_side"] = arms[k]
+        mark_side(results[-1].extras["quality"], hand_side, arms[k])
     mark_overlaps([r.extras["quality"] for r in results], [hand.keypoints_px for hand in hands])
     return results
 
@@ -395,7 +403,12 @@ def refit(
                         joint_anchors=_anchors(model, result, flip, targets, reject_fingers))  # fmt: skip
     evidence = _Evidence(keypoints_px, float(e["hand_box_px"]), float(e["right_score"]), float(e["palm_score"]),
                          float(result.confidence), bool(e.get("contrast_stretched", False)))  # fmt: skip
-    return _hand_result(image, model, ctx, models.keypoint_map, camera, fit, kp, world, result.side, evidence, render)
+    refitted = _hand_result(image, model, ctx, models.keypoint_map, camera, fit, kp, world, result.side, evidence,
+                            render)  # fmt: skip
+    for key in ("side_source", "arm_side"):  # the side is the source's
+        if key in e:
+            refitted.extras[key] = e[key]
+    return refitted
 
 
 def label_image(results: list[HandResult], model: PianoModel, camera: Camera | None = None) -> np.ndarray:

@@ -11,7 +11,10 @@ checks here look at the keypoints themselves and at how the hands of one photo r
   lie farther than :attr:`QualityLimits.keypoint_fit_max_mm` (RMS, centred) from them, as when a finger's chain
   runs onto another hand;
 - ``overlaps_hand``: the hand's keypoint box lies mostly inside another reported hand's (:func:`box_overlap`
-  above :attr:`QualityLimits.overlap_max`): one hand reported twice, or two hands sharing keypoints.
+  above :attr:`QualityLimits.overlap_max`): one hand reported twice, or two hands sharing keypoints;
+- ``side_disagrees_with_arm``: the body (:mod:`piano.rgb.body`) puts the hand on the arm of the other side than
+  the landmark model's handedness: one of them is wrong (a small or gripping hand's handedness, or a wrist
+  given to the wrong one of two people).
 
 The limits were set on the evaluation photos the project may tune on (``dev`` of
 ``benchmarks/rgb_wild_manifest.json``) and on synthetic corruptions of their hands (docs/rgb.md); the
@@ -99,3 +102,11 @@ def mark_overlaps(qualities: list[FitQuality], keypoints_px: list[np.ndarray],
         if quality["overlap"] > limits.overlap_max and "overlaps_hand" not in quality["flags"]:
             quality["flags"].append("overlaps_hand")
             quality["ok"] = False
+
+
+def mark_side(quality: FitQuality, side: str, arm_side: str | None) -> None:
+    """Flag ``side_disagrees_with_arm`` when the body shows the hand on the other side's arm
+    (:func:`piano.rgb.body.arm_of`; ``None``: no body seen there, nothing to check)."""
+    if arm_side is not None and arm_side != side and "side_disagrees_with_arm" not in quality["flags"]:
+        quality["flags"].append("side_disagrees_with_arm")
+        quality["ok"] = False

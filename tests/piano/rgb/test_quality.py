@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from piano.rgb import pipeline as rgb
-from piano.rgb.quality import FINGER_CHAINS, QualityLimits, box_overlap, fit_quality, mark_overlaps
+from piano.rgb.quality import FINGER_CHAINS, QualityLimits, box_overlap, fit_quality, mark_overlaps, mark_side
 
 ROOT = Path(__file__).resolve().parents[3]
 ARTIFACTS = ROOT / "artifacts" / "rgb"
@@ -26,12 +26,30 @@ def photo1(model):
     return rgb.predict(image, rgb.load_models(ARTIFACTS), model)
 
 
-def test_the_two_hands_of_photo1_are_not_flagged(photo1):
+def test_the_two_hands_of_photo1_keep_their_shape_and_one_meets_the_wrong_arm(photo1):
+    """No shape flag on photo1's two right hands. The woman's OK sign is on her right arm; the girl's thumbs-up,
+    in front of the woman, is given by the pose model to the woman's left wrist: flagged, the side kept."""
     assert len(photo1) == 2
     for hand in photo1:
         quality = hand.extras["quality"]
-        assert quality["ok"] and quality["flags"] == [], quality
+        assert not set(quality["flags"]) & {"fingers_collapsed", "keypoints_inconsistent", "overlaps_hand"}, quality
         assert quality["finger_ratio_min"] > 0.6 and quality["keypoint_fit_mm"] < 10.0 and quality["overlap"] == 0.0
+        assert hand.side == "right" and hand.extras["side_source"] == "landmarks"
+    ok_sign, thumbs_up = sorted(photo1, key=lambda h: float(h.extras["keypoints_2d_px"][:, 0].mean()))
+    assert ok_sign.extras["arm_side"] == "right" and ok_sign.extras["quality"]["flags"] == []
+    assert thumbs_up.extras["arm_side"] == "left"
+    assert thumbs_up.extras["quality"]["flags"] == ["side_disagrees_with_arm"] and not thumbs_up.extras["quality"]["ok"]
+
+
+def test_side_is_checked_against_the_arm_only_where_a_body_is_seen():
+    def quality():
+        return {"ok": True, "flags": [], "presence": 1.0, "finger_ratio_min": 1.0, "keypoint_fit_mm": 1.0,
+                "overlap": 0.0}  # fmt: skip
+
+    for side, arm, flagged in (("right", None, False), ("right", "right", False), ("left", "right", True)):
+        q = quality()
+        mark_side(q, side, arm)
+        assert (q["flags"] == ["side_disagrees_with_arm"]) == flagged and q["ok"] == (not flagged)
 
 
 def test_fingers_pulled_into_the_palm_are_flagged(photo1):
