@@ -1,10 +1,11 @@
 """The whole MRI training recipe as one command: ``python -m model_export.mri.pipeline``.
 
 From a fresh clone (with ``PIANO_MODEL`` set) it generates the synthetic data, trains the encoder with the
-committed models' schedule, refits its read-outs, calibrates the no-hand threshold, trains the bone net,
-calibrates the bone fit's trust limit, exports everything to ``models/mri`` and writes the evaluation table
-(``benchmarks/results/mri_eval.md``). On this project's 2-core machine that is about 6 hours of one CPU
-thread (the encoder 3 h 45 min, the bone net an hour, data generation beside them).
+committed models' schedule, refits its read-outs, calibrates the no-hand threshold, trains the bone net on the
+generator's training ranges and fine-tunes it on every contrast family, calibrates the bone fit's trust limit,
+exports everything to ``models/mri`` and writes the evaluation table (``benchmarks/results/mri_eval.md``). On
+this project's 2-core machine that is about 6 hours of one CPU thread (the encoder 3 h 45 min, the bone net an
+hour and its fine-tuning 20 minutes, data generation beside them).
 
 Each stage is one of the modules' own commands (listed by ``--dry-run``), run as a subprocess; finished stages
 are recorded in ``artifacts/mri/pipeline.json`` and skipped when the command is run again, so a stopped run
@@ -40,6 +41,9 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("read-outs", "model_export.mri.presence", f"--checkpoint {RUN}/final.pt --export {EXPORT}"),
     ("no-hand-calibration", "model_export.mri.evaluate", "--calibrate"),
     ("bonenet", "model_export.mri.bonenet", f"--out {BONENET_RUN} --steps 3000 --width 8 --export {EXPORT}"),
+    ("bonenet-full", "model_export.mri.bonenet",
+     f"--init {EXPORT}/bonenet.onnx --ranges full --steps 2000 --lr 5e-4 --out {BONENET_RUN}-full --val-every 250 "
+     f"--export {EXPORT}"),
     ("bone-calibration", "model_export.mri.evaluate", "--calibrate-bones 32"),
     ("evaluation", "model_export.mri.evaluate", f"--n 64 --run-dir {RUN}"),
 )  # fmt: skip

@@ -563,23 +563,23 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
 # trusted: the estimate before it is kept (a bone net that misreads a contrast marks soft tissue as bone, and
 # no hand fits that). `python -m model_export.mri.evaluate --calibrate-bones 32` prints the limit with the
 # lowest mean joint error on tuning scans (seeds 8000000-31 and shifted 8500000-15, never evaluated) and
-# stores it in bonenet.json: for the committed bone net 2.27 mm (35 of 48 fits trusted; mean joint error
-# 15.4 mm without the refinement, 13.6 mm trusting every fit, 12.7 mm at the limit).
-BONE_SURFACE_MAX_MM = 2.27
+# stores it in bonenet.json: for the committed bone net 2.28 mm (39 of 48 fits trusted; mean joint error
+# 15.4 mm without the refinement, 12.2 mm trusting every fit, 11.9 mm at the limit).
+BONE_SURFACE_MAX_MM = 2.28
 # A finger of a trusted bone fit whose visible bones lie farther than this (mean mm) from the bone net's
 # boundaries is reported uncertain (``fingers_uncertain``). `python -m model_export.mri.evaluate
 # --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
 # the others, Youden's J) and stores it in bonenet.json.
-FINGER_SURFACE_TRUST_MM = 1.64
+FINGER_SURFACE_TRUST_MM = 1.89
 # Each joint's standard deviation per world axis (mm), ``extras["joint_sigma_mm"]``: for a trusted bone fit,
 # binned by how far the joint's finger sits from the mask's boundaries (JOINT_SIGMA_EDGES_MM; the carpal
 # joint by the whole hand's distance, a finger outside the field of view in the last bin); for the encoder's
 # estimate, one value. `python -m model_export.mri.evaluate --calibrate-bones 32` chooses them on the tuning
 # scans (the root mean square error per axis of the joints in each bin) and stores them in bonenet.json.
-# For the committed bone net (48 tuning scans, 35 fits trusted; 875 joints, about 220 per bin):
-JOINT_SIGMA_EDGES_MM = (1.4, 1.69, 2.0)
-JOINT_SIGMA_MM = (2.05, 3.84, 9.13, 13.3)
-ENCODER_JOINT_SIGMA_MM = 20.92
+# For the committed bone net (48 tuning scans, 39 fits trusted; 975 joints, about 245 per bin):
+JOINT_SIGMA_EDGES_MM = (1.44, 1.65, 1.91)
+JOINT_SIGMA_MM = (1.82, 7.1, 7.88, 15.11)
+ENCODER_JOINT_SIGMA_MM = 21.98
 
 
 def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None = None) -> Diagnostics:
