@@ -225,3 +225,11 @@ def test_a_small_hand_inside_a_large_one_is_dropped():
     # two hands of similar size that overlap (touching hands) both stay
     neighbour = hand((420, 300), 180, 0.9)
     assert len(hd._dedupe([big, neighbour])) == 2
+
+
+def test_skin_tint_is_the_brightness_times_the_tint_for_every_pixel():
+    """The table lookup gives what the tint means pixel by pixel: the channels' mean times SKIN_TINT (float32)."""
+    image = np.random.default_rng(3).integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    grey = image.astype(np.float32).mean(axis=2, keepdims=True)
+    want = np.clip(grey * np.asarray(hd.SKIN_TINT, dtype=np.float32), 0, 255).astype(np.uint8)
+    assert np.array_equal(hd.skin_tinted(image), want)
