@@ -116,7 +116,20 @@ def post(client: httpx.Client, served: Served, photo: Path, data: bytes) -> None
         raise SystemExit(f"{served.name}: {photo.name} -> {response.status_code} {response.text[:300]}")
 
 
-def table(photos: list[Path], base: Served, new: Served, rounds: int, load: tuple[str, str]) -> str:
+def revision(checkout: Path) -> str:
+    """The checkout's commit (short), ``+dirty`` with uncommitted changes; ``unknown`` outside git."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short=7", "HEAD"], cwd=checkout, check=True, capture_output=True,
+                             text=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=checkout, check=True,
+                               capture_output=True, text=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty else "")
+
+
+def table(photos: list[Path], base: Served, new: Served, rounds: int, load: tuple[str, str],
+          revisions: tuple[str, str] = ("unknown", "unknown")) -> str:  # fmt: skip
     def medians(s: Served) -> np.ndarray:
         return np.array([np.median(s.seconds[p.name]) for p in photos])
 
@@ -125,6 +138,10 @@ def table(photos: list[Path], base: Served, new: Served, rounds: int, load: tupl
     p50b, p50n = float(np.median(mb)), float(np.median(mn))
     lines = [
         "# Photos through POST /v1/rgb: this checkout against a baseline, same run",
+        "",
+        f"Baseline: {revisions[0]}, with the detector models its own converter builds; new: {revisions[1]}. "
+        "Command: `python benchmarks/bench_rgb_photos.py --baseline BASE --baseline-detector BASE_DETECTOR PHOTOS "
+        f"--rounds {rounds}`.",
         "",
         f"Measured {dt.date.today().isoformat()} on {cpu_description()} ({os.cpu_count()} cores, shared), "
         f"load average {load[0]} before, {load[1]} after; {len(photos)} photos, {rounds} rounds each, one "
@@ -187,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             for s in (base, new):
                 s.proc.terminate()
                 s.proc.wait(timeout=30)
-    text = table(photos, base, new, args.rounds, (load_before, load_average()))
+    revisions = (revision(args.baseline.resolve()), revision(ROOT))
+    text = table(photos, base, new, args.rounds, (load_before, load_average()), revisions)
     print(text)
     if args.out:
         args.out.write_text(text)
