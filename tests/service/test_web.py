@@ -219,24 +219,33 @@ def test_panes_follow_the_patient_not_the_voxel_order(server, readiness, page, m
         assert a.shape == b.shape and np.array_equal(a, b)
 
 
+def _alter_hands(page, change) -> None:
+    """Every hand of the result documents the page fetches passed through ``change`` (in place) on its way."""
+
+    def route_handler(route):
+        response = route.fetch()
+        if response.status != 200 or "application/json" not in response.headers.get("content-type", ""):
+            return route.fulfill(response=response)
+        doc = response.json()
+        for hand in doc.get("hands", []):
+            change(hand)
+        route.fulfill(response=response, json=doc)
+
+    page.route("**/v1/results/*", route_handler)
+
+
 def test_untrusted_result_shows_its_warning(server, readiness, page, mri_file):
     """A result that says its bone fit was not used (as the pipeline does when no fit is trusted) is shown as
     not to be relied on: the result document is altered on its way to the page."""
     if "mri_encoder" not in readiness["models"]:
         pytest.fail(f"the MRI pipeline is not loaded: {readiness['models']['unavailable'].get('mri')}")
 
-    def untrusted(route):
-        response = route.fetch()
-        if response.status != 200 or "application/json" not in response.headers.get("content-type", ""):
-            return route.fulfill(response=response)
-        doc = response.json()
-        for hand in doc.get("hands", []):
-            hand["extras"]["refinement"] = "joints"
-            hand["extras"]["fingers_uncertain"] = ["thumb", "index", "middle", "ring", "little"]
-            hand["beta"][0] = -1625.0
-        route.fulfill(response=response, json=doc)
+    def untrusted(hand):
+        hand["extras"]["refinement"] = "joints"
+        hand["extras"]["fingers_uncertain"] = ["thumb", "index", "middle", "ring", "little"]
+        hand["beta"][0] = -1625.0
 
-    page.route("**/v1/results/*", untrusted)
+    _alter_hands(page, untrusted)
     _run_upload(page, server.url, mri_file, "web_untrusted")
     assert page.get_attribute("#trust", "data-trust") == "untrusted"
     text = page.inner_text("#trust")
@@ -249,17 +258,11 @@ def test_flagged_photo_hand_shows_its_quality_warning(server, readiness, page):
     if "rgb_detector" not in readiness["models"]:
         pytest.fail(f"the photo pipeline is not loaded: {readiness['models']['unavailable'].get('rgb')}")
 
-    def flagged(route):
-        response = route.fetch()
-        if response.status != 200 or "application/json" not in response.headers.get("content-type", ""):
-            return route.fulfill(response=response)
-        doc = response.json()
-        for hand in doc.get("hands", []):
-            hand["extras"]["quality"] = hand["extras"]["quality"] | {"ok": False, "flags": ["overlaps_hand"]}
-            hand["confidence"] = 0.99
-        route.fulfill(response=response, json=doc)
+    def flagged(hand):
+        hand["extras"]["quality"] = hand["extras"]["quality"] | {"ok": False, "flags": ["overlaps_hand"]}
+        hand["confidence"] = 0.99
 
-    page.route("**/v1/results/*", flagged)
+    _alter_hands(page, flagged)
     _run_upload(page, server.url, PHOTOS / "photo3.jpg", "web_flagged")
     assert page.get_attribute("#trust", "data-trust") == "caution"
     assert "overlaps another reported hand" in page.inner_text("#trust")

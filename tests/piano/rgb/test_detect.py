@@ -134,14 +134,11 @@ def test_a_palm_found_twice_gets_one_landmark_pass(monkeypatch):
     presence = dict.fromkeys(keys, 0.95)  # what the fake landmark model says for each crop
     calls: list[list[int]] = []
 
+    scattered = _fake_landmarks(presence)
+
     def fake_landmarks(image, rois, model, pil_image=None):
         calls.append([keys.index(tuple(np.round(r.center, 1))) for r in rois])
-        rng = np.random.default_rng(0)
-        return [
-            (r.center + rng.normal(size=(21, 2)) * 20.0, np.zeros(21), np.zeros((21, 3)),
-             presence[tuple(np.round(r.center, 1))], 0.9)
-            for r in rois
-        ]  # fmt: skip
+        return scattered(image, rois, model, pil_image)
 
     monkeypatch.setattr(hd, "run_landmarks", fake_landmarks)
     image = np.zeros((600, 900, 3), np.uint8)
