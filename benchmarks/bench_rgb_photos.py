@@ -36,7 +36,7 @@ import httpx
 import numpy as np
 from bench_service import free_port, load_average
 
-from model_export.machine import cpu_description
+from model_export.machine import cpu_description, git_revision
 
 ROOT = Path(__file__).resolve().parents[1]
 SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -117,15 +117,9 @@ def post(client: httpx.Client, served: Served, photo: Path, data: bytes) -> None
 
 
 def revision(checkout: Path) -> str:
-    """The checkout's commit (short), ``+dirty`` with uncommitted changes; ``unknown`` outside git."""
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short=7", "HEAD"], cwd=checkout, check=True, capture_output=True,
-                             text=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=checkout, check=True,
-                               capture_output=True, text=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return rev + ("+dirty" if dirty else "")
+    """The checkout's commit (short), ``+dirty`` with uncommitted changes to its tracked files."""
+    rev = git_revision(checkout, untracked=False)
+    return rev if rev.startswith("unknown") else rev[:7] + rev[40:]
 
 
 def table(photos: list[Path], base: Served, new: Served, rounds: int, load: tuple[str, str],

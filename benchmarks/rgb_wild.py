@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export.machine import git_revision
+
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = ROOT / "benchmarks" / "rgb_wild_manifest.json"
 REVIEW = ROOT / "benchmarks" / "rgb_wild_review.json"
@@ -177,14 +179,7 @@ def match_hands(centres: list[np.ndarray], boxes: list[list[float]], ignore: lis
 def code_revision(root: Path = ROOT) -> str:
     """The last commit touching what the RGB path's result depends on (``CODE_PATHS``), ``+dirty`` with
     uncommitted changes there; ``unknown`` outside a git checkout."""
-    try:
-        rev = subprocess.run(["git", "log", "-1", "--format=%H", "--", *CODE_PATHS], cwd=root, check=True,
-                             capture_output=True, text=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", *CODE_PATHS], cwd=root, check=True,
-                               capture_output=True, text=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return (rev or "unknown") + ("+dirty" if dirty else "")
+    return git_revision(root, CODE_PATHS)
 
 
 def head_commit(root: Path = ROOT) -> str:

@@ -1,11 +1,25 @@
-"""The machine a measurement ran on, for the reports: timings, and the outcome of fits that can end in another
-local minimum after floating-point differences, depend on the CPU's vector extensions (AVX2 vs AVX-512 builds
-of numpy's and onnxruntime's kernels)."""
+"""The machine and the code a measurement ran on, for the reports: timings, and the outcome of fits that can end
+in another local minimum after floating-point differences, depend on the CPU's vector extensions (AVX2 vs
+AVX-512 builds of numpy's and onnxruntime's kernels)."""
 
 from __future__ import annotations
 
 import platform
+import subprocess
 from pathlib import Path
+
+
+def git_revision(checkout: Path, paths: tuple[str, ...] = (), *, untracked: bool = True) -> str:
+    """The last commit of ``checkout`` touching ``paths`` (all: HEAD), full hash, ``+dirty`` with uncommitted
+    changes there (new untracked files included unless ``untracked`` is False); ``unknown`` outside git."""
+    status = ["git", "status", "--porcelain", *([] if untracked else ["--untracked-files=no"]), "--", *paths]
+    try:
+        rev = subprocess.run(["git", "log", "-1", "--format=%H", "--", *paths], cwd=checkout, check=True,
+                             capture_output=True, text=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(status, cwd=checkout, check=True, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return (rev or "unknown") + ("+dirty" if dirty else "")
 
 
 def cpu_description() -> str:

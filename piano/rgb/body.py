@@ -193,8 +193,7 @@ def hands_from_body(
     """The hands the body proposes that the palm detector did not find: one hand per wrist (a proposal whose
     wrist has a found hand's wrist within half that hand's size is that hand), the landmark model run on the
     re-cropped region of the others and kept at ``min_presence``."""
-    free = [p for p in proposals
-            if all(np.linalg.norm(h.keypoints_px[0] - p.wrist_px) > 0.5 * h.box_size() for h in hands)]  # fmt: skip
+    free = [p for p in proposals if not any(_at_wrist(h, p) for h in hands)]
     found = []
     results = run_landmarks(image, [p.roi for p in free], landmark_model, pil_image)
     for p, (px, depth, world, presence, right) in zip(free, results, strict=True):
@@ -204,16 +203,23 @@ def hands_from_body(
     return found
 
 
+def _wrist_distance(hand: HandKeypoints, proposal: ArmProposal) -> float:
+    return float(np.linalg.norm(hand.keypoints_px[0] - proposal.wrist_px))
+
+
+def _at_wrist(hand: HandKeypoints, proposal: ArmProposal) -> bool:
+    """Whether the hand is the one at the proposal's wrist: its wrist keypoint within half the hand's size."""
+    return _wrist_distance(hand, proposal) <= 0.5 * hand.box_size()
+
+
 def arm_of(hand: HandKeypoints, proposals: list[ArmProposal]) -> str | None:
-    """The side of the body (``"left"``/``"right"`` of the person) of the arm this hand is on: the arm whose
-    wrist lies nearest the hand's wrist keypoint and within half the hand's size (as :func:`hands_from_body`
-    matches them), the arm a body-proposed hand came from, or None when no body is seen there."""
+    """The side of the body (``"left"``/``"right"`` of the person) of the arm this hand is on: the nearest arm
+    whose wrist the hand is at (:func:`_at_wrist`, as :func:`hands_from_body` matches them), the arm a
+    body-proposed hand came from, or None when no body is seen there."""
     if "arm" in hand.extras:
         return str(hand.extras["arm"])
-    dist = [float(np.linalg.norm(hand.keypoints_px[0] - p.wrist_px)) for p in proposals]
-    if not dist or min(dist) > 0.5 * hand.box_size():
-        return None
-    return proposals[int(np.argmin(dist))].side
+    at = [p for p in proposals if _at_wrist(hand, p)]
+    return min(at, key=lambda p: _wrist_distance(hand, p)).side if at else None
 
 
 def arm_proposals(image: np.ndarray, pose_model: Infer, pose_landmark_model: Infer, recrop_model: Infer,

@@ -244,8 +244,8 @@ def predict(
     # The side is the landmark model's handedness, checked against the arm the body puts the hand on (flagged
     # where they disagree): the arm is not taken instead, since the pose model gives a wrist near two people's
     # hands to either of them (photo1: a girl's thumbs-up as the woman's left wrist).
-    arms = [arm_of(hand, proposals) for hand in hands]
     sides = [hand.side if side == "auto" else side for hand in hands]
+    side_source = "request" if side != "auto" else "landmarks"
     prepared = [_prepare(hand, camera, s) for hand, s in zip(hands, sides, strict=True)]
     init = lift(
         np.stack([w for _, w in prepared]), np.stack([kp for kp, _ in prepared]), camera, models.lift, ctx.fitter.frames
@@ -256,11 +256,8 @@ def predict(
     for k, (hand, hand_side, (kp, world)) in enumerate(zip(hands, sides, prepared, strict=True)):
         fit = fit_keypoints(ctx.fitter, kmap, camera, kp, world, init.theta[k], init.beta[k], ctx.noise)
         evidence = _Evidence(hand.keypoints_px, hand.box_size(), hand.right_score, hand.palm_score, hand.presence,
-                             stretched is not None)  # fmt: skip
+                             stretched is not None, side_source, arm_of(hand, proposals))  # fmt: skip
         results.append(_hand_result(image, model, ctx, kmap, camera, fit, kp, world, hand_side, evidence, render))
-        results[-1].extras["side_source"] = "request" if side != "auto" else "landmarks"
-        results[-1].extras["arm_side"] = arms[k]
-        mark_side(results[-1].extras["quality"], hand_side, arms[k])
     mark_overlaps([r.extras["quality"] for r in results], [hand.keypoints_px for hand in hands])
     return results
 
@@ -275,6 +272,8 @@ class _Evidence:
     palm_score: float
     presence: float
     contrast_stretched: bool
+    side_source: str  # where the side came from: "landmarks" or "request"
+    arm_side: str | None  # the side of the arm the body puts the hand on (None: no body seen there)
 
 
 def _hand_result(
@@ -317,7 +316,10 @@ def _hand_result(
         "fit_iterations": fit.iterations,
         "contrast_stretched": evidence.contrast_stretched,
         "quality": fit_quality(world, kmap(fit.joints), evidence.presence),
+        "side_source": evidence.side_source,
+        "arm_side": evidence.arm_side,
     }
+    mark_side(extras["quality"], hand_side, evidence.arm_side)
     result = HandResult(
         side=hand_side,
         confidence=float(evidence.presence),
@@ -402,13 +404,9 @@ def refit(
                         trans=np.asarray(result.translation_mm), joint_targets=targets,
                         joint_anchors=_anchors(model, result, flip, targets, reject_fingers))  # fmt: skip
     evidence = _Evidence(keypoints_px, float(e["hand_box_px"]), float(e["right_score"]), float(e["palm_score"]),
-                         float(result.confidence), bool(e.get("contrast_stretched", False)))  # fmt: skip
-    refitted = _hand_result(image, model, ctx, models.keypoint_map, camera, fit, kp, world, result.side, evidence,
-                            render)  # fmt: skip
-    for key in ("side_source", "arm_side"):  # the side is the source's
-        if key in e:
-            refitted.extras[key] = e[key]
-    return refitted
+                         float(result.confidence), bool(e.get("contrast_stretched", False)),
+                         str(e.get("side_source", "landmarks")), e.get("arm_side"))  # fmt: skip
+    return _hand_result(image, model, ctx, models.keypoint_map, camera, fit, kp, world, result.side, evidence, render)
 
 
 def label_image(results: list[HandResult], model: PianoModel, camera: Camera | None = None) -> np.ndarray:
