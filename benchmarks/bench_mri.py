@@ -5,7 +5,8 @@ Run: ``PIANO_MODEL=../shared/piano_model/PIANO_RIGHT_dict.pkl .venv/bin/python b
 ``model_export.synth`` with a fixed 384x384x128 matrix (generated once, cached under artifacts/), stored as a
 gzipped NIfTI, so every repeat does what a request does: decode the NIfTI bytes, find the hand, crop and
 resample, run the encoder (onnxruntime, both mirror images), the layer, the second centred pass, the
-refinement on the bone net's mask (when one is committed), the label volume in the input grid and the GLB.
+refinement on the bone net's mask (when one is committed), the labels from evidence (the fine bone net, when
+one is committed: :mod:`piano.mri.labels`), the label volume in the input grid and the GLB.
 Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's maximum resident set size
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
 
@@ -56,12 +57,14 @@ def scan_bytes(cache: Path, seed: int = SEED) -> bytes:
     return path.read_bytes()
 
 
-def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano, fitter: Fitter) -> dict[str, float]:
+def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano, fitter: Fitter,
+             fine_bonenet=None) -> dict[str, float]:  # fmt: skip
     times = {}
     t0 = time.perf_counter()
     volume = Volume.from_nifti(raw)
     t1 = time.perf_counter()
-    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet)
+    (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet,
+                          fine_bonenet=fine_bonenet)  # fmt: skip
     t2 = time.perf_counter()
     labels = mri.label_volume(model, hand, volume.shape, volume.affine)
     t3 = time.perf_counter()
@@ -85,19 +88,24 @@ def main() -> None:
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
     bonenet = mri.load_bonenet(intra_threads=args.threads) if mri.default_bonenet_path().is_file() else None
+    fine = None
+    if bonenet is not None and mri.default_fine_bonenet_path().is_file():
+        fine = mri.load_fine_bonenet(intra_threads=args.threads)
     fitter = Fitter(model, 10)
-    run_once(raw, encoder, bonenet, model, layer, fitter)  # warm-up
-    # Interleaved with and without the bone refinement, so both see the same machine load.
+    run_once(raw, encoder, bonenet, model, layer, fitter, fine)  # warm-up
+    # Interleaved with and without the bone refinement and the labels from evidence, so all see the same load.
     rounds = [
         (
-            run_once(raw, encoder, bonenet, model, layer, fitter),
+            run_once(raw, encoder, bonenet, model, layer, fitter, fine),
             run_once(raw, encoder, None, model, layer, fitter),
-            run_once(raw_checked, encoder, bonenet, model, layer, fitter) if bonenet is not None else None,
+            run_once(raw_checked, encoder, bonenet, model, layer, fitter, fine) if bonenet is not None else None,
+            run_once(raw, encoder, bonenet, model, layer, fitter) if fine is not None else None,
         )
         for _ in range(args.repeats)
     ]
-    runs, plain = [a for a, _, _ in rounds], [b for _, b, _ in rounds]
-    checked = [c for _, _, c in rounds if c is not None]
+    runs, plain = [a for a, _, _, _ in rounds], [b for _, b, _, _ in rounds]
+    checked = [c for _, _, c, _ in rounds if c is not None]
+    fit_labels = [d for _, _, _, d in rounds if d is not None]
     assert not any(r["checked"] for r in runs) and all(c["checked"] for c in checked), "scans no longer as described"
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     keys = ["decode", "predict", "labels", "glb", "total"]
@@ -125,6 +133,12 @@ def main() -> None:
             f" of 102 tuning scans take this path): total p50 {statistics.median(c['total'] for c in checked):.3f} s,"
             f" p90 {float(np.percentile([c['total'] for c in checked], 90)):.3f} s."
             if bonenet is not None
+            else ""
+        )
+        + (
+            f" With the label volume rasterised from the fit instead of labelled evidence (no fine bone net; same"
+            f" run, interleaved): total p50 {statistics.median(d['total'] for d in fit_labels):.3f} s."
+            if fit_labels
             else ""
         ),
         "",

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Protocol, TypedDict
 import numpy as np
 
 if TYPE_CHECKING:
+    from piano.io.volume import Volume
     from piano.model import PianoModel
 
 
@@ -61,7 +62,9 @@ class Diagnostics(TypedDict, total=False):
     ``None`` where not seen), ``fingers_uncertain`` (finger names not to rely on), ``p_right`` (the encoder's
     side probability), ``crop_affine [4, 4]`` (encoder crop voxel -> world), ``foreground_ml``,
     ``hand_bone_ml``, ``centroid_mm`` (the weighted RMS distance of the fitted bones' centroids from the
-    labelled ones, evidence pipeline), ``labels_source`` (what the label volume is made from).
+    labelled ones, evidence pipeline), ``labels_source`` (what the label volume is made from: ``"evidence"``,
+    the image's bones labelled by the fit, or ``"piano_fit"``, the fitted bones rasterised),
+    ``labels_fit_bones`` (with evidence: the bones rasterised from the fit for want of it).
 
     Photos (``camera_mm``): ``keypoints_2d_px [21, 2]`` (the detector's, MediaPipe order),
     ``fitted_keypoints_2d_px [21, 2]``, ``joints_2d_px [25, 2]``, ``world_keypoints_mm [21, 3]`` (the
@@ -87,6 +90,7 @@ class Diagnostics(TypedDict, total=False):
     hand_bone_ml: float
     centroid_mm: float
     labels_source: str
+    labels_fit_bones: list[int]
     # photos
     keypoints_2d_px: np.ndarray
     fitted_keypoints_2d_px: np.ndarray
@@ -114,13 +118,15 @@ class ArrayBundle(Protocol):
 class Artifacts(TypedDict, total=False):
     """A hand's large outputs, kept as files (never JSON).
 
-    MRI: ``bone_map`` (the bone map the hand was fitted to; what :func:`piano.mri.refit` fits to again).
+    MRI: ``bone_map`` (the bone map the hand was fitted to; what :func:`piano.mri.refit` fits to again) and
+    ``labels`` (a :class:`~piano.io.volume.Volume` of uint8 bone labels on the input's grid, from evidence).
     Photos: ``label_image [H, W] uint8`` (bone id + 1, 0 background), ``inverse_depth_image [H, W] float32``
     (1 / depth in mm of the drawn bone surface, 0 elsewhere: how hands are combined) and ``overlay [H, W, 3]
     uint8`` (this hand's bones over the photo).
     """
 
     bone_map: ArrayBundle
+    labels: Volume
     label_image: np.ndarray
     inverse_depth_image: np.ndarray
     overlay: np.ndarray

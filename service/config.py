@@ -38,6 +38,11 @@ class Settings(BaseSettings):
         "auto", description="onnx: require layer_onnx; numpy: torch-free numpy layer; auto: onnx if the file exists"
     )
     mri_model_dir: Path = Field(_ROOT / "models" / "mri", description="the trained MRI encoder (+ manifest)")
+    mri_labels_from_evidence: bool = Field(
+        True,
+        description="label volumes from the fine bone net's evidence (bonenet_fine.onnx, about 0.35 s more per "
+        "scan); False: the fitted bones rasterised",
+    )
     rgb_model_dir: Path = Field(_ROOT / "models" / "rgb", description="the trained keypoint-to-PIANO regressor")
     rgb_detector_dir: Path = Field(_ROOT / "artifacts" / "rgb", description="the hand detector built at set-up")
     onnx_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model (0 = onnxruntime default)")

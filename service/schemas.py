@@ -64,7 +64,8 @@ class Hand(BaseModel):
     extras: dict[str, Any] | None = Field(
         None,
         description="how the hand was found and how sure the pipeline is (piano.result.Diagnostics): photo "
-        "keypoints (px), camera, fit errors; MRI refinement, side source, fingers_uncertain, joint_sigma_mm",
+        "keypoints (px), camera, fit errors; MRI refinement, side source, fingers_uncertain, joint_sigma_mm, "
+        "labels_source (the label volume from the image's evidence or the fit rasterised)",
     )
 
 

@@ -60,8 +60,8 @@ applications:
           target_ongoing_requests: 32
           upscale_delay_s: 10
           downscale_delay_s: 120
-      # The MRI models (models/mri, committed): the encoder, and the bone net that refines every scan's fit
-      # (the heavier of the two: a 3D U-Net on the scan at 2 mm). Serve rejects entries for deployments the
+      # The MRI models (models/mri, committed): the encoder, the bone net that refines every scan's fit
+      # (a 3D U-Net on the scan at 2 mm) and the fine bone net the labels come from (below). Serve rejects entries for deployments the
       # application lacks, so drop these where models/mri is not installed.
       - name: model_mri_encoder
         max_ongoing_requests: 16
@@ -73,3 +73,10 @@ applications:
         ray_actor_options: {num_cpus: 0.5}
         user_config: {max_batch_size: 4, batch_wait_timeout_s: 0.01}
         autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 8, target_ongoing_requests: 2}
+      # The fine bone net the label volume comes from: the same U-Net at 1 mm over each part of the fitted
+      # hand (six calls per scan, each grid its own size, so batching rarely joins two).
+      - name: model_mri_bonenet_fine
+        max_ongoing_requests: 12
+        ray_actor_options: {num_cpus: 0.5}
+        user_config: {max_batch_size: 1, batch_wait_timeout_s: 0.0}
+        autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 8, target_ongoing_requests: 3}

@@ -9,6 +9,11 @@ needs the whole hand's context, which the encoder and the skeleton already carry
 Input ``volume [B, 1, X, Y, Z]`` (:func:`piano.mri.pipeline.normalise`-d, any size divisible by 4); output
 ``logits [B, 1, X, Y, Z]`` (bone where > 0).
 
+The *fine bone net* the labels come from (:mod:`piano.mri.labels`) is the same network fine-tuned at 1 mm
+(``--spacing 1.0 --centre bone --name bonenet_fine``: patches of 64 mm centred near a random bone vertex, so
+fingertips are seen as often as the palm; ``--clip-grad``: the exported net's folded batch norms do not damp
+a bad step, and without clipping a run at lr 1e-3 diverged).
+
 Train (``python -m model_export.mri.bonenet --export models/mri``; ``--out DIR``, ``--steps S``): samples are
 generated on the fly (:mod:`model_export.synth`, training ranges, 2 mm world-aligned grids, seeds from
 :data:`SEED_BASE`, never used by the encoder, its validation or the evaluation), in a worker process while
@@ -42,8 +47,6 @@ PATCH = 64
 SEED_BASE = 20_000_000
 VAL_SEED = 21_000_000
 N_VAL = 24
-ONNX_NAME = "bonenet.onnx"
-MANIFEST_NAME = "bonenet.json"
 
 
 def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -117,10 +120,13 @@ def exported_weights(path: str | Path) -> tuple[dict[str, np.ndarray], list[tupl
 
 
 def make_sample(
-    seed: int, random_contrast_prob: float | None = None, ranges: str = "training"
-) -> tuple[np.ndarray, np.ndarray]:
-    """(normalised image, bone mask) ``[PATCH]^3`` of synthetic scan ``seed``: a 2 mm grid whose centre lies
-    up to ~3 cm from the hand's (so patches show every part of the hand, and its edges).
+    seed: int, random_contrast_prob: float | None = None, ranges: str = "training",
+    spacing_mm: float = SPACING_MM, jitter_mm: float = 20.0, on_bone: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(normalised image, bone mask) ``[PATCH]^3`` of synthetic scan ``seed``: a grid of ``spacing_mm`` whose
+    centre lies about ``jitter_mm`` (standard deviation per axis) from the hand's (so patches show every part
+    of the hand, and its edges), or with ``on_bone`` from a random bone vertex (for grids smaller than the
+    hand). Finer than 2 mm, the bones are rendered at 0.75 times the grid's spacing.
 
     ``ranges``: ``"training"`` (the generator's training ranges) or ``"full"``
     (:data:`model_export.synth.config.FULL_CONTRASTS`: every contrast family, free intensities in most
@@ -139,8 +145,9 @@ def make_sample(
     if random_contrast_prob is not None:
         chosen = dataclasses.replace(family, random_contrast_prob=random_contrast_prob)
     cfg = SynthConfig(
-        grid="training", train_spacing_mm=SPACING_MM, train_shape=(PATCH,) * 3, train_center_jitter_mm=20.0,
-        ranges_override=chosen,
+        grid="training", train_spacing_mm=spacing_mm, train_shape=(PATCH,) * 3, train_center_jitter_mm=jitter_mm,
+        ranges_override=chosen, work_spacing_mm=0.75 * spacing_mm if spacing_mm < SPACING_MM else None,
+        train_center_on_bone=on_bone,
     )  # fmt: skip
     s = generate_sample(seed, cfg)
     labels = s.labels.copy()
@@ -164,11 +171,10 @@ class SeedStream(torch.utils.data.IterableDataset):
             seed += 1
 
 
-def sample_tensors(
-    seed: int, random_contrast_prob: float | None = None, ranges: str = "training"
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`make_sample` as training tensors: (image ``[1, P, P, P]``, mask ``[1, P, P, P]``)."""
-    image, mask = make_sample(seed, random_contrast_prob, ranges)
+def sample_tensors(seed: int, **options: object) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`make_sample` (its keyword ``options``) as training tensors: (image ``[1, P, P, P]``, mask
+    ``[1, P, P, P]``)."""
+    image, mask = make_sample(seed, **options)  # type: ignore[arg-type]
     return torch.from_numpy(image[None]), torch.from_numpy(mask[None])
 
 
@@ -199,8 +205,10 @@ def train(args: argparse.Namespace) -> Path:
     net = BoneNet(args.width)
     if args.init:
         net.init_from_onnx(args.init)
-    tensors = functools.partial(sample_tensors, random_contrast_prob=args.random_contrast_prob, ranges=args.ranges)
-    val = [make_sample(VAL_SEED + i) for i in range(args.val_samples)]
+    grid = {"spacing_mm": args.spacing, "jitter_mm": args.jitter, "on_bone": args.centre == "bone"}
+    tensors = functools.partial(sample_tensors, random_contrast_prob=args.random_contrast_prob, ranges=args.ranges,
+                                **grid)  # fmt: skip
+    val = [make_sample(VAL_SEED + i, **grid) for i in range(args.val_samples)]
     return train_patches(net, args, tensors, loss_fn, validate, val, SEED_BASE, "bonenet",
                          validate_at_start=bool(args.init))  # fmt: skip
 
@@ -241,6 +249,8 @@ def train_patches(
             value = loss(net(*inputs), target)
             opt.zero_grad()
             value.backward()
+            if args.clip_grad > 0:  # a fine-tuned net's folded batch norms leave no damping of a bad step
+                torch.nn.utils.clip_grad_norm_(net.parameters(), args.clip_grad)
             opt.step()
             sched.step()
             running.append(value.item())
@@ -271,21 +281,24 @@ def add_training_arguments(p: argparse.ArgumentParser, *, out: str, steps: int, 
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--val-samples", type=int, default=val_samples)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--clip-grad", type=float, default=0.0, help="clip the gradient's norm to this (0: off)")
 
 
-def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
-    """Write ``bonenet.onnx`` (dynamic batch and spatial axes) and ``bonenet.json`` (sha256, command, Dice)."""
+def export(checkpoint: Path, out_dir: Path, command: str = "", spacing_mm: float = SPACING_MM,
+           name: str = "bonenet") -> Path:  # fmt: skip
+    """Write ``NAME.onnx`` (dynamic batch and spatial axes) and ``NAME.json`` (sha256, grid spacing, command,
+    Dice): ``bonenet`` for the 2 mm net the fit uses, ``bonenet_fine`` for the finer one the labels use."""
     state = torch.load(checkpoint, weights_only=False)
     net = BoneNet(state["width"])
     net.load_state_dict(state["net"])
-    path = write_onnx(net, {"volume": 1}, out_dir / ONNX_NAME)
+    path = write_onnx(net, {"volume": 1}, out_dir / f"{name}.onnx")
     vals = validation_log(checkpoint)
     from model_export.synth import GENERATOR_VERSION
 
     manifest = {
-        "file": ONNX_NAME,
+        "file": path.name,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-        "spacing_mm": SPACING_MM,
+        "spacing_mm": spacing_mm,
         "inputs": {"volume": ["batch", 1, "x", "y", "z"]},
         "outputs": {"logits": ["batch", 1, "x", "y", "z"]},
         "steps": state["step"],
@@ -295,7 +308,7 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
         "validation_dice": vals[-1]["dice"] if vals else None,
         "date": dt.date.today().isoformat(),
     }
-    (out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(manifest, indent=2) + "\n")
     return path
 
 
@@ -333,7 +346,13 @@ def parser() -> argparse.ArgumentParser:
         "--ranges", choices=("training", "full"), default="training",
         help="the generator's training ranges, or every contrast family and envelope (FULL_CONTRASTS)",
     )  # fmt: skip
-    p.add_argument("--export", default=None, help="folder to write bonenet.onnx and bonenet.json into")
+    p.add_argument("--spacing", type=float, default=SPACING_MM, help="the patches' grid spacing (mm)")
+    p.add_argument("--jitter", type=float, default=20.0,
+                   help="how far (mm, sd per axis) a patch centre strays from the hand's")  # fmt: skip
+    p.add_argument("--centre", choices=("hand", "bone"), default="hand",
+                   help="patch centres around the hand's centre, or around a random bone vertex")  # fmt: skip
+    p.add_argument("--name", default="bonenet", help="exported file names: NAME.onnx, NAME.json")
+    p.add_argument("--export", default=None, help="folder to write NAME.onnx and NAME.json into")
     return p
 
 
@@ -342,7 +361,7 @@ def main(argv: list[str] | None = None) -> None:
     checkpoint = train(args)
     if args.export:
         command = "python -m model_export.mri.bonenet " + " ".join(sys.argv[1:] if argv is None else argv)
-        print(export(checkpoint, Path(args.export), command))
+        print(export(checkpoint, Path(args.export), command, args.spacing, args.name))
 
 
 if __name__ == "__main__":

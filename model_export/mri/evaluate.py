@@ -30,6 +30,7 @@ from model_export import metrics
 from model_export.machine import cpu_description
 from piano.errors import NoHandFoundError
 from piano.fitting import Fitter
+from piano.io.labels import rasterize_bones
 from piano.lbs import NumpyPiano
 from piano.model import FINGER_NAMES, N_JOINTS, PianoModel
 from piano.mri import pipeline as mri
@@ -37,9 +38,9 @@ from piano.mri.bones import BoneFit
 
 # (first seed, shifted ranges of model_export.synth); None: the evaluation-only generator, model_export.evalsynth
 SETS = {"held-out": (5_000_000, False), "shifted": (6_000_000, True), "independent": (9_000_000, None)}
-TARGETS = {
-    "held-out": {"joint_mm": 2.5, "dice": 0.85, "hd95_mm": 2.5},
-    "shifted": {"joint_mm": 4.0, "dice": 0.75},
+TARGETS = {  # issue 25 ("MRI v2")'s acceptance list
+    "held-out": {"joint_mm": 3.0, "dice": 0.80, "hd95_mm": 3.0},
+    "shifted": {"joint_mm": 5.0, "dice": 0.65},
     "independent": {"joint_mm": 4.0, "dice": 0.70},
 }
 
@@ -97,10 +98,13 @@ def evaluate_set(
     bonenet_path: Path | None = None,
     seeds: list[int] | None = None,
     boneid_path: Path | None = None,
+    fine_bonenet_path: Path | None = None,
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
     per-case rows, example slices). With ``boneid_path``, the evidence-first pipeline
-    (:func:`piano.mri.evidence.predict`: the bone net ``bonenet_path`` and that identity net; no encoder)."""
+    (:func:`piano.mri.evidence.predict`: the bone net ``bonenet_path`` and that identity net; no encoder). With
+    ``fine_bonenet_path``, the labels come from evidence (:mod:`piano.mri.labels`); each row keeps the Dice of
+    the fitted bones rasterised too (``mean_dice_fit``)."""
     from piano.io.volume import Volume
 
     first, shifted = SETS[name]
@@ -109,6 +113,7 @@ def evaluate_set(
     fitter = Fitter(model, 10)
     encoder = mri.load_encoder(encoder_path)
     bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
+    fine_bonenet = mri.load_fine_bonenet(fine_bonenet_path) if fine_bonenet_path and bonenet else None
     bone_fit = BoneFit(model, fitter)
     trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
     run = _evidence_runner(model, bonenet_path, boneid_path) if boneid_path else None
@@ -123,7 +128,7 @@ def evaluate_set(
             else:
                 (hand,) = mri.predict(
                     volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
-                    trust=trust,
+                    trust=trust, fine_bonenet=fine_bonenet,
                 )  # fmt: skip
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
@@ -132,12 +137,15 @@ def evaluate_set(
         pred_labels = mri.label_volume(model, hand, volume.shape, volume.affine)
         err = metrics.per_joint_error(hand.joints, s["joints"])
         lab = metrics.label_metrics(pred_labels, s["labels"], affine=volume.affine)
+        from_fit = rasterize_bones(model, hand.vertices, volume.shape, volume.affine)
+        dice_fit = float(np.nanmean(metrics.dice_per_bone(from_fit, s["labels"])))
         rows.append(
             {
                 "seed": seed, "found": True, "side_true": str(s["side"]), "side_pred": hand.side,
                 "confidence": hand.confidence, "joint_errors": err.tolist(), "joint_mm": float(err.mean()),
                 "dice": lab["dice"], "mean_dice": lab["mean_dice"], "hd_mm": lab["mean_hausdorff_mm"],
                 "hd95_mm": lab["mean_hd95_mm"], "missing_bones": lab["missing_bones"], "seconds": seconds,
+                "labels_source": str(hand.extras.get("labels_source", "piano_fit")), "mean_dice_fit": dice_fit,
                 "shape": list(volume.shape), "spacing": volume.spacing.round(3).tolist(),
                 "contrast": str(s["contrast"]), "generator_version": str(s.get("generator_version", "?")),
                 "refinement": str(hand.extras.get("refinement", "joints")),
@@ -376,6 +384,10 @@ def summarise(rows: list[dict]) -> dict:
         "joint_median_mm": float(np.median(errors)) if errors.size else float("nan"),
         "pck_auc": metrics.pck_auc(errors) if errors.size else float("nan"),
         "dice": float(np.nanmean([r["mean_dice"] for r in found])) if found else float("nan"),
+        "dice_fit": float(np.nanmean([r.get("mean_dice_fit", r["mean_dice"]) for r in found]))
+        if found
+        else float("nan"),  # the fitted bones rasterised, whatever the labels came from
+        "labels_from_evidence": sum(r.get("labels_source") == "evidence" for r in found),
         "dice_per_bone": np.nanmean(dice, axis=0).tolist() if found else [],
         "hausdorff_mm": float(np.nanmean([r["hd_mm"] for r in found])) if found else float("nan"),
         "hd95_mm": float(np.nanmean([r["hd95_mm"] for r in found])) if found else float("nan"),
@@ -520,6 +532,7 @@ def write_report(
     command: str,
     no_hand: dict | None = None,
     bonenet_manifest: dict | None = None,
+    fine_manifest: dict | None = None,
 ) -> Path:
     ho, sh = results["held-out"][0], results["shifted"][0]
     lines = [
@@ -543,20 +556,31 @@ def write_report(
             f" {ho.get('side_from_bone_fit', 0)} and {sh.get('side_from_bone_fit', 0)}."
             if bonenet_manifest
             else " No bone net: the encoder's estimate, fitted to its regressed joints."
+        )
+        + (
+            f" Fine bone net `models/mri/{fine_manifest.get('file', 'bonenet_fine.onnx')}` (sha256"
+            f" `{fine_manifest.get('sha256', '?')[:16]}...`), trained with"
+            f" `{fine_manifest.get('training_command', '?')}`; the label volume came from its evidence"
+            f" (`piano.mri.labels`) for {ho.get('labels_from_evidence', 0)} of {ho['found']} held-out and"
+            f" {sh.get('labels_from_evidence', 0)} of {sh['found']} shifted results (the others: the fit rasterised)."
+            if fine_manifest
+            else ""
         ),
         "",
         "| metric | held-out (ours) | shifted (ours) | paper (real MRI) | target held-out / shifted |",
         "|---|---|---|---|---|",
         f"| scans (hand found) | {ho['n']} ({ho['found']}) | {sh['n']} ({sh['found']}) | 200-scan test split | |",
         f"| mean per-joint error (mm) | {_fmt(ho['joint_mm'])} | {_fmt(sh['joint_mm'])} | 4.607 (Table 1, PIANO) |"
-        " <= 2.5 / <= 4 |",
+        f" <= {TARGETS['held-out']['joint_mm']:g} / <= {TARGETS['shifted']['joint_mm']:g} |",
         f"| median joint error (mm) | {_fmt(ho['joint_median_mm'])} | {_fmt(sh['joint_median_mm'])} | | |",
         f"| PCK AUC 0-50 mm | {_fmt(ho['pck_auc'], 3)} | {_fmt(sh['pck_auc'], 3)} | 0.907 (Table 1) | |",
         f"| mean Dice (20 bones) | {_fmt(ho['dice'], 3)} | {_fmt(sh['dice'], 3)} | 0.717 (Table 2) |"
-        " >= 0.85 / >= 0.75 |",
+        f" >= {TARGETS['held-out']['dice']:g} / >= {TARGETS['shifted']['dice']:g} |",
+        f"| ... the fitted bones rasterised instead | {_fmt(ho['dice_fit'], 3)} | {_fmt(sh['dice_fit'], 3)} | | |",
         f"| Hausdorff max, mean over bones (mm) | {_fmt(ho['hausdorff_mm'])} | {_fmt(sh['hausdorff_mm'])} |"
         " 4.02 (Table 2) | |",
-        f"| HD95, mean over bones (mm) | {_fmt(ho['hd95_mm'])} | {_fmt(sh['hd95_mm'])} | | <= 2.5 / |",
+        f"| HD95, mean over bones (mm) | {_fmt(ho['hd95_mm'])} | {_fmt(sh['hd95_mm'])} | |"
+        f" <= {TARGETS['held-out']['hd95_mm']:g} / |",
         f"| side (left/right) accuracy | {_fmt(ho['side_accuracy'], 3)} | {_fmt(sh['side_accuracy'], 3)} | | |",
         *(
             [
@@ -583,7 +607,9 @@ def write_report(
         *independent_section(results),
         "Definitions: joint error = Euclidean distance of the 25 PIANO joints in world mm (including joints outside "
         "a cut FOV); PCK AUC = area under the fraction-of-joints-within-t curve for t in 0..50 mm, divided by 50; "
-        "Dice, Hausdorff and HD95 per bone between the predicted bones rasterised in the scan's own grid and the "
+        "Dice, Hausdorff and HD95 per bone between the returned label volume in the scan's own grid "
+        "(`piano.mri.label_volume`: from evidence, `piano.mri.labels`, where `extras.labels_source` says so; else "
+        "the fitted bones rasterised, the '... rasterised instead' rows for every scan) and the "
         "generator's labels (surface voxels, mm; `model_export/metrics.py`), averaged over bones, then scans. "
         "The paper's Table 1 reports its metric as 'MSE' in mm; we compare it with our mean joint error. "
         "Uncertain fingers are those a result lists in `fingers_uncertain` (`piano.mri.pipeline.finger_quality`: "
@@ -665,6 +691,7 @@ def independent_section(results: dict) -> list[str]:
         f"| scans with mean joint error above 10 mm | {sum(r['joint_mm'] > 10.0 for r in found)} | |",
         f"| PCK AUC 0-50 mm | {_fmt(s['pck_auc'], 3)} | |",
         f"| mean Dice (20 bones) | {_fmt(s['dice'], 3)} | >= {target['dice']:g} |",
+        f"| ... the fitted bones rasterised instead | {_fmt(s['dice_fit'], 3)} | |",
         f"| Hausdorff max, mean over bones (mm) | {_fmt(s['hausdorff_mm'])} | |",
         f"| HD95, mean over bones (mm) | {_fmt(s['hd95_mm'])} | |",
         f"| side (left/right) accuracy | {_fmt(s['side_accuracy'], 3)} | |",
@@ -699,6 +726,12 @@ def main(argv: list[str] | None = None) -> None:
         "--bonenet",
         default=str(bonenet_default) if bonenet_default.is_file() else "",
         help="the bone net (default: the committed one if there is one; '' to evaluate without it)",
+    )
+    fine_default = mri.default_fine_bonenet_path()
+    parser.add_argument(
+        "--fine-bonenet",
+        default=str(fine_default) if fine_default.is_file() else "",
+        help="the fine bone net for labels from evidence (default: the committed one if there is one; '' for none)",
     )
     parser.add_argument(
         "--boneid", type=Path, default=None,
@@ -752,7 +785,7 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.sets:
         summary, rows, shown = evaluate_set(
             name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path,
-            boneid_path=args.boneid,
+            boneid_path=args.boneid, fine_bonenet_path=Path(args.fine_bonenet) if args.fine_bonenet else None,
         )  # fmt: skip
         results[name] = (summary, rows)
         examples += shown
@@ -775,7 +808,9 @@ def main(argv: list[str] | None = None) -> None:
         if bonenet_manifest_path and bonenet_manifest_path.exists()
         else None
     )
-    print(write_report(args.out, results, figures, manifest, command, no_hand, bonenet_manifest))
+    fine_path = Path(args.fine_bonenet).with_suffix(".json") if args.fine_bonenet else None
+    fine_manifest = json.loads(fine_path.read_text()) if fine_path and fine_path.exists() else None
+    print(write_report(args.out, results, figures, manifest, command, no_hand, bonenet_manifest, fine_manifest))
     if manifest and not args.no_manifest:
         manifest["metrics"] = {
             name: {k: round(v, 4) for k, v in s.items() if isinstance(v, float)} | {"n": s["n"], "found": s["found"]}

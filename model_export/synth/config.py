@@ -98,6 +98,9 @@ class SynthConfig:
         train_center_jitter_mm: standard deviation of the training grid centre around the bounding box
             centre of the bone vertices inside the acquired FOV (the preprocessing finds the visible hand,
             and only approximately).
+        train_center_on_bone: centre the training grid on a random bone vertex inside the acquired FOV
+            (plus the jitter) instead: for grids finer and smaller than the hand, so that every part of the
+            hand, fingertips included, is seen as often as the palm.
         left_prob: probability of a left hand (mirror of the PIANO right hand).
         fov_cut_prob: probability of planning the FOV short along the hand's long axis (fingertips or
             wrist cut off). High-resolution grids also cut hands that do not fit their matrix.
@@ -117,6 +120,7 @@ class SynthConfig:
     train_shape: tuple[int, int, int] = (64, 64, 64)
     train_spacing_mm: float = 3.0
     train_center_jitter_mm: float = 6.0
+    train_center_on_bone: bool = False
     left_prob: float = 0.5
     fov_cut_prob: float = 0.25
     uniform_rotation_prob: float = 0.3

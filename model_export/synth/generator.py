@@ -278,6 +278,8 @@ def generate_sample(seed: int, cfg: SynthConfig | None = None, model_path: str |
     if cfg.grid == "training":
         # Centred where the preprocessing would find the hand (piano.mri.find_hand on what the FOV shows).
         centre = _find_hand_centre(image_soft, soft, acq.grid, background, box_centre)
+        if cfg.train_center_on_bone:
+            centre = seen[int(r_acq.integers(len(seen)))]
         out_grid = scanner.make_grid(np.eye(3), np.full(3, cfg.train_spacing_mm), cfg.train_shape, centre + jitter)
     else:
         out_grid = acq.grid

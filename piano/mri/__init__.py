@@ -6,6 +6,8 @@ Modules, in the order the data flows:
   limits (:class:`MriTrust`), label volumes and files; :func:`predict` is the entry point;
 - :mod:`piano.mri.bones`: the bone net's map (:class:`~piano.mri.bones.BoneMap`) and PIANO fitted to its
   boundaries (:class:`~piano.mri.bones.BoneFit`);
+- :mod:`piano.mri.labels`: the label volume from the image's evidence (the fine bone net at 1 mm) named by
+  the fitted bones;
 - :mod:`piano.mri.geometry` and :mod:`piano.mri.evidence`: the evidence-first successor, the hand read from
   the bone map alone (which bone each voxel is, a first pose from the bones' centroids);
 - :mod:`piano.mri.cli`: ``piano mri``.
@@ -17,10 +19,12 @@ from piano.mri.pipeline import (
     MriTrust,
     default_bonenet_path,
     default_encoder_path,
+    default_fine_bonenet_path,
     find_hand,
     label_volume,
     load_bonenet,
     load_encoder,
+    load_fine_bonenet,
     predict,
     process_file,
     refit,
@@ -32,10 +36,12 @@ __all__ = [
     "MriTrust",
     "default_bonenet_path",
     "default_encoder_path",
+    "default_fine_bonenet_path",
     "find_hand",
     "label_volume",
     "load_bonenet",
     "load_encoder",
+    "load_fine_bonenet",
     "predict",
     "process_file",
     "refit",

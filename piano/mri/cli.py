@@ -28,6 +28,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--encoder", type=Path, default=None, help="ONNX encoder (default: the committed one)")
     p.add_argument("--bonenet", type=Path, default=None, help="ONNX bone net (default: the committed one, if any)")
     p.add_argument("--no-bonenet", action="store_true", help="skip the refinement on the image's bones")
+    p.add_argument("--fine-bonenet", type=Path, default=None,
+                   help="ONNX fine bone net for labels from evidence (default: the committed one, if any)")  # fmt: skip
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.set_defaults(func=run)
     return p
@@ -50,13 +52,16 @@ def run(args: argparse.Namespace) -> int:
     bonenet = None
     if not args.no_bonenet and (args.bonenet is not None or mri.default_bonenet_path().is_file()):
         bonenet = mri.load_bonenet(args.bonenet, intra_threads=args.threads)
+    fine_bonenet = None
+    if bonenet is not None and (args.fine_bonenet is not None or mri.default_fine_bonenet_path().is_file()):
+        fine_bonenet = mri.load_fine_bonenet(args.fine_bonenet, intra_threads=args.threads)
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
     trust = mri.MriTrust.from_manifests(args.encoder, args.bonenet)  # the limits calibrated for these models
 
     def process(path: Path) -> dict:
         return mri.process_file(
             path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
-            bone_fit=bone_fit, trust=trust,
+            bone_fit=bone_fit, trust=trust, fine_bonenet=fine_bonenet,
         )  # fmt: skip
 
     return run_over_files(expand_inputs(args.inputs, SUFFIXES), process, args.out, "piano mri")

@@ -22,7 +22,10 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) is tried again as the other side's hand (from the
    encoder's other view), which wins if its fit is trusted and better: ``extras["side_source"]`` says
    ``"bone_fit"`` then.
-6. :func:`label_volume` — the posed bones rasterised in the input's own grid (:func:`piano.io.labels.rasterize_bones`).
+6. With a fine bone net, :mod:`piano.mri.labels` — the scan resampled to 1 mm over each part of the fitted hand,
+   the fine net's bone voxels in the input's own grid named by the nearest fitted bone (``artifacts["labels"]``).
+7. :func:`label_volume` — those labels, or the posed bones rasterised in the input's own grid
+   (:func:`piano.io.labels.rasterize_bones`).
 
 Crop frame: origin at the grid centre, world axes (mirrored in x for mirrored crops), millimetres. The encoder
 predicts the root position divided by :data:`TRANS_SCALE_MM` and beta divided by :data:`BETA_SCALE`.
@@ -60,7 +63,9 @@ from piano.mri.bones import (
 )  # fmt: skip
 from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri.geometry import principal_axes_of
-from piano.result import Diagnostics, HandResult, result_to_json
+from piano.mri.labels import SPACING_MM as FINE_SPACING_MM
+from piano.mri.labels import evidence_labels, fine_bone_map, fine_grids
+from piano.result import Artifacts, Diagnostics, HandResult, result_to_json
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel, check_manifest
 
@@ -196,7 +201,7 @@ def resample(
     """
     target = float(np.min(np.linalg.norm(np.asarray(affine)[:3, :3], axis=0)))
     data, src_affine = _downsampled(volume, target)
-    if not np.all(np.isfinite(data)):
+    if np.issubdtype(np.asarray(volume.data).dtype, np.floating) and not np.all(np.isfinite(data)):  # ints are finite
         data = np.nan_to_num(data, nan=0.0, posinf=0.0, neginf=0.0)
     # Output voxel -> source (downsampled) voxel.
     m = np.linalg.inv(src_affine) @ np.asarray(affine, dtype=np.float64)
@@ -397,6 +402,7 @@ def predict(
     bonenet: Infer | None = None,
     bone_fit: BoneFit | None = None,
     trust: MriTrust | None = None,
+    fine_bonenet: Infer | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -418,13 +424,18 @@ def predict(
             estimate is finally fitted to the image's bones on a 2 mm grid (:mod:`piano.mri.bones`).
         bone_fit: a prebuilt :class:`piano.mri.bones.BoneFit` for ``bonenet``.
         trust: the calibrated limits (:class:`MriTrust`; default: the committed models').
+        fine_bonenet: the fine bone net (:func:`load_fine_bonenet`). With it and a trusted bone fit, the label
+            volume is the image's bone evidence labelled by the fitted bones (:mod:`piano.mri.labels`), kept in
+            ``artifacts["labels"]`` for :func:`label_volume`.
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
         ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit,
         its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`); ``joint_sigma_mm
-        [25, 3]`` each joint's standard deviation per world axis (:data:`JOINT_SIGMA_MM`).
+        [25, 3]`` each joint's standard deviation per world axis (:data:`JOINT_SIGMA_MM`); ``labels_source``
+        (``"evidence"`` or ``"piano_fit"``) and, from evidence, ``labels_fit_bones`` (the bones rasterised
+        from the fit instead: too little evidence).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -469,6 +480,16 @@ def predict(
     else:
         kept_bones = None
     pred = est.pred
+    artifacts = Artifacts(bone_map=kept_bones) if kept_bones is not None else Artifacts()
+    labels: Diagnostics = {"labels_source": "piano_fit"}
+    if fine_bonenet is not None and est.refinement == "bones":
+        parts = fine_grids(model, est.world_vertices)
+        images = fine_images(volume, [(shape, grid) for _, shape, grid in parts])
+        fine = [fine_bone_map(fine_bonenet, image, grid, bones)
+                for (bones, _, grid), image in zip(parts, images, strict=True)]  # fmt: skip
+        volume_labels, fit_bones = evidence_labels(model, est.world_vertices, fine, volume.shape, volume.affine)
+        artifacts["labels"] = Volume(volume_labels, volume.affine)
+        labels = {"labels_source": "evidence", "labels_fit_bones": fit_bones}
     return [
         HandResult(
             side="left" if est.mirrored else "right",
@@ -488,8 +509,9 @@ def predict(
                 "side_source": side_source,
                 "joint_sigma_mm": np.full((N_JOINTS, 3), trust.encoder_joint_sigma_mm),  # replaced by a bone fit's
                 **est.bone_quality,
+                **labels,
             },
-            artifacts={"bone_map": kept_bones} if kept_bones is not None else {},
+            artifacts=artifacts,
         )
     ]
 
@@ -651,6 +673,7 @@ def refit(
             "bone_coverage": fitted.coverage,
             **finger_quality(fitted, True, trust),
             "joint_sigma_mm": trust.joint_sigma(model, fitted),
+            "labels_source": "piano_fit",
         },
         {"bone_map": bones},
     )
@@ -776,7 +799,12 @@ def _run(
 
 
 def label_volume(model: PianoModel, result: HandResult, shape: tuple[int, int, int], affine: np.ndarray) -> np.ndarray:
-    """The result's bones as a ``uint8`` label volume (0 background, bone id + 1) on the grid ``(shape, affine)``."""
+    """The result's bones as a ``uint8`` label volume (0 background, bone id + 1) on the grid ``(shape, affine)``:
+    the labels from evidence :func:`predict` made on that grid (``artifacts["labels"]``), else the fitted bones
+    rasterised."""
+    made = result.artifacts.get("labels")
+    if made is not None and made.shape == tuple(shape) and np.allclose(made.affine, affine, atol=1e-6):
+        return np.asarray(made.data)
     return rasterize_bones(model, result.vertices, shape, affine)
 
 
@@ -797,6 +825,25 @@ def map_image(volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -
     step = tuple(max(1, n // 48) for n in volume.shape)
     background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
     return normalise(resample(region, affine, shape, background=background))
+
+
+def fine_images(volume: Volume, grids: list[tuple[tuple[int, int, int], np.ndarray]]) -> list[np.ndarray]:
+    """``volume`` resampled (:func:`resample`) to each of the fine bone net's grids
+    (:func:`piano.mri.labels.fine_grids`), each from a crop of the scan around it, and normalised together (as
+    :func:`normalise`, over all of them: one hand's worth of tissue, as the net's training patches show)."""
+    corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1)
+    step = tuple(max(1, n // 48) for n in volume.shape)
+    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
+    images = []
+    for shape, affine in grids:
+        world = affine[:3, :3] @ (corners * (np.array(shape)[:, None] - 1)) + affine[:3, 3:4]
+        try:  # the fingers' boxes together cover far less of the scan than the hand's box
+            region = volume.crop_world(world.min(axis=1), world.max(axis=1), margin_mm=2 * FINE_SPACING_MM)
+        except InvalidInputError:  # the grid lies outside the scan
+            region = volume
+        images.append(resample(region, affine, shape, background=background))
+    lo, hi = np.percentile(np.concatenate([i.ravel() for i in images]), [1.0, 99.5])
+    return [((i - lo) / max(float(hi - lo), 1e-6)).astype(np.float32) for i in images]
 
 
 def bone_map(bonenet: Infer, volume: Volume, vertices: np.ndarray, model: PianoModel) -> BoneMap:
@@ -838,6 +885,21 @@ def load_bonenet(path: str | Path | None = None, *, intra_threads: int = 0, veri
     return _load_checked(path, path.with_suffix(".json"), intra_threads, verify, view=None)
 
 
+def default_fine_bonenet_path() -> Path:
+    """The committed fine bone net: ``models/mri/bonenet_fine.onnx`` (next to its ``bonenet_fine.json``)."""
+    return default_encoder_path().with_name("bonenet_fine.onnx")
+
+
+def load_fine_bonenet(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
+    """Open the fine bone net (:mod:`piano.mri.labels`), as :func:`load_bonenet`.
+
+    Raises:
+        ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
+    """
+    return load_bonenet(path if path is not None else default_fine_bonenet_path(), intra_threads=intra_threads,
+                        verify=verify)  # fmt: skip
+
+
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
     """Open the MRI encoder; with ``verify``, check its sha256 against ``manifest.json`` beside it.
 
@@ -875,6 +937,7 @@ def process_file(
     bonenet: Infer | None = None,
     bone_fit: BoneFit | None = None,
     trust: MriTrust | None = None,
+    fine_bonenet: Infer | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``
     (:func:`write_files`)."""
@@ -882,7 +945,7 @@ def process_file(
     def run(volume: Volume) -> list[HandResult]:
         return predict(
             volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
-            trust=trust,
+            trust=trust, fine_bonenet=fine_bonenet,
         )  # fmt: skip
 
     return write_files(path, out_dir, model, run, result_to_json)

@@ -32,6 +32,7 @@ log = logging.getLogger("piano_serve")
 
 MRI_ENCODER = "encoder.onnx"
 MRI_BONENET = "bonenet.onnx"
+MRI_FINE_BONENET = "bonenet_fine.onnx"
 Progress = Callable[[str, float], None]
 
 
@@ -74,6 +75,7 @@ class Pipelines:
         self.info: dict[str, Any] = {}
         self._mri_encoder: Any = None  # the batchers (or the Ray replicas' handles) in front of the models
         self._mri_bonenet: Any = None
+        self._mri_fine_bonenet: Any = None
         self._mri_trust: MriTrust | None = None
         self._mri_layer: NumpyPiano | None = None
         self._rgb_models: RgbModels | None = None
@@ -113,25 +115,31 @@ class Pipelines:
             "sha256": _sha256(path),
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
-        self._load_bonenet(directory / MRI_BONENET)
+        # Both optional: without the bone net the MRI route answers with the encoder's own (coarser) estimate,
+        # without the fine bone net its label volumes are the fitted bones rasterised (extras.labels_source).
+        self._mri_bonenet = self._load_optional(directory / MRI_BONENET, "mri_bonenet", "encoder-only estimates")
+        if self._mri_bonenet is not None and self.settings.mri_labels_from_evidence:
+            self._mri_fine_bonenet = self._load_optional(
+                directory / MRI_FINE_BONENET, "mri_bonenet_fine", "labels from the fit"
+            )
         from piano.mri.pipeline import MriTrust
 
         self._mri_trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
 
-    def _load_bonenet(self, path: Path) -> None:
-        # Optional: without it the MRI route still answers, with the encoder's own (coarser) estimate.
+    def _load_optional(self, path: Path, name: str, without: str) -> Any:
+        """A batcher for the optional MRI net at ``path`` (sha256-checked), or None; ``info[name]`` says which."""
         from piano.mri.pipeline import load_bonenet
 
         if not path.is_file():
-            self.info["mri_bonenet"] = {"file": path.name, "status": "missing: encoder-only estimates"}
-            return
+            self.info[name] = {"file": path.name, "status": f"missing: {without}"}
+            return None
         try:
             session = load_bonenet(path, intra_threads=self.settings.onnx_threads)
         except PianoError as exc:
-            self.errors["mri_bonenet"] = exc.message
-            return
-        self._mri_bonenet = self.make_batcher(session, "mri_bonenet")
-        self.info["mri_bonenet"] = {"file": path.name, "sha256": _sha256(path)}
+            self.errors[name] = exc.message
+            return None
+        self.info[name] = {"file": path.name, "sha256": _sha256(path)}
+        return self.make_batcher(session, name)
 
     def run_mri(self, volume: Volume, side: str, progress: Progress) -> list[HandResult]:
         """β, θ, joints (world RAS mm) of the hand in ``volume``."""
@@ -151,6 +159,7 @@ class Pipelines:
             bonenet=self._mri_bonenet,
             bone_fit=bone_fit,
             trust=self._mri_trust,
+            fine_bonenet=self._mri_fine_bonenet,
         )
 
     def _bone_fit(self):

@@ -51,7 +51,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.config import Settings
 from service.errors import ServiceError
 from service.runtime.batcher import QueueFullError, batch_policy, rows_of, run_grouped
-from service.runtime.pipelines import MRI_BONENET, MRI_ENCODER
+from service.runtime.pipelines import MRI_BONENET, MRI_ENCODER, MRI_FINE_BONENET
 from service.state import Job, ServiceState
 from service.storage.store import LocalDiskStore
 
@@ -454,13 +454,14 @@ def resolve_settings(overrides: dict[str, Any] | None, root: Path = ROOT) -> dic
 
 
 def discover_models(settings: Settings) -> dict[str, str | None]:
-    """The models to deploy, by the service's names for them: the PIANO layer always; the MRI encoder and bone
-    net if their files exist; the photo models if the photo pipeline (``piano.rgb``) is installed and their
-    files exist."""
+    """The models to deploy, by the service's names for them: the PIANO layer always; the MRI encoder, bone net
+    and fine bone net if their files exist; the photo models if the photo pipeline (``piano.rgb``) is installed
+    and their files exist."""
     models: dict[str, str | None] = {LAYER: None}
     for name, path in (
         ("mri_encoder", settings.mri_model_dir / MRI_ENCODER),
         ("mri_bonenet", settings.mri_model_dir / MRI_BONENET),
+        ("mri_bonenet_fine", settings.mri_model_dir / MRI_FINE_BONENET),
     ):
         if path.is_file():
             models[name] = str(path)

@@ -20,14 +20,22 @@ def test_committed_table_reproduces():
     committed = {row["seed"]: row for row in json.loads(TABLE.read_text())["held-out"]["cases"]}
     # no cache: the scans come from the generator as a fresh clone has it
     seeds = [5_000_004, 5_000_009]
+    fine = mri.default_fine_bonenet_path()
     _, rows, _ = evaluate.evaluate_set(
-        "held-out", 0, mri.default_encoder_path(), None, bonenet_path=mri.default_bonenet_path(), seeds=seeds
+        "held-out",
+        0,
+        mri.default_encoder_path(),
+        None,
+        bonenet_path=mri.default_bonenet_path(),
+        seeds=seeds,
+        fine_bonenet_path=fine if fine.is_file() else None,
     )
     for row in rows:
         want = committed[row["seed"]]
         assert row["side_pred"] == want["side_pred"] and row["refinement"] == want["refinement"]
         assert row["joint_mm"] == pytest.approx(want["joint_mm"], abs=0.05), row["seed"]
         assert row["mean_dice"] == pytest.approx(want["mean_dice"], abs=0.01), row["seed"]
+        assert row["labels_source"] == want["labels_source"], row["seed"]
         # A fit ends a few tenths of a millimetre apart on CPUs with other vector extensions (AVX2 / AVX-512: 0.39 mm
         # at one fingertip of 5000009), the mean within hundredths.
         assert np.allclose(row["joint_errors"], want["joint_errors"], atol=0.5)

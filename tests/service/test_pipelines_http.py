@@ -59,6 +59,12 @@ def test_mri_upload(http, readiness, model, hand_volume):
     if readiness.get("models", {}).get("mri_bonenet", {}).get("sha256") or "bone_surface_mm" in hand["extras"]:
         assert list(hand["extras"]["finger_surface_mm"]) == fingers
         assert set(hand["extras"]["fingers_uncertain"]) <= set(fingers)
+    # What the label volume is made from: the image's bones named by the fit, or the fit rasterised.
+    assert hand["extras"]["labels_source"] in ("evidence", "piano_fit")
+    fine = readiness.get("models", {}).get("mri_bonenet_fine", {}).get("sha256")
+    if fine and hand["extras"]["refinement"] == "bones":
+        assert hand["extras"]["labels_source"] == "evidence"
+        assert set(hand["extras"]["labels_fit_bones"]) <= set(range(20))
     labels = http.get(hand["labels_url"])
     assert labels.status_code == 200
     img = nib.Nifti1Image.from_bytes(gzip.decompress(labels.content))

@@ -174,6 +174,8 @@ def test_discover_models_finds_what_exists(tmp_path):
     assert "mri_bonenet" not in ray_app.discover_models(settings)
     (tmp_path / "mri" / "bonenet.onnx").write_bytes(b"x")  # the bone net gets its own deployment too
     assert ray_app.discover_models(settings)["mri_bonenet"] == str(tmp_path / "mri" / "bonenet.onnx")
+    (tmp_path / "mri" / "bonenet_fine.onnx").write_bytes(b"x")  # and the fine bone net the labels come from
+    assert ray_app.discover_models(settings)["mri_bonenet_fine"] == str(tmp_path / "mri" / "bonenet_fine.onnx")
 
 
 def test_shipped_serve_config_is_valid_and_names_real_deployments():
