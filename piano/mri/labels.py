@@ -108,7 +108,7 @@ def evidence_labels(
             # The scan voxels within reach of this bone (its box): nearest neighbour into the fine grid first
             # (cheap), then the probability trilinearly where this bone is the nearest.
             mine = verts[model.vertex_bone == bone]
-            box = _scan_box(np.vstack([mine.min(axis=0), mine.max(axis=0)]), reach_mm + SPACING_MM, inv, shape)
+            box = _scan_box(mine, reach_mm + SPACING_MM, inv, shape)
             if box is None:
                 continue
             lo, size = box
@@ -143,13 +143,15 @@ def _oriented_grid(points: np.ndarray) -> tuple[tuple[int, int, int], np.ndarray
 
 def _scan_box(world: np.ndarray, margin_mm: float, inv: np.ndarray, shape: tuple[int, int, int]
               ) -> tuple[np.ndarray, tuple[int, int, int]] | None:  # fmt: skip
-    """The scan voxels (first index, size) whose centres may lie in the world box spanned by ``world [2, 3]``
-    plus ``margin_mm``; ``inv``: world -> scan voxel. None when it misses the scan."""
-    lo, hi = world[0] - margin_mm, world[1] + margin_mm
-    corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
-    idx = inv[:3, :3] @ corners + inv[:3, 3:4]
-    first = np.maximum(np.floor(idx.min(axis=1)).astype(int), 0)
-    last = np.minimum(np.ceil(idx.max(axis=1)).astype(int) + 1, shape)
+    """The scan voxels (first index, size) whose centres may lie within ``margin_mm`` of the points ``world [N,
+    3]``; ``inv``: world -> scan voxel. None when they miss the scan.
+
+    The box is taken in the scan's index space (an index moves at most by its row's norm per mm), not around a
+    world-aligned box, which for an oblique scan would hold several times the voxels."""
+    idx = inv[:3, :3] @ world.T + inv[:3, 3:4]
+    reach = margin_mm * np.linalg.norm(inv[:3, :3], axis=1)
+    first = np.maximum(np.floor(idx.min(axis=1) - reach).astype(int), 0)
+    last = np.minimum(np.ceil(idx.max(axis=1) + reach).astype(int) + 1, shape)
     if np.any(last <= first):
         return None
     size = last - first

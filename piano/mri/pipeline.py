@@ -834,11 +834,15 @@ def fine_images(volume: Volume, grids: list[tuple[tuple[int, int, int], np.ndarr
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1)
     step = tuple(max(1, n // 48) for n in volume.shape)
     background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
+    margin = 2 * FINE_SPACING_MM * np.linalg.norm(np.linalg.inv(volume.affine)[:3, :3], axis=1)  # in voxels
     images = []
     for shape, affine in grids:
         world = affine[:3, :3] @ (corners * (np.array(shape)[:, None] - 1)) + affine[:3, 3:4]
-        try:  # the fingers' boxes together cover far less of the scan than the hand's box
-            region = volume.crop_world(world.min(axis=1), world.max(axis=1), margin_mm=2 * FINE_SPACING_MM)
+        # The grid's own corners in the scan's index space (a world-aligned box around an oblique grid in an
+        # oblique scan would crop several times the voxels); the fingers' boxes cover far less than the hand's.
+        ijk = volume.world_to_voxel(world.T)
+        try:
+            region = volume.crop(np.floor(ijk.min(axis=0) - margin), np.ceil(ijk.max(axis=0) + margin) + 1)
         except InvalidInputError:  # the grid lies outside the scan
             region = volume
         images.append(resample(region, affine, shape, background=background))
