@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     mri_model_dir: Path = Field(_ROOT / "models" / "mri", description="the trained MRI encoder (+ manifest)")
     mri_labels_from_evidence: bool = Field(
         True,
-        description="label volumes from the fine bone net's evidence (bonenet_fine.onnx, about 0.35 s more per "
+        description="label volumes from the fine bone net's evidence (bonenet_fine.onnx, 0.35-0.5 s more per "
         "scan); False: the fitted bones rasterised",
     )
     rgb_model_dir: Path = Field(_ROOT / "models" / "rgb", description="the trained keypoint-to-PIANO regressor")

@@ -1,0 +1,47 @@
+"""Which MRI models the pipelines load: the fine bone net for labels from evidence is optional, and an
+operator can turn it off (``PIANO_SERVE_MRI_LABELS_FROM_EVIDENCE=false``)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from piano.mri import pipeline as mri
+from service.config import Settings
+from service.runtime.pipelines import MRI_FINE_BONENET, Pipelines
+
+COMMITTED = mri.default_encoder_path().parent
+
+
+def _pipelines(tmp_path: Path, model, directory: Path, **settings: object) -> Pipelines:
+    config = Settings(_env_file=None, store_dir=tmp_path / "results", mri_model_dir=directory, **settings)
+    return Pipelines(config, model, lambda infer, name: infer, routes=("mri",))
+
+
+@pytest.fixture(scope="module")
+def committed(model):
+    if not (COMMITTED / MRI_FINE_BONENET).is_file() or not mri.default_bonenet_path().is_file():
+        pytest.skip("no committed MRI bone nets")
+    return model
+
+
+def test_the_fine_bone_net_is_loaded_when_committed(tmp_path, committed) -> None:
+    info = _pipelines(tmp_path, committed, COMMITTED).info
+    assert info["mri_bonenet_fine"]["file"] == MRI_FINE_BONENET and len(info["mri_bonenet_fine"]["sha256"]) == 64
+
+
+def test_labels_from_evidence_can_be_turned_off(tmp_path, committed) -> None:
+    info = _pipelines(tmp_path, committed, COMMITTED, mri_labels_from_evidence=False).info
+    assert "mri_bonenet_fine" not in info and "sha256" in info["mri_bonenet"]
+
+
+def test_a_missing_fine_bone_net_means_labels_from_the_fit(tmp_path, committed) -> None:
+    directory = tmp_path / "mri"
+    directory.mkdir()
+    for name in ("encoder.onnx", "manifest.json", "bonenet.onnx", "bonenet.json"):
+        shutil.copy(COMMITTED / name, directory / name)
+    pipelines = _pipelines(tmp_path, committed, directory)
+    assert pipelines.info["mri_bonenet_fine"] == {"file": MRI_FINE_BONENET, "status": "missing: labels from the fit"}
+    assert "mri" not in pipelines.errors
