@@ -137,8 +137,10 @@ def evaluate_set(
         pred_labels = mri.label_volume(model, hand, volume.shape, volume.affine)
         err = metrics.per_joint_error(hand.joints, s["joints"])
         lab = metrics.label_metrics(pred_labels, s["labels"], affine=volume.affine)
-        from_fit = rasterize_bones(model, hand.vertices, volume.shape, volume.affine)
-        dice_fit = float(np.nanmean(metrics.dice_per_bone(from_fit, s["labels"])))
+        dice_fit = lab["mean_dice"]  # the labels are the fit rasterised, unless they came from evidence
+        if hand.extras.get("labels_source") == "evidence":
+            from_fit = rasterize_bones(model, hand.vertices, volume.shape, volume.affine)
+            dice_fit = float(np.nanmean(metrics.dice_per_bone(from_fit, s["labels"])))
         rows.append(
             {
                 "seed": seed, "found": True, "side_true": str(s["side"]), "side_pred": hand.side,

@@ -119,11 +119,12 @@ def evidence_labels(
             at = to_fine[:3, :3] @ np.stack(idx) + offset[:, None]
             marked = ndimage.map_coordinates(fine.prob, at, order=1, mode="nearest") > threshold
             out[tuple(i[marked] + a for i, a in zip(idx, lo, strict=True))] = bone + 1
+    missing.sort()
     if missing:
-        raster = rasterize_bones(model, verts, shape, scan_affine, bones=sorted(missing))
+        raster = rasterize_bones(model, verts, shape, scan_affine, bones=missing)
         free = (out == 0) & (raster > 0)
         out[free] = raster[free]
-    return out, sorted(missing)
+    return out, missing
 
 
 def _oriented_grid(points: np.ndarray) -> tuple[tuple[int, int, int], np.ndarray]:

@@ -64,7 +64,7 @@ from piano.mri.bones import (
 from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri.geometry import principal_axes_of
 from piano.mri.labels import SPACING_MM as FINE_SPACING_MM
-from piano.mri.labels import evidence_labels, fine_bone_map, fine_grids
+from piano.mri.labels import Grid, evidence_labels, fine_bone_map, fine_grids
 from piano.result import Artifacts, Diagnostics, HandResult, result_to_json
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel, check_manifest
@@ -483,12 +483,7 @@ def predict(
     artifacts = Artifacts(bone_map=kept_bones) if kept_bones is not None else Artifacts()
     labels: Diagnostics = {"labels_source": "piano_fit"}
     if fine_bonenet is not None and est.refinement == "bones":
-        parts = fine_grids(model, est.world_vertices)
-        images = fine_images(volume, [(shape, grid) for _, shape, grid in parts])
-        fine = [fine_bone_map(fine_bonenet, image, grid, bones)
-                for (bones, _, grid), image in zip(parts, images, strict=True)]  # fmt: skip
-        volume_labels, fit_bones = evidence_labels(model, est.world_vertices, fine, volume.shape, volume.affine)
-        artifacts["labels"] = Volume(volume_labels, volume.affine)
+        artifacts["labels"], fit_bones = _labels_from_evidence(fine_bonenet, volume, model, est.world_vertices)
         labels = {"labels_source": "evidence", "labels_fit_bones": fit_bones}
     return [
         HandResult(
@@ -822,18 +817,34 @@ def map_image(volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -
         region = volume.crop_world(lo, lo + BONE_SPACING_MM * (np.array(shape) - 1), margin_mm=2 * BONE_SPACING_MM)
     except InvalidInputError:  # the map lies outside the scan: nothing to see, and nothing to crop
         region = volume
+    return normalise(resample(region, affine, shape, background=_scan_background(volume)))
+
+
+def _labels_from_evidence(fine_bonenet: Infer, volume: Volume, model: PianoModel, vertices: np.ndarray
+                          ) -> tuple[Volume, list[int]]:  # fmt: skip
+    """:mod:`piano.mri.labels` on ``volume`` for the fitted ``vertices`` (world mm): the label volume on the
+    scan's grid and the bones rasterised from the fit instead."""
+    parts = fine_grids(model, vertices)
+    images = fine_images(volume, [(shape, grid) for _, shape, grid in parts])
+    fine = [fine_bone_map(fine_bonenet, image, grid, bones)
+            for (bones, _, grid), image in zip(parts, images, strict=True)]  # fmt: skip
+    labels, fit_bones = evidence_labels(model, vertices, fine, volume.shape, volume.affine)
+    return Volume(labels, volume.affine), fit_bones
+
+
+def _scan_background(volume: Volume) -> float:
+    """The whole scan's background level (its 1st percentile, on a strided sample): what the bone nets' grids
+    are padded with beyond the scan."""
     step = tuple(max(1, n // 48) for n in volume.shape)
-    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
-    return normalise(resample(region, affine, shape, background=background))
+    return float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
 
 
-def fine_images(volume: Volume, grids: list[tuple[tuple[int, int, int], np.ndarray]]) -> list[np.ndarray]:
+def fine_images(volume: Volume, grids: list[Grid]) -> list[np.ndarray]:
     """``volume`` resampled (:func:`resample`) to each of the fine bone net's grids
     (:func:`piano.mri.labels.fine_grids`), each from a crop of the scan around it, and normalised together (as
     :func:`normalise`, over all of them: one hand's worth of tissue, as the net's training patches show)."""
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1)
-    step = tuple(max(1, n // 48) for n in volume.shape)
-    background = float(np.percentile(volume.data[:: step[0], :: step[1], :: step[2]], 1))
+    background = _scan_background(volume)
     margin = 2 * FINE_SPACING_MM * np.linalg.norm(np.linalg.inv(volume.affine)[:3, :3], axis=1)  # in voxels
     images = []
     for shape, affine in grids:
