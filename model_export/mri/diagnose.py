@@ -23,6 +23,14 @@ Each finger more than 10 mm off is sorted into one of those kinds (:attr:`Finger
 command ends with the counts. On the committed models, 24 held-out scans: 19 of 120 fingers off, 14 search,
 4 evidence, 1 objective; 24 shifted (23 with a hand found): 43 of 115 off, 30 evidence, 9 search,
 3 objective, 1 FOV.
+
+``--starts`` asks where the bone fit's start must come from. For the encoder's estimate of the *true* side
+(``mri.predict`` with ``side`` given and no bone net) it prints how the estimate is off (:func:`start_errors`:
+the palm's rotation and offset, and the articulation left once the palm is aligned), then the bone fit
+(:class:`piano.mri.bones.BoneFit`, on the bone map the pipeline makes around that estimate) from four starts
+(:func:`oracle_starts`): the estimate; the truth; the true palm (global rotation, translation and shape)
+with the estimate's finger angles; the truth with the estimate's shape. Each with its joint error and
+``bone_surface_mm``, which tells whether the fit's own quality measure would pick the better end.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import FINGER_NAMES, N_BONES, PianoModel
 from piano.mri.bones import BoneMap
+from piano.rotations import kabsch
 
 
 def finger_bones(model: PianoModel) -> dict[str, tuple[int, ...]]:
@@ -123,10 +132,73 @@ def finger_reports(
     return out
 
 
+# The joints that move almost rigidly with the carpal bone (as piano.mri.pipeline's skeleton fit takes them).
+PALM_JOINTS = np.array([0, 1, 5, 10, 15, 20, 6, 11, 16, 21])
+
+
+@dataclass(frozen=True)
+class StartErrors:
+    """How an estimate's joints are off the truth's: ``joint_mm`` (mean), ``palm_rotation_deg`` and
+    ``palm_offset_mm`` (the rigid motion that best lays its :data:`PALM_JOINTS` on the truth's: angle, and the
+    distance of their centroids), ``articulation_mm`` (mean joint error once that motion is applied)."""
+
+    joint_mm: float
+    palm_rotation_deg: float
+    palm_offset_mm: float
+    articulation_mm: float
+
+
+def start_errors(joints: np.ndarray, true_joints: np.ndarray) -> StartErrors:
+    """:class:`StartErrors` of ``joints [25, 3]`` against ``true_joints [25, 3]`` (the same frame, mm)."""
+    joints, true_joints = np.asarray(joints, np.float64), np.asarray(true_joints, np.float64)
+    r, t = kabsch(joints[PALM_JOINTS], true_joints[PALM_JOINTS])
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    offset = float(np.linalg.norm(joints[PALM_JOINTS].mean(axis=0) - true_joints[PALM_JOINTS].mean(axis=0)))
+    aligned = joints @ r.T + t
+    return StartErrors(float(per_joint_error(joints, true_joints).mean()), angle, offset,
+                       float(per_joint_error(aligned, true_joints).mean()))  # fmt: skip
+
+
+def oracle_starts(
+    estimate: tuple[np.ndarray, np.ndarray, np.ndarray], truth: tuple[np.ndarray, np.ndarray, np.ndarray],
+    frames: np.ndarray,
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
+    """The bone fit's starts ``(theta [20, 3], beta, trans)`` that :func:`main`'s ``--starts`` compares, from the
+    encoder's ``estimate`` and the generator's ``truth`` (both in the fit's layer frame, ``beta`` as long):
+    ``"estimate"``, ``"truth"``, ``"true palm"`` (the truth's global rotation, translation and shape, the
+    estimate's finger angles) and ``"true, estimated shape"``."""
+    from piano.anatomy import angles_to_theta, theta_to_angles
+
+    theta, beta, trans = (np.asarray(a, np.float64) for a in estimate)
+    true_theta, true_beta, true_trans = (np.asarray(a, np.float64) for a in truth)
+    palm = angles_to_theta(frames, theta_to_angles(frames, theta), true_theta[0])
+    return {
+        "estimate": (theta, beta, trans),
+        "truth": (true_theta, true_beta, true_trans),
+        "true palm": (palm, true_beta, true_trans),
+        "true, estimated shape": (true_theta, beta, true_trans),
+    }
+
+
+def _true_parameters(sample, n_shape: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A synthetic sample's pose in the fit's layer frame (the world, x negated for a left hand), or None when
+    its layer-to-world transform is more than that mirror and a shift."""
+    from piano.mri.bones import layer_sign
+
+    sign = layer_sign(sample.side == "left")
+    m = np.asarray(sample.world_from_layer, np.float64)
+    if not np.allclose(np.diag(sign) @ m[:3, :3], np.eye(3), atol=1e-6):
+        return None
+    beta = np.zeros(n_shape)
+    beta[: min(n_shape, len(sample.beta))] = np.asarray(sample.beta)[:n_shape]
+    return np.asarray(sample.theta, np.float64), beta, np.asarray(sample.trans) + sign * m[:3, 3]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("seeds", type=int, nargs="+")
     parser.add_argument("--shifted", action="store_true", help="generate with the shifted ranges")
+    parser.add_argument("--starts", action="store_true", help="also fit from the truth and from mixed starts")
     args = parser.parse_args(argv)
 
     from model_export.synth import SynthConfig, generate_sample
@@ -141,6 +213,7 @@ def main(argv: list[str] | None = None) -> None:
     encoder, bonenet = mri.load_encoder(), mri.load_bonenet()
     bone_fit = BoneFit(model, fitter)
     kinds: Counter[str] = Counter()
+    starts: dict[str, list[float]] = {}
     for seed in args.seeds:
         s = generate_sample(seed, SynthConfig(shifted=args.shifted))
         try:
@@ -160,7 +233,39 @@ def main(argv: list[str] | None = None) -> None:
         for report in reports:
             print("  " + report.line())
             kinds[report.kind] += 1
+        if args.starts:
+            for name, (err, surface) in _fits_from_starts(s, model, layer, encoder, bonenet, bone_fit).items():
+                starts.setdefault(name, []).append(err)
+                print(f"  from {name}: joint error {err:6.2f} mm, bone surface {surface:.2f} mm")
     print("fingers:", ", ".join(f"{kind} {count}" for kind, count in sorted(kinds.items())))
+    for name, errs in starts.items():
+        print(f"from {name}: mean joint error {np.mean(errs):.2f} mm, median {np.median(errs):.2f} ({len(errs)} scans)")
+
+
+def _fits_from_starts(sample, model: PianoModel, layer, encoder, bonenet, bone_fit) -> dict[str, tuple[float, float]]:
+    """``--starts`` for one sample: prints the encoder estimate's :class:`StartErrors`, returns per start of
+    :func:`oracle_starts` the bone fit's mean joint error and bone surface (mm)."""
+    from piano.mri import pipeline as mri
+    from piano.mri.bones import layer_sign
+
+    truth = _true_parameters(sample, bone_fit.fitter.n_shape)
+    if truth is None:
+        print("  starts: the sample's layer frame is rotated; skipped")
+        return {}
+    (est,) = mri.predict(sample.volume, encoder, model, side=sample.side, layer=layer, fitter=bone_fit.fitter)
+    e = start_errors(est.joints, sample.joints_world)
+    print(f"  estimate (true side): {e.joint_mm:.2f} mm; palm {e.palm_rotation_deg:.1f} deg, "
+          f"{e.palm_offset_mm:.1f} mm off; articulation {e.articulation_mm:.2f} mm")  # fmt: skip
+    mirrored = sample.side == "left"
+    bones = mri.bone_map(bonenet, sample.volume, np.asarray(est.vertices), model)
+    estimate = (np.asarray(est.theta), np.asarray(est.beta), np.asarray(est.translation_mm))
+    out = {}
+    for name, (theta, beta, trans) in oracle_starts(estimate, truth, bone_fit.fitter.frames).items():
+        fitted = bone_fit.fit(bones, theta, beta, trans, mirrored)
+        joints = layer(fitted.fit.theta[None], fitted.fit.beta[None], fitted.fit.trans[None]).joints[0]
+        out[name] = (float(per_joint_error(joints * layer_sign(mirrored), sample.joints_world).mean()),
+                     fitted.surface_mm)  # fmt: skip
+    return out
 
 
 if __name__ == "__main__":

@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export.mri.diagnose import FINGER_NAMES, finger_bones, finger_reports, main
+from model_export.mri.diagnose import FINGER_NAMES, finger_bones, finger_reports, main, oracle_starts, start_errors
+from piano.fitting import Fitter
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.lbs import NumpyPiano
 from piano.mri import pipeline as mri
 from piano.mri.bones import BoneMap, map_grid
+from piano.rotations import axis_angle_to_matrix
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +76,45 @@ def test_field_of_view_share_per_finger(model, truth) -> None:
 def test_command_reports_every_finger_and_scans_without_a_hand(capsys) -> None:
     if not mri.default_encoder_path().is_file() or not mri.default_bonenet_path().is_file():
         pytest.skip("no committed MRI models")
-    main(["--shifted", "6000014", "6000016"])  # 6000014: the shifted scan the pipeline finds no hand in
+    main(["--shifted", "--starts", "6000014", "6000016"])  # 6000014: the shifted scan the pipeline finds no hand in
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("seed 6000014: no hand found")
     assert lines[1].startswith("seed 6000016: joint error")
     assert [line.split()[0] for line in lines[2:7]] == list(FINGER_NAMES)
-    assert lines[7].startswith("fingers: ") and len(lines) == 8
+    assert lines[7].startswith("  estimate (true side): ")
+    starts = ["estimate", "truth", "true palm", "true, estimated shape"]
+    assert [line.split(":")[0] for line in lines[8:12]] == [f"  from {name}" for name in starts]
+    assert lines[12].startswith("fingers: ") and len(lines) == 17
+    from_truth = float(lines[9].split("joint error")[1].split("mm")[0])
+    assert from_truth < 5.0  # the fit from the true pose stays near it
+
+
+def test_start_errors_part_the_palm_motion_from_the_articulation(model, truth) -> None:
+    joints, _ = truth
+    turn = axis_angle_to_matrix(np.radians([0.0, 0.0, 20.0]))
+    moved = (joints - joints[0]) @ turn.T + joints[0] + [3.0, 4.0, 0.0]  # the whole hand: 20 deg and 5 mm
+    rigid = start_errors(moved, joints)
+    assert rigid.palm_rotation_deg == pytest.approx(20.0, abs=1e-6)
+    assert rigid.palm_offset_mm > 4.0 and rigid.joint_mm > 5.0
+    assert rigid.articulation_mm == pytest.approx(0.0, abs=1e-6)  # nothing left once the palm is aligned
+    bent = joints.copy()
+    bent[24] += [0.0, 0.0, 25.0]  # a finger joint (not a palm joint) moved: the palm is right, the rest is not
+    part = start_errors(bent, joints)
+    assert part.palm_rotation_deg == pytest.approx(0.0, abs=1e-6) and part.palm_offset_mm == pytest.approx(0.0)
+    assert part.articulation_mm == pytest.approx(25.0 / len(joints))
+
+
+def test_oracle_starts_mix_the_estimate_and_the_truth(model, demo_poses) -> None:
+    frames = Fitter(model, 10).frames
+    est = (demo_poses[1].copy(), np.full(10, 0.5), np.array([1.0, 2.0, 3.0]))
+    est[0][0] = [0.1, 0.2, 0.3]
+    true = (demo_poses[2].copy(), np.zeros(10), np.zeros(3))
+    starts = oracle_starts(est, true, frames)
+    assert list(starts) == ["estimate", "truth", "true palm", "true, estimated shape"]
+    palm_theta, palm_beta, palm_trans = starts["true palm"]
+    np.testing.assert_allclose(palm_theta[0], true[0][0])  # the truth's global rotation
+    np.testing.assert_allclose(palm_theta[1:], est[0][1:], atol=1e-9)  # the estimate's finger angles
+    assert np.array_equal(palm_beta, true[1]) and np.array_equal(palm_trans, true[2])
+    shape_theta, shape_beta, shape_trans = starts["true, estimated shape"]
+    assert np.array_equal(shape_theta, true[0]) and np.array_equal(shape_beta, est[1])
+    assert np.array_equal(shape_trans, true[2])
