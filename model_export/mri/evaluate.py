@@ -99,12 +99,14 @@ def evaluate_set(
     seeds: list[int] | None = None,
     boneid_path: Path | None = None,
     fine_bonenet_path: Path | None = None,
+    restart_fits: bool = False,
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
     per-case rows, example slices). With ``boneid_path``, the evidence-first pipeline
     (:func:`piano.mri.evidence.predict`: the bone net ``bonenet_path`` and that identity net; no encoder). With
     ``fine_bonenet_path``, the labels come from evidence (:mod:`piano.mri.labels`); each row keeps the Dice of
-    the fitted bones rasterised too (``mean_dice_fit``)."""
+    the fitted bones rasterised too (``mean_dice_fit``). ``restart_fits``: poor bone fits are fitted again from
+    other starts (:data:`piano.mri.pipeline.RESTART_SURFACE_MM`)."""
     from piano.io.volume import Volume
 
     first, shifted = SETS[name]
@@ -116,6 +118,8 @@ def evaluate_set(
     fine_bonenet = mri.load_fine_bonenet(fine_bonenet_path) if fine_bonenet_path and bonenet else None
     bone_fit = BoneFit(model, fitter)
     trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
+    if restart_fits:
+        trust = dataclasses.replace(trust, restart_surface_mm=mri.RESTART_SURFACE_MM)
     run = _evidence_runner(model, bonenet_path, boneid_path) if boneid_path else None
     rows, shown = [], []
     for seed in tqdm(seeds if seeds is not None else range(first, first + n), desc=name, mininterval=5):
@@ -748,6 +752,7 @@ def main(argv: list[str] | None = None) -> None:
         help="evaluate only these sets: prints their summaries (and the independent set's table), writes nothing",
     )  # fmt: skip
     parser.add_argument("--no-manifest", action="store_true", help="do not write metrics into the manifest")
+    parser.add_argument("--restart-fits", action="store_true", help="fit poor bone fits again from other starts")
     parser.add_argument("--prepare", action="store_true", help="only generate the cached scans, then exit")
     parser.add_argument(
         "--calibrate",
@@ -788,6 +793,7 @@ def main(argv: list[str] | None = None) -> None:
         summary, rows, shown = evaluate_set(
             name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path,
             boneid_path=args.boneid, fine_bonenet_path=Path(args.fine_bonenet) if args.fine_bonenet else None,
+            restart_fits=args.restart_fits,
         )  # fmt: skip
         results[name] = (summary, rows)
         examples += shown
@@ -798,7 +804,7 @@ def main(argv: list[str] | None = None) -> None:
     figures = _figures(args.out, results, examples, args.run_dir if args.run_dir.exists() else None)
     manifest_path = args.encoder.with_name("manifest.json")
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
-    command = f"python -m model_export.mri.evaluate --n {args.n}"
+    command = f"python -m model_export.mri.evaluate --n {args.n}" + (" --restart-fits" if args.restart_fits else "")
     (args.out / "mri_eval.json").write_text(
         json.dumps({name: {"summary": s, "cases": r} for name, (s, r) in results.items()}, indent=1)
     )

@@ -73,6 +73,14 @@ SEARCH_GAIN = 0.8
 PENALTY_DILATION = 3
 # Fingers by bone id (thumb: met1, pro1, dis1; fingers: pro, int, dis; the metacarpals move with the palm).
 FINGERS = ((1, 2, 3), (5, 6, 7), (9, 10, 11), (13, 14, 15), (17, 18, 19))
+# The restarts of :meth:`BoneFit.fit_restarted`: the fingers' flexion at these shares of each joint's range
+# (abduction 0), and the estimate with the phalanges' angles of these neighbouring fingers (indices into
+# FINGERS) swapped, as when an estimate curls the wrong one of two fingers.
+RESTART_CURLS = (0.0, 0.35, 0.7)
+RESTART_SWAPS = ((1, 2), (2, 3), (3, 4))
+RESTART_ROUNDS = 2  # of COVERAGE_RADIUS_MM for each restart (the composed pose gets all of them)
+# The bones that the curled restarts bend: the phalanges (the metacarpals, the thumb's too, stay with the palm).
+PHALANGES = (2, 3, 5, 6, 7, 9, 10, 11, 13, 14, 15, 17, 18, 19)
 N_PARTS = 6  # parts by finger: the carpus and five fingers (metacarpals with their finger)
 PRIOR_BLUR, PRIOR_BOX = 3, 5
 
@@ -439,11 +447,12 @@ class BoneFit:
 
     def fit(
         self, bones: BoneMap, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, mirrored: bool,
-        joint_targets: dict[int, np.ndarray] | None = None, search: bool = True,
+        joint_targets: dict[int, np.ndarray] | None = None, search: bool = True, rounds: int | None = None,
     ) -> BoneFitResult:  # fmt: skip
         """Fit from ``theta, beta, trans`` (layer frame; ``mirrored``: the layer frame is the world with x
         negated). ``joint_targets``: joint index -> position (layer frame, mm) the joint is held to, with the
-        weight of :data:`JOINT_TARGET_WEIGHT` (a person's correction); ``search``: the finger search rounds."""
+        weight of :data:`JOINT_TARGET_WEIGHT` (a person's correction); ``search``: the finger search rounds;
+        ``rounds``: only the first so many of :data:`COVERAGE_RADIUS_MM` (a quick fit)."""
         sign = layer_sign(mirrored)
         mask = bones.mask
         fields = bones.fields()
@@ -451,7 +460,7 @@ class BoneFit:
         theta, beta, trans = (np.asarray(a, dtype=np.float64) for a in (theta, beta, trans))
         rng = np.random.default_rng(0)
         fit = None
-        for round_, radius in enumerate(COVERAGE_RADIUS_MM):
+        for round_, radius in enumerate(COVERAGE_RADIUS_MM[:rounds]):
             if search and round_ in SEARCH_ROUNDS:
                 theta = self.search_fingers(bones, mask, fields, theta, beta, trans, sign)
             world = self.points(theta[None], beta[None], trans[None])[0] * sign
@@ -574,6 +583,50 @@ class BoneFit:
             if beam[0][0] < SEARCH_GAIN * current:
                 angles, labels = beam[0][1], None
         return angles_to_theta(frames, angles, theta[0])
+
+    def restart_thetas(self, theta: np.ndarray) -> list[np.ndarray]:
+        """The starts of :meth:`fit_restarted` from ``theta [20, 3]`` (the palm and global rotation kept): the
+        fingers flat and curled (:data:`RESTART_CURLS`), and neighbouring fingers' angles swapped
+        (:data:`RESTART_SWAPS`)."""
+        frames = self.fitter.frames
+        angles = theta_to_angles(frames, theta)
+        fingers = np.array(PHALANGES) - 1  # angle rows: bone id - 1
+        lo, hi = np.radians(self.fitter.limits[1:, 0, 0]), np.radians(self.fitter.limits[1:, 0, 1])
+        out = []
+        for curl in RESTART_CURLS:
+            a = angles.copy()
+            a[fingers, 0] = lo[fingers] + curl * (hi[fingers] - lo[fingers])
+            a[fingers, 1] = 0.0
+            out.append(angles_to_theta(frames, a, theta[0]))
+        for f, g in RESTART_SWAPS:
+            a = angles.copy()
+            rows_f, rows_g = np.array(FINGERS[f]) - 1, np.array(FINGERS[g]) - 1
+            a[rows_f], a[rows_g] = angles[rows_g], angles[rows_f]
+            out.append(angles_to_theta(frames, a, theta[0]))
+        return out
+
+    def fit_restarted(self, bones: BoneMap, first: BoneFitResult, theta: np.ndarray, beta: np.ndarray,
+                      trans: np.ndarray, mirrored: bool) -> BoneFitResult:  # fmt: skip
+        """A second chance for a poor fit ``first`` (from ``theta, beta, trans``): fits from
+        :meth:`restart_thetas` (quick fits, :data:`RESTART_ROUNDS` rounds), then one more fit from ``first``'s
+        palm with each finger (its metacarpal included) as the fit where that finger sat closest to the mask
+        (``finger_surface_mm``). The fit's surface distance prefers the right pose (see docs/mri.md), so the
+        lower of ``first`` and that fit is returned. About four times the time of one fit."""
+        fits = [first] + [self.fit(bones, t, beta, trans, mirrored, rounds=RESTART_ROUNDS)
+                          for t in self.restart_thetas(theta)]  # fmt: skip
+        frames = self.fitter.frames
+        composed = theta_to_angles(frames, first.fit.theta)
+        by_finger = np.array([np.asarray(f.finger_surface_mm, np.float64) for f in fits])  # [fits, 5]
+        finger_of = np.array([self.model.finger_of_bone(b) for b in range(1, N_BONES)])  # per angle row
+        for finger in range(5):
+            if np.all(np.isnan(by_finger[:, finger])):
+                continue
+            best = fits[int(np.nanargmin(by_finger[:, finger]))]
+            rows = finger_of == finger + 1
+            composed[rows] = theta_to_angles(frames, best.fit.theta)[rows]
+        start = angles_to_theta(frames, composed, first.fit.theta[0])
+        final = self.fit(bones, start, first.fit.beta, first.fit.trans, mirrored)
+        return final if final.surface_mm < first.surface_mm else first
 
     def _bone_cost(
         self, bones: BoneMap, field: np.ndarray, angles: np.ndarray, glob: np.ndarray, beta: np.ndarray,

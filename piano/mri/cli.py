@@ -11,6 +11,7 @@ Exit status 0 when every file gave a hand, 1 when some had none or failed to rea
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 
@@ -31,6 +32,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--fine-bonenet", type=Path, default=None,
                    help="ONNX fine bone net for labels from evidence (default: the committed one, if any)")  # fmt: skip
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
+    p.add_argument("--restart-fits", action="store_true",
+                   help="fit poor bone fits again from other finger starts (slower; see docs/mri.md)")  # fmt: skip
     p.set_defaults(func=run)
     return p
 
@@ -57,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
         fine_bonenet = mri.load_fine_bonenet(args.fine_bonenet, intra_threads=args.threads)
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
     trust = mri.MriTrust.from_manifests(args.encoder, args.bonenet)  # the limits calibrated for these models
+    if args.restart_fits:
+        trust = dataclasses.replace(trust, restart_surface_mm=mri.RESTART_SURFACE_MM)
 
     def process(path: Path) -> dict:
         return mri.process_file(

@@ -432,10 +432,11 @@ def predict(
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
         ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit,
-        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`); ``joint_sigma_mm
-        [25, 3]`` each joint's standard deviation per world axis (:data:`JOINT_SIGMA_MM`); ``labels_source``
-        (``"evidence"`` or ``"piano_fit"``) and, from evidence, ``labels_fit_bones`` (the bones rasterised
-        from the fit instead: too little evidence).
+        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`),
+        ``bone_fit_restarted`` (the first fit was poor, above :attr:`MriTrust.restart_surface_mm`, and was fitted
+        again from other starts); ``joint_sigma_mm [25, 3]`` each joint's standard deviation per world axis
+        (:data:`JOINT_SIGMA_MM`); ``labels_source`` (``"evidence"`` or ``"piano_fit"``) and, from evidence,
+        ``labels_fit_bones`` (the bones rasterised from the fit instead: too little evidence).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -564,9 +565,12 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri.bones`); the fit replaces it only if
     trusted (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
     fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
+    restarted = fitted.surface_mm > trust.restart_surface_mm
+    if restarted:  # a poor fit, most often fingers started bent the wrong way: fitted again from other starts
+        fitted = bone_fit.fit_restarted(bones, fitted, est.theta, est.beta, est.trans, est.mirrored)
     trusted = fitted.surface_mm <= trust.bone_surface_max_mm
     quality: Diagnostics = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage,
-                            **finger_quality(fitted, trusted, trust)}  # fmt: skip
+                            "bone_fit_restarted": restarted, **finger_quality(fitted, trusted, trust)}  # fmt: skip
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
     quality["joint_sigma_mm"] = trust.joint_sigma(bone_fit.model, fitted)
@@ -583,6 +587,16 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
 # stores it in bonenet.json: for the committed bone net 2.28 mm (39 of 48 fits trusted; mean joint error
 # 15.4 mm without the refinement, 12.2 mm trusting every fit, 11.9 mm at the limit).
 BONE_SURFACE_MAX_MM = 2.28
+# With restarts asked for (``MriTrust(restart_surface_mm=RESTART_SURFACE_MM)``, `piano mri --restart-fits`), a
+# bone fit whose visible vertices lie farther than this (mean mm) from the bone net's boundaries is fitted again
+# from other starts (piano.mri.bones.BoneFit.fit_restarted: about four fits' time more). On 48 tuning scans
+# (seeds 8000000-31 and shifted 8500000-15, the side given) the mean joint error was 9.93 mm without restarts,
+# 9.09 at 1.8 mm (20 scans restarted), 9.13 at 1.9 (18), 9.52 at 2.0 (9), 8.92 restarting all; median 6.63 ->
+# 5.12 mm at 1.9, the limit kept (as good as 1.8 with fewer restarts). Off by default: on the evaluation sets
+# (64 scans each, docs/mri.md) it raised the mean Dice by 0.02-0.04 and left the mean joint error within noise
+# (held-out 8.33 -> 8.18 mm, shifted 13.80 -> 12.82, independent 6.25 -> 6.65) while the p50 time per scan went
+# from about 1 s to 1.35, 3.9 and 3.5 s.
+RESTART_SURFACE_MM = 1.9
 # A finger of a trusted bone fit whose visible bones lie farther than this (mean mm) from the bone net's
 # boundaries is reported uncertain (``fingers_uncertain``). `python -m model_export.mri.evaluate
 # --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
@@ -699,6 +713,7 @@ class MriTrust:
     bone_surface_max_mm: float = BONE_SURFACE_MAX_MM
     finger_surface_trust_mm: float = FINGER_SURFACE_TRUST_MM
     side_check_surface_mm: float = SIDE_CHECK_SURFACE_MM
+    restart_surface_mm: float = float("inf")  # no restarts; RESTART_SURFACE_MM restarts poor fits
     joint_sigma_edges_mm: tuple[float, ...] = JOINT_SIGMA_EDGES_MM
     joint_sigma_mm: tuple[float, ...] = JOINT_SIGMA_MM
     encoder_joint_sigma_mm: float = ENCODER_JOINT_SIGMA_MM

@@ -245,3 +245,42 @@ def test_fingers_the_mask_does_not_show_are_reported_uncertain(model, demo_poses
     assert quality["fingers_uncertain"] == ["thumb", "ring"]
     assert quality["finger_surface_mm"]["thumb"] is None and quality["finger_surface_mm"]["index"] < 1.0
     assert finger_quality(result, trusted=False)["fingers_uncertain"] == list(FINGER_NAMES)
+
+
+def test_restarts_undo_two_fingers_curled_the_wrong_way_round(model, demo_poses, bone_fit) -> None:
+    """The encoder's commonest finger error (the middle finger curled, the ring finger straight, the estimate the
+    other way round): one fit from that start stays wrong even on an exact mask; the restarts put it right."""
+    frames = bone_fit.fitter.frames
+    angles = theta_to_angles(frames, demo_poses[0])
+    angles[[8, 9, 10], 0] = np.radians([60.0, 80.0, 45.0])  # pro3, int3, dis3 (angle row = bone id - 1)
+    angles[[12, 13, 14], 0] = np.radians([0.0, 5.0, 0.0])  # pro4, int4, dis4
+    theta = angles_to_theta(frames, angles, np.array([0.3, 2.0, -0.5]))
+    beta, trans = np.zeros(10), np.array([5.0, -20.0, 30.0])
+    out = bone_fit.fitter.layer(theta[None], beta[None], trans[None])
+    bones = _true_map(model, out.vertices[0])
+    swapped = angles.copy()
+    swapped[[8, 9, 10]], swapped[[12, 13, 14]] = angles[[12, 13, 14]], angles[[8, 9, 10]]
+    start = angles_to_theta(frames, swapped, theta[0])
+    first = bone_fit.fit(bones, start, beta, trans, False)
+    assert np.linalg.norm(first.fit.joints - out.joints[0], axis=1).mean() > 10.0
+    result = bone_fit.fit_restarted(bones, first, start, beta, trans, False)
+    err = np.linalg.norm(result.fit.joints - out.joints[0], axis=1)
+    assert err.mean() < 1.0 and err.max() < 3.0
+    assert result.surface_mm < first.surface_mm
+
+
+def test_restart_starts_keep_the_palm(model, demo_poses, bone_fit) -> None:
+    frames = bone_fit.fitter.frames
+    theta = demo_poses[3]
+    starts = bone_fit.restart_thetas(theta)
+    assert len(starts) == 6
+    angles = theta_to_angles(frames, theta)
+    palm_rows = np.array([0, 3, 7, 11, 15])  # the metacarpals (bones 1, 4, 8, 12, 16)
+    for start in starts:
+        np.testing.assert_allclose(start[0], theta[0])
+        np.testing.assert_allclose(theta_to_angles(frames, start)[palm_rows], angles[palm_rows], atol=1e-9)
+    flat = theta_to_angles(frames, starts[0])
+    assert np.allclose(flat[[1, 2, 4, 5, 6], 1], 0.0)  # curled starts: no abduction of the phalanges
+    index_middle = theta_to_angles(frames, starts[3])
+    np.testing.assert_allclose(index_middle[[4, 5, 6]], angles[[8, 9, 10]], atol=1e-9)
+    np.testing.assert_allclose(index_middle[[8, 9, 10]], angles[[4, 5, 6]], atol=1e-9)

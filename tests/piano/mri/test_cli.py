@@ -24,6 +24,8 @@ def _parser() -> argparse.ArgumentParser:
 def test_arguments() -> None:
     args = _parser().parse_args(["mri", "a.nii.gz", "b.nii", "--out", "o", "--side", "left"])
     assert args.inputs == [Path("a.nii.gz"), Path("b.nii")] and args.side == "left" and args.func is mri_cli.run
+    assert args.restart_fits is False  # restarts are asked for: they cost time
+    assert _parser().parse_args(["mri", "a.nii", "--out", "o", "--restart-fits"]).restart_fits is True
     with pytest.raises(SystemExit):
         _parser().parse_args(["mri", "a.nii", "--out", "o", "--side", "both"])
 

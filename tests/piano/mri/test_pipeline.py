@@ -375,6 +375,7 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     assert err_before.max() > 20.0  # the index fingertip
     assert err.mean() < 1.5 and err.max() < 4.0
     assert result.extras["bone_surface_mm"] < 1.5
+    assert result.extras["bone_fit_restarted"] is False  # a good fit is not fitted again
     # Every finger sits on its bones: none is reported uncertain; the JSON says so per finger.
     assert result.extras["fingers_uncertain"] == []
     record = mri.result_to_json(result, model)["extras"]
@@ -401,6 +402,13 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     strict = mri.MriTrust(bone_surface_max_mm=0.0, side_check_surface_mm=float("inf"))
     (kept,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids), trust=strict)
     assert kept.extras["refinement"] == "joints" and len(kept.extras["fingers_uncertain"]) == 5
+    # A fit above the restart limit is fitted again from other starts; here it was right already and stays.
+    centres.clear()
+    encoder.calls = 0
+    eager = mri.MriTrust(restart_surface_mm=0.0)
+    (restarted,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids), trust=eager)
+    assert restarted.extras["bone_fit_restarted"] is True
+    assert np.linalg.norm(restarted.joints - joints, axis=1).mean() < 1.5
     again = NumpyPiano(model, 10)(result.theta[None], result.beta[None], result.translation_mm[None]).joints[0]
     np.testing.assert_allclose(again @ result.mirror[:3, :3].T, result.joints, atol=1e-6)
 
