@@ -43,6 +43,11 @@ class Settings(BaseSettings):
         description="label volumes from the fine bone net's evidence (bonenet_fine.onnx, 0.35-0.5 s more per "
         "scan); False: the fitted bones rasterised",
     )
+    mri_restart_fits: bool = Field(
+        False,
+        description="fit poor MRI bone fits again from other finger starts (piano.mri.bones.BoneFit.fit_restarted: "
+        "mean Dice +0.02-0.04 on the evaluation sets, 1.4-3.9x the time per typical scan, docs/mri.md)",
+    )
     rgb_model_dir: Path = Field(_ROOT / "models" / "rgb", description="the trained keypoint-to-PIANO regressor")
     rgb_detector_dir: Path = Field(_ROOT / "artifacts" / "rgb", description="the hand detector built at set-up")
     onnx_threads: int = Field(1, ge=0, description="onnxruntime intra-op threads per model (0 = onnxruntime default)")

@@ -6,6 +6,7 @@ A pipeline whose code or trained model is missing is recorded as unavailable (wi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -122,9 +123,17 @@ class Pipelines:
             self._mri_fine_bonenet = self._load_optional(
                 directory / MRI_FINE_BONENET, "mri_bonenet_fine", "labels from the fit"
             )
-        from piano.mri.pipeline import MriTrust
+        from piano.mri.pipeline import RESTART_SURFACE_MM, MriTrust
 
-        self._mri_trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
+        trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
+        if self.settings.mri_restart_fits:
+            trust = dataclasses.replace(trust, restart_surface_mm=RESTART_SURFACE_MM)
+        self._mri_trust = trust
+
+    @property
+    def mri_trust(self) -> MriTrust | None:
+        """The MRI pipeline's limits (None until the MRI models are loaded)."""
+        return self._mri_trust
 
     def _load_optional(self, path: Path, name: str, without: str) -> Any:
         """A batcher for the optional MRI net at ``path`` (sha256-checked), or None; ``info[name]`` says which."""

@@ -1,5 +1,6 @@
 """Which MRI models the pipelines load: the fine bone net for labels from evidence is optional, and an
-operator can turn it off (``PIANO_SERVE_MRI_LABELS_FROM_EVIDENCE=false``)."""
+operator can turn it off (``PIANO_SERVE_MRI_LABELS_FROM_EVIDENCE=false``), and turn on bone fit restarts
+(``PIANO_SERVE_MRI_RESTART_FITS=true``)."""
 
 from __future__ import annotations
 
@@ -45,3 +46,10 @@ def test_a_missing_fine_bone_net_means_labels_from_the_fit(tmp_path, committed) 
     pipelines = _pipelines(tmp_path, committed, directory)
     assert pipelines.info["mri_bonenet_fine"] == {"file": MRI_FINE_BONENET, "status": "missing: labels from the fit"}
     assert "mri" not in pipelines.errors
+
+
+def test_bone_fit_restarts_are_an_operator_choice(tmp_path, committed) -> None:
+    assert _pipelines(tmp_path, committed, COMMITTED).mri_trust.restart_surface_mm == float("inf")  # default: off
+    eager = _pipelines(tmp_path, committed, COMMITTED, mri_restart_fits=True).mri_trust
+    assert eager.restart_surface_mm == mri.RESTART_SURFACE_MM
+    assert eager.bone_surface_max_mm == mri.MriTrust.from_manifests().bone_surface_max_mm  # the rest as calibrated
