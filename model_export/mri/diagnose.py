@@ -26,11 +26,12 @@ command ends with the counts. On the committed models, 24 held-out scans: 19 of 
 
 ``--starts`` asks where the bone fit's start must come from. For the encoder's estimate of the *true* side
 (``mri.predict`` with ``side`` given and no bone net) it prints how the estimate is off (:func:`start_errors`:
-the palm's rotation and offset, and the articulation left once the palm is aligned), then the bone fit
-(:class:`piano.mri.bones.BoneFit`, on the bone map the pipeline makes around that estimate) from four starts
-(:func:`oracle_starts`): the estimate; the truth; the true palm (global rotation, translation and shape)
-with the estimate's finger angles; the truth with the estimate's shape. Each with its joint error and
-``bone_surface_mm``, which tells whether the fit's own quality measure would pick the better end.
+the rotation and offset of its palm, :data:`piano.mri.pipeline.PALM_JOINTS`, and the articulation left once the
+palm is aligned), then the bone fit (:class:`piano.mri.bones.BoneFit`, on the bone map the pipeline makes around
+that estimate) from four starts (:func:`oracle_starts`): the estimate; the truth; the true palm (global
+rotation, translation and shape) with the estimate's finger angles; the truth with the estimate's shape. Each
+with its joint error and ``bone_surface_mm``, which tells whether the fit's own quality measure would pick the
+better end.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import FINGER_NAMES, N_BONES, PianoModel
 from piano.mri.bones import BoneMap
-from piano.rotations import kabsch
+from piano.mri.pipeline import PALM_JOINTS
+from piano.rotations import kabsch, matrix_to_axis_angle
 
 
 def finger_bones(model: PianoModel) -> dict[str, tuple[int, ...]]:
@@ -132,10 +134,6 @@ def finger_reports(
     return out
 
 
-# The joints that move almost rigidly with the carpal bone (as piano.mri.pipeline's skeleton fit takes them).
-PALM_JOINTS = np.array([0, 1, 5, 10, 15, 20, 6, 11, 16, 21])
-
-
 @dataclass(frozen=True)
 class StartErrors:
     """How an estimate's joints are off the truth's: ``joint_mm`` (mean), ``palm_rotation_deg`` and
@@ -152,7 +150,7 @@ def start_errors(joints: np.ndarray, true_joints: np.ndarray) -> StartErrors:
     """:class:`StartErrors` of ``joints [25, 3]`` against ``true_joints [25, 3]`` (the same frame, mm)."""
     joints, true_joints = np.asarray(joints, np.float64), np.asarray(true_joints, np.float64)
     r, t = kabsch(joints[PALM_JOINTS], true_joints[PALM_JOINTS])
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+    angle = float(np.degrees(np.linalg.norm(matrix_to_axis_angle(r))))
     offset = float(np.linalg.norm(joints[PALM_JOINTS].mean(axis=0) - true_joints[PALM_JOINTS].mean(axis=0)))
     aligned = joints @ r.T + t
     return StartErrors(float(per_joint_error(joints, true_joints).mean()), angle, offset,

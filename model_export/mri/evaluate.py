@@ -119,7 +119,7 @@ def evaluate_set(
     bone_fit = BoneFit(model, fitter)
     trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
     if restart_fits:
-        trust = dataclasses.replace(trust, restart_surface_mm=mri.RESTART_SURFACE_MM)
+        trust = trust.with_restarts()
     run = _evidence_runner(model, bonenet_path, boneid_path) if boneid_path else None
     rows, shown = [], []
     for seed in tqdm(seeds if seeds is not None else range(first, first + n), desc=name, mininterval=5):

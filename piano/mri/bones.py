@@ -617,7 +617,7 @@ class BoneFit:
         frames = self.fitter.frames
         composed = theta_to_angles(frames, first.fit.theta)
         by_finger = np.array([np.asarray(f.finger_surface_mm, np.float64) for f in fits])  # [fits, 5]
-        finger_of = np.array([self.model.finger_of_bone(b) for b in range(1, N_BONES)])  # per angle row
+        finger_of = self.bone_part[1:]  # per angle row (bone id - 1): its finger, 1 thumb .. 5 little
         for finger in range(5):
             if np.all(np.isnan(by_finger[:, finger])):
                 continue

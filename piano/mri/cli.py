@@ -11,7 +11,6 @@ Exit status 0 when every file gave a hand, 1 when some had none or failed to rea
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 
@@ -61,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
     trust = mri.MriTrust.from_manifests(args.encoder, args.bonenet)  # the limits calibrated for these models
     if args.restart_fits:
-        trust = dataclasses.replace(trust, restart_surface_mm=mri.RESTART_SURFACE_MM)
+        trust = trust.with_restarts()
 
     def process(path: Path) -> dict:
         return mri.process_file(

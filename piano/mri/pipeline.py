@@ -332,7 +332,7 @@ def decode_outputs(outputs: dict[str, np.ndarray], index: int) -> CropPrediction
 
 
 # Joints that move almost rigidly with the carpal bone: carpal, the metacarpal bases, the finger MCP joints.
-_PALM_JOINTS = np.array([0, 1, 5, 10, 15, 20, 6, 11, 16, 21])
+PALM_JOINTS = np.array([0, 1, 5, 10, 15, 20, 6, 11, 16, 21])
 
 
 def fit_to_joints(pred: CropPrediction, fitter: Fitter, max_iter: int = 25) -> CropPrediction:
@@ -349,7 +349,7 @@ def fit_to_joints(pred: CropPrediction, fitter: Fitter, max_iter: int = 25) -> C
     local = pred.theta.copy()
     local[0] = 0.0
     rest = layer(local[None], pred.beta[None]).joints[0]
-    r, t = kabsch(rest[_PALM_JOINTS] - rest[0], target[_PALM_JOINTS])
+    r, t = kabsch(rest[PALM_JOINTS] - rest[0], target[PALM_JOINTS])
     kabsch_theta = local.copy()
     kabsch_theta[0] = matrix_to_axis_angle(r)
     starts = [(pred.theta, pred.trans), (kabsch_theta, t)]
@@ -587,7 +587,7 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
 # stores it in bonenet.json: for the committed bone net 2.28 mm (39 of 48 fits trusted; mean joint error
 # 15.4 mm without the refinement, 12.2 mm trusting every fit, 11.9 mm at the limit).
 BONE_SURFACE_MAX_MM = 2.28
-# With restarts asked for (``MriTrust(restart_surface_mm=RESTART_SURFACE_MM)``, `piano mri --restart-fits`), a
+# With restarts asked for (:meth:`MriTrust.with_restarts`, `piano mri --restart-fits`), a
 # bone fit whose visible vertices lie farther than this (mean mm) from the bone net's boundaries is fitted again
 # from other starts (piano.mri.bones.BoneFit.fit_restarted: about four fits' time more). On 48 tuning scans
 # (seeds 8000000-31 and shifted 8500000-15, the side given) the mean joint error was 9.93 mm without restarts,
@@ -717,6 +717,10 @@ class MriTrust:
     joint_sigma_edges_mm: tuple[float, ...] = JOINT_SIGMA_EDGES_MM
     joint_sigma_mm: tuple[float, ...] = JOINT_SIGMA_MM
     encoder_joint_sigma_mm: float = ENCODER_JOINT_SIGMA_MM
+
+    def with_restarts(self) -> MriTrust:
+        """These limits with poor bone fits fitted again from other starts (:data:`RESTART_SURFACE_MM`)."""
+        return dataclasses.replace(self, restart_surface_mm=RESTART_SURFACE_MM)
 
     def joint_sigma(self, model: PianoModel, fitted: BoneFitResult) -> np.ndarray:
         """``[25, 3]`` the joints' standard deviations of a trusted bone fit (:func:`piano.mri.bones.binned_sigma`)."""

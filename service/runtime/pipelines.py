@@ -6,7 +6,6 @@ A pipeline whose code or trained model is missing is recorded as unavailable (wi
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -123,12 +122,10 @@ class Pipelines:
             self._mri_fine_bonenet = self._load_optional(
                 directory / MRI_FINE_BONENET, "mri_bonenet_fine", "labels from the fit"
             )
-        from piano.mri.pipeline import RESTART_SURFACE_MM, MriTrust
+        from piano.mri.pipeline import MriTrust
 
         trust = MriTrust.from_manifests(path, directory / MRI_BONENET)  # calibrated for these models
-        if self.settings.mri_restart_fits:
-            trust = dataclasses.replace(trust, restart_surface_mm=RESTART_SURFACE_MM)
-        self._mri_trust = trust
+        self._mri_trust = trust.with_restarts() if self.settings.mri_restart_fits else trust
 
     @property
     def mri_trust(self) -> MriTrust | None:
