@@ -80,3 +80,9 @@ applications:
         ray_actor_options: {num_cpus: 0.5}
         user_config: {max_batch_size: 1, batch_wait_timeout_s: 0.0}
         autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 8, target_ongoing_requests: 3}
+      # The finger pose net the bone fit starts from: one batch of five small crops per scan.
+      - name: model_mri_finger_pose
+        max_ongoing_requests: 16
+        ray_actor_options: {num_cpus: 0.25}
+        user_config: {max_batch_size: 4, batch_wait_timeout_s: 0.01}
+        autoscaling_config: {min_replicas: 1, initial_replicas: 1, max_replicas: 4, target_ongoing_requests: 4}

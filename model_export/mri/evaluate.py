@@ -100,13 +100,15 @@ def evaluate_set(
     boneid_path: Path | None = None,
     fine_bonenet_path: Path | None = None,
     restart_fits: bool = False,
+    finger_pose_path: Path | None = None,
 ) -> tuple[dict, list[dict], list[dict]]:
     """Run the pipeline on the first ``n`` scans of set ``name`` (or on its scans ``seeds``); returns (summary,
     per-case rows, example slices). With ``boneid_path``, the evidence-first pipeline
     (:func:`piano.mri.evidence.predict`: the bone net ``bonenet_path`` and that identity net; no encoder). With
     ``fine_bonenet_path``, the labels come from evidence (:mod:`piano.mri.labels`); each row keeps the Dice of
     the fitted bones rasterised too (``mean_dice_fit``). ``restart_fits``: poor bone fits are fitted again from
-    other starts (:data:`piano.mri.pipeline.RESTART_SURFACE_MM`)."""
+    other starts (:data:`piano.mri.pipeline.RESTART_SURFACE_MM`). With ``finger_pose_path``, the bone fit starts from
+    the fingers that finger pose net reads (:func:`piano.mri.pipeline.finger_pose_start`)."""
     from piano.io.volume import Volume
 
     first, shifted = SETS[name]
@@ -116,6 +118,7 @@ def evaluate_set(
     encoder = mri.load_encoder(encoder_path)
     bonenet = mri.load_bonenet(bonenet_path) if bonenet_path else None
     fine_bonenet = mri.load_fine_bonenet(fine_bonenet_path) if fine_bonenet_path and bonenet else None
+    finger_pose = mri.load_finger_pose(finger_pose_path) if finger_pose_path and bonenet else None
     bone_fit = BoneFit(model, fitter)
     trust = mri.MriTrust.from_manifests(encoder_path, bonenet_path)  # the limits calibrated for these models
     if restart_fits:
@@ -132,7 +135,7 @@ def evaluate_set(
             else:
                 (hand,) = mri.predict(
                     volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
-                    trust=trust, fine_bonenet=fine_bonenet,
+                    trust=trust, fine_bonenet=fine_bonenet, finger_pose=finger_pose,
                 )  # fmt: skip
         except NoHandFoundError as exc:
             rows.append({"seed": seed, "found": False, "confidence": exc.confidence})
@@ -227,7 +230,8 @@ TUNING_SEEDS = {False: 8_000_000, True: 8_500_000}  # scans the presence refit a
 FINGER_OFF_MM = 10.0  # a finger whose joints are farther than this on average is "off" (as in diagnose)
 
 
-def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None) -> dict:
+def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None,
+                    finger_pose_path: Path | None = None) -> dict:  # fmt: skip
     """:data:`piano.mri.pipeline.BONE_SURFACE_MAX_MM` from tuning scans (``n`` normal, ``n // 2`` shifted): per scan the
     bone fit's surface distance and the joint error with and without the refinement; the limit is the
     surface distance up to which trusting the fit gives the lowest mean joint error."""
@@ -236,6 +240,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     model = PianoModel.load()
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
+    finger_pose = mri.load_finger_pose(finger_pose_path) if finger_pose_path else None
     bone_fit = BoneFit(model, fitter)
     joint_finger = _joint_fingers(model)
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
@@ -253,8 +258,9 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
         except NoHandFoundError:
             continue
         (fitted,) = mri.predict(
-            volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust
-        )
+            volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust,
+            finger_pose=finger_pose,
+        )  # fmt: skip
         err = metrics.per_joint_error(fitted.joints, s["joints"])
         plain_err = metrics.per_joint_error(plain.joints, s["joints"])
         rows.append(
@@ -739,6 +745,12 @@ def main(argv: list[str] | None = None) -> None:
         default=str(fine_default) if fine_default.is_file() else "",
         help="the fine bone net for labels from evidence (default: the committed one if there is one; '' for none)",
     )
+    finger_pose_default = mri.default_finger_pose_path()
+    parser.add_argument(
+        "--finger-pose",
+        default=str(finger_pose_default) if finger_pose_default.is_file() else "",
+        help="the finger pose net for the bone fit's start (default: the committed one if there is one; '' for none)",
+    )
     parser.add_argument(
         "--boneid", type=Path, default=None,
         help="evaluate the evidence-first pipeline (piano.mri.evidence) with this identity net and --bonenet instead",
@@ -768,6 +780,7 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     cache = args.cache if str(args.cache) else None
     bonenet_path = Path(args.bonenet) if args.bonenet else None
+    finger_pose_path = Path(args.finger_pose) if args.finger_pose else None
     if args.calibrate:
         result = calibrate(args.encoder, args.val_cache)
         hands = result["val_hands_fit_rms_mm"]
@@ -778,7 +791,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.calibrate_bones:
         tune_cache = cache.with_name("tune_cache") if cache else None
-        result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache)
+        result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache, finger_pose_path)
+        result["finger_pose"] = finger_pose_path.name if finger_pose_path else None  # the fits it was made with
         print(json.dumps({k: v for k, v in result.items() if k != "cases"}, indent=1))
         if not args.no_manifest:
             _add_to_manifest(bonenet_path.with_suffix(".json"), "surface_calibration", result)
@@ -793,7 +807,7 @@ def main(argv: list[str] | None = None) -> None:
         summary, rows, shown = evaluate_set(
             name, args.n, args.encoder, cache, args.examples if not examples else 0, bonenet_path,
             boneid_path=args.boneid, fine_bonenet_path=Path(args.fine_bonenet) if args.fine_bonenet else None,
-            restart_fits=args.restart_fits,
+            restart_fits=args.restart_fits, finger_pose_path=finger_pose_path,
         )  # fmt: skip
         results[name] = (summary, rows)
         examples += shown

@@ -3,10 +3,12 @@
 From a fresh clone (with ``PIANO_MODEL`` set) it generates the synthetic data, trains the encoder with the
 committed models' schedule, refits its read-outs, calibrates the no-hand threshold, trains the bone net on the
 generator's training ranges and fine-tunes it on every contrast family, and at 1 mm as the fine bone net the
-labels come from (:mod:`piano.mri.labels`), calibrates the bone fit's trust limit,
+labels come from (:mod:`piano.mri.labels`), trains the finger pose net on the bone net's maps (the bone fit's
+start, :mod:`piano.mri.fingerpose`), calibrates the bone fit's trust limit,
 exports everything to ``models/mri`` and writes the evaluation table (``benchmarks/results/mri_eval.md``). On
 this project's 2-core machine that is about 7 hours of one CPU thread (the encoder 3 h 45 min, the bone net an
-hour, its fine-tuning 20 minutes and the fine bone net 35 minutes, data generation beside them).
+hour, its fine-tuning 20 minutes, the fine bone net 35 minutes and the finger pose net 40 minutes on two threads
+after 25 minutes of examples, data generation beside them).
 
 Each stage is one of the modules' own commands (listed by ``--dry-run``), run as a subprocess; finished stages
 are recorded in ``artifacts/mri/pipeline.json`` and skipped when the command is run again, so a stopped run
@@ -49,6 +51,8 @@ STAGES: tuple[tuple[str, str, str], ...] = (
      f"--init {EXPORT}/bonenet.onnx --ranges full --spacing 1.0 --centre bone --jitter 8 --steps 3000 --lr 3e-4 "
      f"--clip-grad 1.0 --out {BONENET_RUN}-fine --val-every 250 --val-samples 12 --name bonenet_fine "
      f"--export {EXPORT}"),
+    ("finger-pose", "model_export.mri.fingerpose",
+     f"--cache artifacts/mri/fingerpose --scans 2000 --epochs 2.2 --threads 2 --resume --export {EXPORT}"),
     ("bone-calibration", "model_export.mri.evaluate", "--calibrate-bones 32"),
     ("evaluation", "model_export.mri.evaluate", f"--n 64 --run-dir {RUN}"),
 )  # fmt: skip

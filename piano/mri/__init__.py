@@ -4,6 +4,8 @@ Modules, in the order the data flows:
 
 - :mod:`piano.mri.pipeline`: find the hand, the encoder's skeleton, the bone refinement, the calibrated trust
   limits (:class:`MriTrust`), label volumes and files; :func:`predict` is the entry point;
+- :mod:`piano.mri.fingerpose`: each finger's joints read from the bone map in its estimated metacarpal's frame
+  (the finger pose net), the bone fit's start;
 - :mod:`piano.mri.bones`: the bone net's map (:class:`~piano.mri.bones.BoneMap`) and PIANO fitted to its
   boundaries (:class:`~piano.mri.bones.BoneFit`);
 - :mod:`piano.mri.labels`: the label volume from the image's evidence (the fine bone net at 1 mm) named by
@@ -20,11 +22,13 @@ from piano.mri.pipeline import (
     default_bonenet_path,
     default_encoder_path,
     default_fine_bonenet_path,
+    default_finger_pose_path,
     find_hand,
     label_volume,
     load_bonenet,
     load_encoder,
     load_fine_bonenet,
+    load_finger_pose,
     predict,
     process_file,
     refit,
@@ -37,11 +41,13 @@ __all__ = [
     "default_bonenet_path",
     "default_encoder_path",
     "default_fine_bonenet_path",
+    "default_finger_pose_path",
     "find_hand",
     "label_volume",
     "load_bonenet",
     "load_encoder",
     "load_fine_bonenet",
+    "load_finger_pose",
     "predict",
     "process_file",
     "refit",

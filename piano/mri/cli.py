@@ -30,6 +30,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-bonenet", action="store_true", help="skip the refinement on the image's bones")
     p.add_argument("--fine-bonenet", type=Path, default=None,
                    help="ONNX fine bone net for labels from evidence (default: the committed one, if any)")  # fmt: skip
+    p.add_argument("--finger-pose", type=Path, default=None,
+                   help="ONNX finger pose net: the bone fit's start (default: the committed one, if any)")  # fmt: skip
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0: its default)")
     p.add_argument("--restart-fits", action="store_true",
                    help="fit poor bone fits again from other finger starts (slower; see docs/mri.md)")  # fmt: skip
@@ -57,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
     fine_bonenet = None
     if bonenet is not None and (args.fine_bonenet is not None or mri.default_fine_bonenet_path().is_file()):
         fine_bonenet = mri.load_fine_bonenet(args.fine_bonenet, intra_threads=args.threads)
+    finger_pose = None
+    if bonenet is not None and (args.finger_pose is not None or mri.default_finger_pose_path().is_file()):
+        finger_pose = mri.load_finger_pose(args.finger_pose, intra_threads=args.threads)
     bone_fit = BoneFit(model, fitter) if bonenet is not None else None  # built once for all files
     trust = mri.MriTrust.from_manifests(args.encoder, args.bonenet)  # the limits calibrated for these models
     if args.restart_fits:
@@ -65,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     def process(path: Path) -> dict:
         return mri.process_file(
             path, args.out, encoder, model, side=args.side, layer=layer, fitter=fitter, bonenet=bonenet,
-            bone_fit=bone_fit, trust=trust, fine_bonenet=fine_bonenet,
+            bone_fit=bone_fit, trust=trust, fine_bonenet=fine_bonenet, finger_pose=finger_pose,
         )  # fmt: skip
 
     return run_over_files(expand_inputs(args.inputs, SUFFIXES), process, args.out, "piano mri")

@@ -43,11 +43,12 @@ import numpy as np
 from scipy import ndimage
 
 from piano.errors import InvalidInputError, ModelRuntimeError, NoHandFoundError
-from piano.fitting import Fitter
+from piano.fitting import FitResult, Fitter
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.lbs import NumpyPiano, PianoOutput
 from piano.model import FINGER_NAMES, N_BONES, N_JOINTS, PianoModel
+from piano.mri import fingerpose
 from piano.mri.bones import (
     MARGIN_MM,
     N_PARTS,
@@ -403,6 +404,7 @@ def predict(
     bone_fit: BoneFit | None = None,
     trust: MriTrust | None = None,
     fine_bonenet: Infer | None = None,
+    finger_pose: Infer | None = None,
 ) -> list[HandResult]:
     """Run the MRI pipeline on one volume: at most one hand (the largest foreground component).
 
@@ -427,6 +429,8 @@ def predict(
         fine_bonenet: the fine bone net (:func:`load_fine_bonenet`). With it and a trusted bone fit, the label
             volume is the image's bone evidence labelled by the fitted bones (:mod:`piano.mri.labels`), kept in
             ``artifacts["labels"]`` for :func:`label_volume`.
+        finger_pose: the finger pose net (:func:`load_finger_pose`). With it and a ``bonenet``, the bone fit starts
+            from the fingers the net reads on the bone map (:func:`finger_pose_start`), not the encoder's.
 
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
@@ -465,7 +469,7 @@ def predict(
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
         bones = bone_map(bonenet, volume, est.world_vertices, model)
-        est = _bone_refined(est, bones, bone_fit, layer, trust)
+        est = _bone_refined(est, bones, bone_fit, layer, trust, finger_pose)
         kept_bones: BoneMap | None = bones
         if est.surface_mm > trust.side_check_surface_mm and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
@@ -474,7 +478,7 @@ def predict(
             alt = _estimate(other, not mirrored, *args)
             if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
                 bones = bone_map(bonenet, volume, alt.world_vertices, model)
-            alt = _bone_refined(alt, bones, bone_fit, layer, trust)
+            alt = _bone_refined(alt, bones, bone_fit, layer, trust, finger_pose)
             trusted = alt.refinement == "bones" and hand_confidence(alt.pred, trust) >= trust.min_confidence
             if trusted and alt.surface_mm < est.surface_mm:
                 est, side_source, kept_bones = alt, "bone_fit", bones
@@ -561,10 +565,23 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
 
 
-def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano, trust: MriTrust) -> _Estimate:
-    """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri.bones`); the fit replaces it only if
-    trusted (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
-    fitted = bone_fit.fit(bones, est.theta, est.beta, est.trans, est.mirrored)
+def finger_pose_start(est: _Estimate, bones: BoneMap, finger_pose: Infer, fitter: Fitter) -> FitResult:
+    """The bone fit's start for ``est``: its palm, with each finger's joints where the finger pose net reads
+    them on ``bones`` (:mod:`piano.mri.fingerpose`), PIANO fitted to those joints (layer frame)."""
+    joints = fingerpose.predict_joints(finger_pose, bones, est.out.joints[0], est.sign)
+    return fitter.fit_joints(joints, theta=est.theta, beta=est.beta, trans=est.trans, max_iter=25)
+
+
+def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano, trust: MriTrust,
+                  finger_pose: Infer | None = None) -> _Estimate:  # fmt: skip
+    """``est`` fitted to the bone net's mask ``bones`` (:mod:`piano.mri.bones`), from its fingers as the finger
+    pose net reads them when there is one (:func:`finger_pose_start`); the fit replaces it only if trusted
+    (:attr:`MriTrust.bone_surface_max_mm`), and its quality is recorded either way."""
+    theta, beta, trans = est.theta, est.beta, est.trans
+    if finger_pose is not None:
+        start = finger_pose_start(est, bones, finger_pose, bone_fit.fitter)
+        theta, beta, trans = start.theta, start.beta, start.trans
+    fitted = bone_fit.fit(bones, theta, beta, trans, est.mirrored)
     restarted = fitted.surface_mm > trust.restart_surface_mm
     if restarted:  # a poor fit, most often fingers started bent the wrong way: fitted again from other starts
         fitted = bone_fit.fit_restarted(bones, fitted, est.theta, est.beta, est.trans, est.mirrored)
@@ -584,9 +601,9 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
 # trusted: the estimate before it is kept (a bone net that misreads a contrast marks soft tissue as bone, and
 # no hand fits that). `python -m model_export.mri.evaluate --calibrate-bones 32` prints the limit with the
 # lowest mean joint error on tuning scans (seeds 8000000-31 and shifted 8500000-15, never evaluated) and
-# stores it in bonenet.json: for the committed bone net 2.28 mm (39 of 48 fits trusted; mean joint error
-# 15.4 mm without the refinement, 12.2 mm trusting every fit, 11.9 mm at the limit).
-BONE_SURFACE_MAX_MM = 2.28
+# stores it in bonenet.json: for the committed bone net and finger pose net 2.13 mm (37 of 48 fits trusted; mean
+# joint error 15.4 mm without the refinement, 11.8 mm trusting every fit, 11.6 mm at the limit).
+BONE_SURFACE_MAX_MM = 2.13
 # With restarts asked for (:meth:`MriTrust.with_restarts`, `piano mri --restart-fits`), a
 # bone fit whose visible vertices lie farther than this (mean mm) from the bone net's boundaries is fitted again
 # from other starts (piano.mri.bones.BoneFit.fit_restarted: about four fits' time more). On 48 tuning scans
@@ -601,16 +618,16 @@ RESTART_SURFACE_MM = 1.9
 # boundaries is reported uncertain (``fingers_uncertain``). `python -m model_export.mri.evaluate
 # --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
 # the others, Youden's J) and stores it in bonenet.json.
-FINGER_SURFACE_TRUST_MM = 1.89
+FINGER_SURFACE_TRUST_MM = 1.85
 # Each joint's standard deviation per world axis (mm), ``extras["joint_sigma_mm"]``: for a trusted bone fit,
 # binned by how far the joint's finger sits from the mask's boundaries (JOINT_SIGMA_EDGES_MM; the carpal
 # joint by the whole hand's distance, a finger outside the field of view in the last bin); for the encoder's
 # estimate, one value. `python -m model_export.mri.evaluate --calibrate-bones 32` chooses them on the tuning
 # scans (the root mean square error per axis of the joints in each bin) and stores them in bonenet.json.
-# For the committed bone net (48 tuning scans, 39 fits trusted; 975 joints, about 245 per bin):
-JOINT_SIGMA_EDGES_MM = (1.44, 1.65, 1.91)
-JOINT_SIGMA_MM = (1.82, 7.1, 7.88, 15.11)
-ENCODER_JOINT_SIGMA_MM = 21.98
+# For the committed bone net and finger pose net (48 tuning scans, 37 fits trusted; 925 joints, about 230 per bin):
+JOINT_SIGMA_EDGES_MM = (1.4, 1.57, 1.78)
+JOINT_SIGMA_MM = (2.41, 7.0, 6.64, 13.63)
+ENCODER_JOINT_SIGMA_MM = 21.07
 
 
 def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None = None) -> Diagnostics:
@@ -934,6 +951,21 @@ def load_fine_bonenet(path: str | Path | None = None, *, intra_threads: int = 0,
                         verify=verify)  # fmt: skip
 
 
+def default_finger_pose_path() -> Path:
+    """The committed finger pose net: ``models/mri/fingerpose.onnx`` (next to its ``fingerpose.json``)."""
+    return default_encoder_path().with_name("fingerpose.onnx")
+
+
+def load_finger_pose(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
+    """Open the finger pose net (:mod:`piano.mri.fingerpose`), as :func:`load_bonenet`.
+
+    Raises:
+        ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
+    """
+    return load_bonenet(path if path is not None else default_finger_pose_path(), intra_threads=intra_threads,
+                        verify=verify)  # fmt: skip
+
+
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
     """Open the MRI encoder; with ``verify``, check its sha256 against ``manifest.json`` beside it.
 
@@ -972,6 +1004,7 @@ def process_file(
     bone_fit: BoneFit | None = None,
     trust: MriTrust | None = None,
     fine_bonenet: Infer | None = None,
+    finger_pose: Infer | None = None,
 ) -> dict:
     """Run the pipeline on one NIfTI file and write ``<stem>.json``, ``<stem>.glb``, ``<stem>_labels.nii.gz``
     (:func:`write_files`)."""
@@ -979,7 +1012,7 @@ def process_file(
     def run(volume: Volume) -> list[HandResult]:
         return predict(
             volume, encoder, model, side=side, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit,
-            trust=trust, fine_bonenet=fine_bonenet,
+            trust=trust, fine_bonenet=fine_bonenet, finger_pose=finger_pose,
         )  # fmt: skip
 
     return write_files(path, out_dir, model, run, result_to_json)

@@ -33,6 +33,7 @@ log = logging.getLogger("piano_serve")
 MRI_ENCODER = "encoder.onnx"
 MRI_BONENET = "bonenet.onnx"
 MRI_FINE_BONENET = "bonenet_fine.onnx"
+MRI_FINGER_POSE = "fingerpose.onnx"
 Progress = Callable[[str, float], None]
 
 
@@ -76,6 +77,7 @@ class Pipelines:
         self._mri_encoder: Any = None  # the batchers (or the Ray replicas' handles) in front of the models
         self._mri_bonenet: Any = None
         self._mri_fine_bonenet: Any = None
+        self._mri_finger_pose: Any = None
         self._mri_trust: MriTrust | None = None
         self._mri_layer: NumpyPiano | None = None
         self._rgb_models: RgbModels | None = None
@@ -115,9 +117,14 @@ class Pipelines:
             "sha256": _sha256(path),
             **{k: manifest[k] for k in ("version", "generator_version", "date", "metrics") if k in manifest},
         }
-        # Both optional: without the bone net the MRI route answers with the encoder's own (coarser) estimate,
-        # without the fine bone net its label volumes are the fitted bones rasterised (extras.labels_source).
+        # All optional: without the bone net the MRI route answers with the encoder's own (coarser) estimate,
+        # without the fine bone net its label volumes are the fitted bones rasterised (extras.labels_source),
+        # without the finger pose net the bone fit starts from the encoder's fingers.
         self._mri_bonenet = self._load_optional(directory / MRI_BONENET, "mri_bonenet", "encoder-only estimates")
+        if self._mri_bonenet is not None:
+            self._mri_finger_pose = self._load_optional(
+                directory / MRI_FINGER_POSE, "mri_finger_pose", "bone fits from the encoder's fingers"
+            )
         if self._mri_bonenet is not None and self.settings.mri_labels_from_evidence:
             self._mri_fine_bonenet = self._load_optional(
                 directory / MRI_FINE_BONENET, "mri_bonenet_fine", "labels from the fit"
@@ -166,6 +173,7 @@ class Pipelines:
             bone_fit=bone_fit,
             trust=self._mri_trust,
             fine_bonenet=self._mri_fine_bonenet,
+            finger_pose=self._mri_finger_pose,
         )
 
     def _bone_fit(self):

@@ -51,7 +51,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.config import Settings
 from service.errors import ServiceError
 from service.runtime.batcher import QueueFullError, batch_policy, rows_of, run_grouped
-from service.runtime.pipelines import MRI_BONENET, MRI_ENCODER, MRI_FINE_BONENET
+from service.runtime.pipelines import MRI_BONENET, MRI_ENCODER, MRI_FINE_BONENET, MRI_FINGER_POSE
 from service.state import Job, ServiceState
 from service.storage.store import LocalDiskStore
 
@@ -462,6 +462,7 @@ def discover_models(settings: Settings) -> dict[str, str | None]:
         ("mri_encoder", settings.mri_model_dir / MRI_ENCODER),
         ("mri_bonenet", settings.mri_model_dir / MRI_BONENET),
         ("mri_bonenet_fine", settings.mri_model_dir / MRI_FINE_BONENET),
+        ("mri_finger_pose", settings.mri_model_dir / MRI_FINGER_POSE),
     ):
         if path.is_file():
             models[name] = str(path)

@@ -20,7 +20,7 @@ def test_committed_table_reproduces():
     committed = {row["seed"]: row for row in json.loads(TABLE.read_text())["held-out"]["cases"]}
     # no cache: the scans come from the generator as a fresh clone has it
     seeds = [5_000_004, 5_000_009]
-    fine = mri.default_fine_bonenet_path()
+    fine, fingers = mri.default_fine_bonenet_path(), mri.default_finger_pose_path()
     _, rows, _ = evaluate.evaluate_set(
         "held-out",
         0,
@@ -29,6 +29,7 @@ def test_committed_table_reproduces():
         bonenet_path=mri.default_bonenet_path(),
         seeds=seeds,
         fine_bonenet_path=fine if fine.is_file() else None,
+        finger_pose_path=fingers if fingers.is_file() else None,
     )
     for row in rows:
         want = committed[row["seed"]]

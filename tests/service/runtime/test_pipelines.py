@@ -1,4 +1,5 @@
-"""Which MRI models the pipelines load: the fine bone net for labels from evidence is optional, and an
+"""Which MRI models the pipelines load: the fine bone net for labels from evidence and the finger pose net for
+the bone fit's start are optional, and an
 operator can turn it off (``PIANO_SERVE_MRI_LABELS_FROM_EVIDENCE=false``), and turn on bone fit restarts
 (``PIANO_SERVE_MRI_RESTART_FITS=true``)."""
 
@@ -11,7 +12,7 @@ import pytest
 
 from piano.mri import pipeline as mri
 from service.config import Settings
-from service.runtime.pipelines import MRI_FINE_BONENET, Pipelines
+from service.runtime.pipelines import MRI_FINE_BONENET, MRI_FINGER_POSE, Pipelines
 
 COMMITTED = mri.default_encoder_path().parent
 
@@ -45,7 +46,17 @@ def test_a_missing_fine_bone_net_means_labels_from_the_fit(tmp_path, committed) 
         shutil.copy(COMMITTED / name, directory / name)
     pipelines = _pipelines(tmp_path, committed, directory)
     assert pipelines.info["mri_bonenet_fine"] == {"file": MRI_FINE_BONENET, "status": "missing: labels from the fit"}
+    assert pipelines.info["mri_finger_pose"] == {
+        "file": MRI_FINGER_POSE, "status": "missing: bone fits from the encoder's fingers"
+    }  # fmt: skip
     assert "mri" not in pipelines.errors
+
+
+def test_the_finger_pose_net_is_loaded_when_committed(tmp_path, committed) -> None:
+    if not (COMMITTED / MRI_FINGER_POSE).is_file():
+        pytest.skip("no committed finger pose net")
+    info = _pipelines(tmp_path, committed, COMMITTED).info
+    assert info["mri_finger_pose"]["file"] == MRI_FINGER_POSE and len(info["mri_finger_pose"]["sha256"]) == 64
 
 
 def test_bone_fit_restarts_are_an_operator_choice(tmp_path, committed) -> None:

@@ -176,6 +176,8 @@ def test_discover_models_finds_what_exists(tmp_path):
     assert ray_app.discover_models(settings)["mri_bonenet"] == str(tmp_path / "mri" / "bonenet.onnx")
     (tmp_path / "mri" / "bonenet_fine.onnx").write_bytes(b"x")  # and the fine bone net the labels come from
     assert ray_app.discover_models(settings)["mri_bonenet_fine"] == str(tmp_path / "mri" / "bonenet_fine.onnx")
+    (tmp_path / "mri" / "fingerpose.onnx").write_bytes(b"x")  # and the finger pose net the bone fit starts from
+    assert ray_app.discover_models(settings)["mri_finger_pose"] == str(tmp_path / "mri" / "fingerpose.onnx")
 
 
 def test_shipped_serve_config_is_valid_and_names_real_deployments():
