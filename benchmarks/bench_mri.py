@@ -5,7 +5,8 @@ Run: ``PIANO_MODEL=../shared/piano_model/PIANO_RIGHT_dict.pkl .venv/bin/python b
 ``model_export.synth`` with a fixed 384x384x128 matrix (generated once, cached under artifacts/), stored as a
 gzipped NIfTI, so every repeat does what a request does: decode the NIfTI bytes, find the hand, crop and
 resample, run the encoder (onnxruntime, both mirror images), the layer, the second centred pass, the
-refinement on the bone net's mask (when one is committed), the labels from evidence (the fine bone net, when
+refinement on the bone net's mask (when one is committed; started from the finger pose net's joints when
+that is committed, as the service runs it), the labels from evidence (the fine bone net, when
 one is committed: :mod:`piano.mri.labels`), the label volume in the input grid and the GLB.
 Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's maximum resident set size
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
@@ -58,13 +59,13 @@ def scan_bytes(cache: Path, seed: int = SEED) -> bytes:
 
 
 def run_once(raw: bytes, encoder, bonenet, model: PianoModel, layer: NumpyPiano, fitter: Fitter,
-             fine_bonenet=None) -> dict[str, float]:  # fmt: skip
+             fine_bonenet=None, finger_pose=None) -> dict[str, float]:  # fmt: skip
     times = {}
     t0 = time.perf_counter()
     volume = Volume.from_nifti(raw)
     t1 = time.perf_counter()
     (hand,) = mri.predict(volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet,
-                          fine_bonenet=fine_bonenet)  # fmt: skip
+                          fine_bonenet=fine_bonenet, finger_pose=finger_pose)  # fmt: skip
     t2 = time.perf_counter()
     labels = mri.label_volume(model, hand, volume.shape, volume.affine)
     t3 = time.perf_counter()
@@ -88,18 +89,22 @@ def main() -> None:
     layer = NumpyPiano(model, 10)
     encoder = mri.load_encoder(intra_threads=args.threads)
     bonenet = mri.load_bonenet(intra_threads=args.threads) if mri.default_bonenet_path().is_file() else None
-    fine = None
+    fine = finger_pose = None  # the service loads each when it is committed
     if bonenet is not None and mri.default_fine_bonenet_path().is_file():
         fine = mri.load_fine_bonenet(intra_threads=args.threads)
+    if bonenet is not None and mri.default_finger_pose_path().is_file():
+        finger_pose = mri.load_finger_pose(intra_threads=args.threads)
     fitter = Fitter(model, 10)
-    run_once(raw, encoder, bonenet, model, layer, fitter, fine)  # warm-up
+    run_once(raw, encoder, bonenet, model, layer, fitter, fine, finger_pose)  # warm-up
     # Interleaved with and without the bone refinement and the labels from evidence, so all see the same load.
     rounds = [
         (
-            run_once(raw, encoder, bonenet, model, layer, fitter, fine),
+            run_once(raw, encoder, bonenet, model, layer, fitter, fine, finger_pose),
             run_once(raw, encoder, None, model, layer, fitter),
-            run_once(raw_checked, encoder, bonenet, model, layer, fitter, fine) if bonenet is not None else None,
-            run_once(raw, encoder, bonenet, model, layer, fitter) if fine is not None else None,
+            run_once(raw_checked, encoder, bonenet, model, layer, fitter, fine, finger_pose)
+            if bonenet is not None
+            else None,
+            run_once(raw, encoder, bonenet, model, layer, fitter, None, finger_pose) if fine is not None else None,
         )
         for _ in range(args.repeats)
     ]
@@ -146,8 +151,10 @@ def main() -> None:
         "the encoder on both, PIANO fitted to "
         "both regressed skeletons (side), re-crop around the estimate, encoder on its principal-axes view, fit, "
         + (
-            "the bone net on the scan resampled to 2 mm around the estimate, PIANO fitted onto the bone mask "
-            "(finger search, 4 rounds of Levenberg-Marquardt), layer."
+            "the bone net on the scan resampled to 2 mm around the estimate, "
+            + ("the finger pose net's joints as the bone fit's start, " if finger_pose is not None else "")
+            + "PIANO fitted onto the bone mask (finger search, 4 rounds of Levenberg-Marquardt), layer"
+            + (", the labels from evidence (the fine bone net on 1 mm grids over the fitted bones)." if fine else ".")
             if bonenet is not None
             else "layer (no bone net committed)."
         )

@@ -230,25 +230,36 @@ def validate(net: FingerPoseNet, val: dict[str, np.ndarray]) -> dict[str, float]
             "thumb_mm": float(err[thumb].mean()), "fingers_mm": float(err[~thumb].mean())}  # fmt: skip
 
 
-def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threads: int) -> Path:
+def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threads: int,
+          out: Path | None = None, init: Path | None = None) -> Path:  # fmt: skip
+    """Train on ``cache``'s examples; checkpoints and logs in ``out`` (default ``cache``). ``init``: start from
+    that checkpoint's weights with a fresh optimiser and schedule (a warm restart: more steps for a net that
+    still underfits, without building its first run again)."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    out = out or cache
+    out.mkdir(parents=True, exist_ok=True)
     data = _load_shards(sorted(cache.glob("shard_*.npz")))
     val = _load_shards(sorted(cache.glob("val_*.npz")))
     net = FingerPoseNet()
+    earlier = 0  # steps of the runs this one starts from
+    if init is not None:
+        first = torch.load(init, weights_only=False)
+        net.load_state_dict(first["net"])
+        earlier = first["step"] + first.get("earlier_steps", 0)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     n = len(data["finger"])
     steps = int(epochs * n / batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.05)
-    step, ckpt = 0, cache / "last.pt"
+    step, ckpt = 0, out / "last.pt"
     if resume and ckpt.exists():
         state = torch.load(ckpt, weights_only=False)
         net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
-        step = state["step"]
-    rng = np.random.default_rng(step)
-    log = (cache / "log.jsonl").open("a")
+        step, earlier = state["step"], state.get("earlier_steps", earlier)
+    rng = np.random.default_rng(earlier + step)  # a warm restart draws other batches than its first run
+    log = (out / "log.jsonl").open("a")
     t0 = time.time()
     while step < steps:
         idx = rng.integers(n, size=batch)
@@ -265,10 +276,10 @@ def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threa
             log.flush()
         if step % 500 == 0 or step == steps:
             record = {"step": step, **validate(net, val)}
-            (cache / "val.jsonl").open("a").write(json.dumps(record) + "\n")
+            (out / "val.jsonl").open("a").write(json.dumps(record) + "\n")
             print(record, flush=True)
             torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "step": step}, ckpt)  # fmt: skip
+                        "step": step, "earlier_steps": earlier}, ckpt)  # fmt: skip
     return ckpt
 
 
@@ -301,6 +312,7 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
             "validation_scans_from_seed": VAL_SEED,
             "estimates_per_scan": ESTIMATES_PER_SCAN,
             "steps": state["step"],
+            "steps_before_this_run": state.get("earlier_steps", 0),
             "palm_noise": palm_noise,
         },
         "validation": vals[-1],
@@ -319,7 +331,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--resume", action="store_true")
+    p.add_argument("--resume", action="store_true", help="go on from OUT/last.pt")
+    p.add_argument("--out", type=Path, help="checkpoints and logs (default: the cache)")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's weights, fresh schedule")
     p.add_argument("--data-only", action="store_true", help="build the examples and stop")
     p.add_argument("--export", type=Path, help="export the trained net to this folder (models/mri)")
     return p
@@ -331,7 +345,7 @@ def main(argv: list[str] | None = None) -> None:
     build_cache(args.cache, list(range(SEED_BASE, SEED_BASE + args.scans)), args.workers)
     if args.data_only:
         return
-    ckpt = train(args.cache, args.epochs, args.lr, args.batch, args.resume, args.threads)
+    ckpt = train(args.cache, args.epochs, args.lr, args.batch, args.resume, args.threads, args.out, args.init)
     if args.export:
         command = "python -m model_export.mri.fingerpose " + " ".join(argv if argv is not None else sys.argv[1:])
         print(export(ckpt, args.export, command))

@@ -8,10 +8,13 @@ refinement in the form this pipeline can afford:
    1 mm patches of every contrast family) on a 1 mm grid over each part of the fitted hand (the carpus, each
    finger with its metacarpal; a box on the part's principal axes, :data:`MARGIN_MM` around its bones): the
    hand's bones fill a small share of its bounding box, and the net's time goes with the voxels it sees.
-2. :func:`evidence_labels` — each scan voxel the fine net marks as bone (its probability, trilinearly
-   interpolated, above :data:`THRESHOLD`) within :data:`REACH_MM` of a fitted bone takes the nearest fitted
-   bone's label; a fitted bone the net hardly sees (less than :data:`MIN_EVIDENCE` of its voxels marked:
-   outside the field of view, or a contrast the net misreads) is rasterised from the fit instead.
+2. :func:`evidence_labels` — each scan voxel the fine net marks as bone within :data:`REACH_MM` of a fitted
+   bone takes the nearest fitted bone's label; a fitted bone the net hardly sees (less than
+   :data:`MIN_EVIDENCE` of its voxels marked: outside the field of view, or a contrast the net misreads) is
+   rasterised from the fit instead. "Marked" is the net's logit plus the fitted bones' shape as a prior
+   (:data:`FIT_PRIOR_LOGIT` x tanh of the signed distance to the fitted bones over :data:`FIT_PRIOR_MM`),
+   trilinearly interpolated, above the logit of :data:`THRESHOLD`: at 1 mm the net's boundaries are ragged
+   on bones 4-6 mm across, and where it hesitates the fitted bone decides.
 
 The labels are only as right as the fit's identities: evidence near the wrong finger gets the wrong finger's
 label.
@@ -38,6 +41,13 @@ THRESHOLD = 0.75
 """A scan voxel is bone where the fine map's probability, trilinearly interpolated, is above this."""
 MIN_EVIDENCE = 0.3
 """A fitted bone with fewer of its voxels marked as bone than this share is rasterised from the fit."""
+FIT_PRIOR_LOGIT = 4.0
+"""How far (in logits) the fitted bones' shape moves the fine net's answer, deep inside or far outside them.
+Chosen on the 48 tuning scans (seeds 8000000-31, shifted 8500000-15) among 0-12 with :data:`FIT_PRIOR_MM`
+1-4 mm: mean Dice of the labels 0.495 without the prior, 0.517 with it (the fits rasterised alone: 0.449)."""
+FIT_PRIOR_MM = 2.0
+"""The prior's length scale (mm): its weight is half of :data:`FIT_PRIOR_LOGIT` about 1 mm from a fitted
+bone's surface."""
 
 
 @dataclass(frozen=True)
@@ -90,10 +100,15 @@ def evidence_labels(
     inv = np.linalg.inv(scan_affine)
     out = np.zeros(shape, dtype=np.uint8, order="F")
     missing = []
+    limit = np.log(threshold / (1.0 - threshold))
     for fine in maps:
         # Every bone is rasterised on the part's grid, so a voxel between two fingers goes to the nearer one.
         fitted = rasterize_bones(model, verts, fine.prob.shape, fine.affine)
         dist, nearest = ndimage.distance_transform_edt(fitted == 0, sampling=SPACING_MM, return_indices=True)
+        depth = ndimage.distance_transform_edt(fitted > 0, sampling=SPACING_MM)
+        signed = np.where(fitted > 0, 0.5 * SPACING_MM - depth, dist - 0.5 * SPACING_MM)  # mm, < 0 inside
+        p = np.clip(fine.prob.astype(np.float64), 1e-6, 1.0 - 1e-6)
+        score = (np.log(p / (1.0 - p)) - FIT_PRIOR_LOGIT * np.tanh(signed / FIT_PRIOR_MM)).astype(np.float32)
         candidate = fitted[tuple(nearest)]
         candidate[dist > reach_mm] = 0
         voxels = np.bincount(fitted.ravel(), minlength=N_BONES + 1)
@@ -117,7 +132,7 @@ def evidence_labels(
                                             mode="constant", cval=0, output=np.uint8)  # fmt: skip
             idx = np.nonzero(near == bone + 1)
             at = to_fine[:3, :3] @ np.stack(idx) + offset[:, None]
-            marked = ndimage.map_coordinates(fine.prob, at, order=1, mode="nearest") > threshold
+            marked = ndimage.map_coordinates(score, at, order=1, mode="nearest") > limit
             out[tuple(i[marked] + a for i, a in zip(idx, lo, strict=True))] = bone + 1
     missing.sort()
     if missing:

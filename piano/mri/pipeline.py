@@ -20,7 +20,7 @@ Steps (each a public function so the service, the CLI, training and evaluation s
 5. With a bone net, :func:`bone_map` and :class:`piano.mri.bones.BoneFit` — the image resampled to a 2 mm grid
    around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched). With
    ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) is tried again as the other side's hand (from the
-   encoder's other view), which wins if its fit is trusted and better: ``extras["side_source"]`` says
+   encoder's other view), which wins if its fit is better, trusted or not: ``extras["side_source"]`` says
    ``"bone_fit"`` then.
 6. With a fine bone net, :mod:`piano.mri.labels` — the scan resampled to 1 mm over each part of the fitted hand,
    the fine net's bone voxels in the input's own grid named by the nearest fitted bone (``artifacts["labels"]``).
@@ -474,13 +474,13 @@ def predict(
         if est.surface_mm > trust.side_check_surface_mm and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
-            # is trusted and better. Both estimates cover the same tissue, so the bone map is usually reused.
+            # is better, even where neither is trusted (the side is then still the better fit's, and the
+            # result that side's estimate). Both cover the same tissue, so the bone map is usually reused.
             alt = _estimate(other, not mirrored, *args)
             if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
                 bones = bone_map(bonenet, volume, alt.world_vertices, model)
             alt = _bone_refined(alt, bones, bone_fit, layer, trust, finger_pose)
-            trusted = alt.refinement == "bones" and hand_confidence(alt.pred, trust) >= trust.min_confidence
-            if trusted and alt.surface_mm < est.surface_mm:
+            if alt.surface_mm < est.surface_mm and hand_confidence(alt.pred, trust) >= trust.min_confidence:
                 est, side_source, kept_bones = alt, "bone_fit", bones
     else:
         kept_bones = None
@@ -649,7 +649,10 @@ def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None 
 # on each) the encoder's side was wrong for 12; any value from 1.5 to 2.1 mm gives the same sides: 8 of those
 # put right, 1 right side made wrong (mean joint error 11.99 -> 10.29 mm, median 7.19 -> 6.19 mm); at 2.0 mm
 # 36 of the 102 scans get a second bone fit (~0.8 s). Checking only untrusted fits (above BONE_SURFACE_MAX_MM):
-# 6 put right, 1 made wrong (10.86 mm).
+# 6 put right, 1 made wrong (10.86 mm). With the finger pose net's starts (48 tuning scans 8000000-31 and
+# shifted 8500000-15, both sides fitted on each): the encoder's side wrong on 5, the better fit's side right on
+# all 48, and any limit from 1.0 to 2.0 mm keeps that (12 second fits at 2.0, 37 at 1.5); the alternative used
+# to win only where its fit was trusted, which kept 1 of the 5 wrong (mean joint error 9.72 -> 9.17 mm).
 SIDE_CHECK_SURFACE_MM = 2.0
 
 

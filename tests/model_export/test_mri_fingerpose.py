@@ -3,6 +3,8 @@ training, and the ONNX export the pipeline reads."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -54,3 +56,15 @@ def test_smoke_training_exports_a_net_the_pipeline_reads(tmp_path) -> None:
     # Every answer is inside the crop (an expectation over its heatmap).
     hi = fp.CROP_LO_MM + fp.CROP_MM * np.array(fp.CROP_SHAPE)
     assert np.all((out >= fp.CROP_LO_MM) & (out <= hi))
+    # A warm restart: the first run's weights, a fresh schedule, its own folder; the manifest counts both runs.
+    warm = training.train(cache, epochs=2.0, lr=1e-3, batch=4, resume=False, threads=1, out=tmp_path / "warm",
+                          init=ckpt)  # fmt: skip
+    first, second = torch.load(ckpt, weights_only=False), torch.load(warm, weights_only=False)
+    assert warm.parent == tmp_path / "warm" and (tmp_path / "warm" / "val.jsonl").exists()
+    n = sum(len(np.load(p)["finger"]) for p in cache.glob("shard_*.npz"))
+    assert first["step"] == int(1.0 * n / 4) and second["step"] == int(2.0 * n / 4)
+    assert second["earlier_steps"] == first["step"]
+    training.export(warm, tmp_path / "models")
+    manifest = json.loads((tmp_path / "models" / training.MANIFEST_NAME).read_text())
+    assert manifest["training"]["steps"] == second["step"]
+    assert manifest["training"]["steps_before_this_run"] == first["step"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from piano.io.labels import rasterize_bones
 from piano.lbs import NumpyPiano
@@ -91,6 +92,27 @@ def test_bones_without_evidence_are_rasterised_from_the_fit(model, hand) -> None
     scores = [2 * np.sum((labels == b + 1) & (true == b + 1)) / (np.sum(labels == b + 1) + np.sum(true == b + 1))
               for b in others]  # fmt: skip
     assert np.mean(scores) > 0.9
+
+
+def test_where_the_net_hesitates_the_fitted_bone_decides(model, hand) -> None:
+    """A shell of 0.6 (below the threshold: a net unsure of the boundary) 3 mm around the true bones: its voxels
+    are bone where they lie well inside the fitted bones and not where they lie well outside them."""
+    verts, fit, shape, affine = hand
+    maps = []
+    for fine in _oracle_maps(model, verts, fit):
+        shell = ndimage.binary_dilation(fine.prob > 0, iterations=3) & (fine.prob == 0)
+        maps.append(ml.FineBoneMap(np.where(shell, 0.6, fine.prob).astype(np.float32), fine.affine, fine.bones))
+    labels, _ = ml.evidence_labels(model, fit, maps, shape, affine)
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    true = rasterize_bones(model, verts, shape, affine) > 0
+    raster = rasterize_bones(model, fit, shape, affine) > 0
+    from_true = ndimage.distance_transform_edt(~true, sampling=spacing)
+    halo = (from_true > 1.2) & (from_true < 2.2)  # in the shell, clear of the true bones' own voxels
+    inside = halo & (ndimage.distance_transform_edt(raster, sampling=spacing) > 0.9)
+    outside = halo & (ndimage.distance_transform_edt(~raster, sampling=spacing) > 1.5)
+    assert inside.sum() > 200 and outside.sum() > 500
+    assert np.mean(labels[inside] > 0) > 0.8 and np.mean(labels[outside] > 0) < 0.05
+    assert np.mean(labels[true] > 0) > 0.95  # confident evidence stays bone wherever the fit is
 
 
 def test_evidence_far_from_every_fitted_bone_is_left_out(model, hand) -> None:

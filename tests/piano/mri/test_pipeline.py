@@ -329,6 +329,14 @@ def test_an_untrusted_bone_fit_is_retried_as_the_other_side(model, demo_poses, s
     (forced,) = mri.predict(volume, encoder, model, side=other, bonenet=bonenet)
     assert forced.side == other and forced.extras["side_source"] == "request"
     assert mri.side_was_checked(result) and not mri.side_was_checked(forced)
+    # Where no bone fit is trusted (a contrast the bone net misreads), the better fit still names the side;
+    # the result is then that side's estimate.
+    centres.clear()
+    encoder.calls = 0
+    distrust = mri.MriTrust(bone_surface_max_mm=0.0)
+    (untrusted,) = mri.predict(volume, encoder, model, bonenet=bonenet, trust=distrust)
+    assert untrusted.side == side and untrusted.extras["side_source"] == "bone_fit"
+    assert untrusted.extras["refinement"] == "joints"
 
 
 class OracleBoneNet:
