@@ -652,7 +652,9 @@ def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None 
 # 6 put right, 1 made wrong (10.86 mm). With the finger pose net's starts (48 tuning scans 8000000-31 and
 # shifted 8500000-15, both sides fitted on each): the encoder's side wrong on 5, the better fit's side right on
 # all 48, and any limit from 1.0 to 2.0 mm keeps that (12 second fits at 2.0, 37 at 1.5); the alternative used
-# to win only where its fit was trusted, which kept 1 of the 5 wrong (mean joint error 9.72 -> 9.17 mm).
+# to win only where its fit was trusted, which kept 1 of the 5 wrong (mean joint error 9.72 -> 9.17 mm); on 120
+# tuning scans (8000000-79, shifted 8500000-39) 115 -> 118 sides right. Between two untrusted fits the comparison
+# is weak evidence (docs/mri.md, Accuracy: on the evaluation sets it put 3 sides right and 6 wrong).
 SIDE_CHECK_SURFACE_MM = 2.0
 
 
