@@ -33,6 +33,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 import torch
@@ -53,51 +54,67 @@ def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv3d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm3d(c_out), nn.ReLU(inplace=True))
 
 
-class BoneNet(nn.Module):
-    """A three-level 3D U-Net (widths ``w, 2w, 4w``), one output channel."""
+def add_trunk(net: nn.Module, c_in: int, w: int, conv: Callable[..., nn.Sequential] = _conv) -> None:
+    """The U-Net's layers on ``net`` (``enc0`` .. ``dec0``, widths ``w, 2w, 4w``, ``c_in`` input channels), each
+    3x3x3 convolution a ``conv(c_in, c_out, stride)`` block: the bone net's, shared by the nets that start from it
+    (:mod:`model_export.mri.fingernet`, with its own blocks)."""
+    net.enc0 = nn.Sequential(conv(c_in, w), conv(w, w))
+    net.enc1 = nn.Sequential(conv(w, 2 * w, 2), conv(2 * w, 2 * w))
+    net.enc2 = nn.Sequential(conv(2 * w, 4 * w, 2), conv(4 * w, 4 * w), conv(4 * w, 4 * w))
+    net.up2 = nn.ConvTranspose3d(4 * w, 2 * w, 2, 2)
+    net.dec1 = conv(4 * w, 2 * w)
+    net.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
+    net.dec0 = conv(2 * w, w)
 
-    def __init__(self, width: int = 8) -> None:
-        super().__init__()
-        w = width
-        self.enc0 = nn.Sequential(_conv(1, w), _conv(w, w))
-        self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))
-        self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w), _conv(4 * w, 4 * w))
-        self.up2 = nn.ConvTranspose3d(4 * w, 2 * w, 2, 2)
-        self.dec1 = _conv(4 * w, 2 * w)
-        self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
-        self.dec0 = _conv(2 * w, w)
-        self.head = nn.Conv3d(w, 1, 1)
-        self.frozen_norm = False
 
-    def train(self, mode: bool = True) -> BoneNet:
-        """As :meth:`nn.Module.train`, but a net started from an exported one (:meth:`init_from_onnx`) keeps
-        its batch norms in eval mode: their statistics are folded into the convolutions and cannot be
-        re-estimated from the 2-patch batches."""
-        super().train(mode)
+class FoldedStart:
+    """Mixin for a net whose convolutions are each followed by a batch norm: start it from its own exported
+    ONNX file, where the norms are folded into the convolutions (:meth:`init_from_onnx`). Each convolution takes
+    the folded weights, its norm becomes the identity plus the folded bias and stays in eval mode (:meth:`train`):
+    the statistics cannot be recovered from the folded weights, nor re-estimated from small batches. The net
+    then starts as exactly the exported function. :attr:`PLAIN` names the layers without a norm."""
+
+    PLAIN: tuple[str, ...] = ()
+    frozen_norm = False
+
+    def train(self, mode: bool = True) -> Self:
+        """As :meth:`nn.Module.train`, but with the batch norms kept in eval mode after :meth:`init_from_onnx`."""
+        super().train(mode)  # type: ignore[misc]
         if self.frozen_norm:
-            for m in self.modules():
+            for m in self.modules():  # type: ignore[attr-defined]
                 if isinstance(m, nn.BatchNorm3d):
                     m.eval()
         return self
 
     def init_from_onnx(self, path: str | Path) -> None:
-        """Start from an exported bone net (its ONNX file, batch norms folded into the convolutions): each
-        convolution takes the folded weights, its batch norm becomes the identity plus the folded bias, kept
-        in eval mode (:meth:`train`), so the net starts as exactly the exported function."""
+        """Take the weights of the exported net at ``path`` (see the class)."""
         weights, fused = exported_weights(path)
-        pairs = [(m[0], m[1]) for m in self.modules() if isinstance(m, nn.Sequential) and isinstance(m[0], nn.Conv3d)]
+        modules = list(self.modules())  # type: ignore[attr-defined]
+        pairs = [(m[0], m[1]) for m in modules if isinstance(m, nn.Sequential) and isinstance(m[0], nn.Conv3d)]
         with torch.no_grad():
             for (conv, norm), (w, b) in zip(pairs, fused, strict=True):
                 conv.weight.copy_(torch.from_numpy(np.array(w)))
                 norm.running_mean.zero_()
                 norm.running_var.fill_(1.0 - norm.eps)
                 norm.weight.fill_(1.0)
-                norm.bias.copy_(torch.from_numpy(b))
-            for name in ("up2", "up1", "head"):
-                getattr(self, name).weight.copy_(torch.from_numpy(weights[f"{name}.weight"]))
-                getattr(self, name).bias.copy_(torch.from_numpy(weights[f"{name}.bias"]))
+                norm.bias.copy_(torch.from_numpy(np.array(b)))
+            for name in self.PLAIN:
+                getattr(self, name).weight.copy_(torch.from_numpy(np.array(weights[f"{name}.weight"])))
+                getattr(self, name).bias.copy_(torch.from_numpy(np.array(weights[f"{name}.bias"])))
         self.frozen_norm = True
-        self.train(self.training)
+        self.train(self.training)  # type: ignore[attr-defined]
+
+
+class BoneNet(FoldedStart, nn.Module):
+    """A three-level 3D U-Net (widths ``w, 2w, 4w``), one output channel; :meth:`init_from_onnx` fine-tunes an
+    exported one."""
+
+    PLAIN = ("up2", "up1", "head")
+
+    def __init__(self, width: int = 8) -> None:
+        super().__init__()
+        add_trunk(self, 1, width)
+        self.head = nn.Conv3d(width, 1, 1)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         x0 = self.enc0(volume)
@@ -109,8 +126,8 @@ class BoneNet(nn.Module):
 
 
 def exported_weights(path: str | Path) -> tuple[dict[str, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
-    """The initializers of an exported bone net (ONNX) by name, and its 3x3x3 convolutions' (weight, bias)
-    with their batch norms folded in, in graph order (the order of :class:`BoneNet`'s convolutions)."""
+    """The initializers of an exported net (ONNX) by name, and its convolutions' (weight, bias) with their
+    batch norms folded in, in graph order (the order of the net's convolutions)."""
     import onnx
     from onnx import numpy_helper
 

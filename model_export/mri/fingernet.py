@@ -115,13 +115,7 @@ class FingerNet(nn.Module):
     def __init__(self, width: int = 8) -> None:
         super().__init__()
         w = width
-        self.enc0 = nn.Sequential(_conv(1 + N_PARTS, w), _conv(w, w))
-        self.enc1 = nn.Sequential(_conv(w, 2 * w, 2), _conv(2 * w, 2 * w))
-        self.enc2 = nn.Sequential(_conv(2 * w, 4 * w, 2), _conv(4 * w, 4 * w), _conv(4 * w, 4 * w))
-        self.up2 = nn.ConvTranspose3d(4 * w, 2 * w, 2, 2)
-        self.dec1 = _conv(4 * w, 2 * w)
-        self.up1 = nn.ConvTranspose3d(2 * w, w, 2, 2)
-        self.dec0 = _conv(2 * w, w)
+        bonenet.add_trunk(self, 1 + N_PARTS, w, _conv)
         self.head = nn.Conv3d(w, 3, 1)  # background, hand bone, forearm
         self.part_head = nn.Conv3d(w, N_PARTS, 1)
         self.context = PartContext(1 + N_PARTS)

@@ -14,7 +14,8 @@ not enter a frame). The map is cut to the estimate's box plus the pipeline's mar
 :func:`piano.mri.pipeline.bone_map` sees it.
 
 Build the examples, train, export: ``python -m model_export.mri.fingerpose --cache DIR --scans N --export
-models/mri`` (``--resume`` goes on from ``DIR/last.pt``; examples are cached in ``DIR/shard_*.npz``).
+models/mri`` (``--resume`` goes on from ``DIR/last.pt``; examples are cached in ``DIR/shard_*.npz``; ``--init``
+starts from a checkpoint or from the exported net, ``--first-seed`` takes other scans).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model_export.mri.bonenet import FoldedStart
 from piano.anatomy import angles_to_theta, theta_to_angles
 from piano.mri import fingerpose as fp
 from piano.mri.bones import MARGIN_MM, SPACING_MM, BoneMap
@@ -155,12 +157,14 @@ def _conv(c_in: int, c_out: int, stride: int = 1, dilation: int = 1) -> nn.Seque
     )  # fmt: skip
 
 
-class FingerPoseNet(nn.Module):
+class FingerPoseNet(FoldedStart, nn.Module):
     """``volume [B, 1, X, Y, Z]`` (the finger's crop) and ``finger [B, 5]`` (one-hot) -> ``joints [B, 3, 3]``
     (mm, finger frame): three heatmaps on a grid of twice the crop's voxels, each joint their expectation
     (integral regression: sub-voxel and differentiable). The crop's own coordinates are input channels too
     (convolutions alone do not know where the frame's origin is, and the finger to follow is the bone that
     leaves it, not its neighbours in the same crop)."""
+
+    PLAIN = ("finger_bias", "head")  # the layers without a batch norm (FoldedStart: a warm start from ONNX)
 
     def __init__(self, width: int = 16) -> None:
         super().__init__()
@@ -231,10 +235,12 @@ def validate(net: FingerPoseNet, val: dict[str, np.ndarray]) -> dict[str, float]
 
 
 def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threads: int,
-          out: Path | None = None, init: Path | None = None) -> Path:  # fmt: skip
+          out: Path | None = None, init: Path | None = None, clip_grad: float | None = None) -> Path:  # fmt: skip
     """Train on ``cache``'s examples; checkpoints and logs in ``out`` (default ``cache``). ``init``: start from
-    that checkpoint's weights with a fresh optimiser and schedule (a warm restart: more steps for a net that
-    still underfits, without building its first run again)."""
+    that checkpoint's weights, or from an exported net (``fingerpose.onnx``, its manifest beside it; the batch
+    norms folded, see :class:`model_export.mri.bonenet.FoldedStart`), with a fresh optimiser and schedule (a warm
+    restart: more steps or new examples for a net that still underfits, without building its first run again).
+    ``clip_grad``: clip the gradient's norm to this (a net without working batch norms damps nothing)."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     out = out or cache
@@ -243,10 +249,19 @@ def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threa
     val = _load_shards(sorted(cache.glob("val_*.npz")))
     net = FingerPoseNet()
     earlier = 0  # steps of the runs this one starts from
-    if init is not None:
+    started_from = None  # the exported net's recipe, when it starts from one
+    if init is not None and init.suffix == ".onnx":  # an exported net (its manifest beside it counts its steps)
+        net.init_from_onnx(init)
+        first_manifest = json.loads(init.with_name(MANIFEST_NAME).read_text())
+        recipe = first_manifest["training"]
+        earlier = recipe["steps"] + recipe.get("steps_before_this_run", 0)
+        started_from = {k: first_manifest.get(k) for k in ("command", "sha256", "training", "validation")}
+    elif init is not None:
         first = torch.load(init, weights_only=False)
         net.load_state_dict(first["net"])
+        net.frozen_norm = first.get("frozen_norm", False)
         earlier = first["step"] + first.get("earlier_steps", 0)
+    net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     n = len(data["finger"])
     steps = int(epochs * n / batch)
@@ -258,7 +273,12 @@ def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threa
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
         step, earlier = state["step"], state.get("earlier_steps", earlier)
+        started_from = state.get("started_from", started_from)
+        net.frozen_norm = state.get("frozen_norm", net.frozen_norm)
+        net.train()
     rng = np.random.default_rng(earlier + step)  # a warm restart draws other batches than its first run
+    if init is not None and step == 0:  # where the warm restart starts
+        (out / "val.jsonl").open("a").write(json.dumps({"step": 0, **validate(net, val)}) + "\n")
     log = (out / "log.jsonl").open("a")
     t0 = time.time()
     while step < steps:
@@ -268,6 +288,8 @@ def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threa
         loss = loss_mm(net, vol, finger, target)
         opt.zero_grad()
         loss.backward()
+        if clip_grad:
+            nn.utils.clip_grad_norm_(net.parameters(), clip_grad)
         opt.step()
         sched.step()
         step += 1
@@ -279,11 +301,12 @@ def train(cache: Path, epochs: float, lr: float, batch: int, resume: bool, threa
             (out / "val.jsonl").open("a").write(json.dumps(record) + "\n")
             print(record, flush=True)
             torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "step": step, "earlier_steps": earlier}, ckpt)  # fmt: skip
+                        "step": step, "earlier_steps": earlier, "frozen_norm": net.frozen_norm,
+                        "started_from": started_from}, ckpt)  # fmt: skip
     return ckpt
 
 
-def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
+def export(checkpoint: Path, out_dir: Path, command: str = "", first_seed: int = SEED_BASE) -> Path:
     """``checkpoint``'s net as ``out_dir/fingerpose.onnx`` (inputs ``volume``, ``finger``; output ``joints``) with
     its manifest (recipe, validation, sha256)."""
     net = FingerPoseNet()
@@ -308,11 +331,12 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
         "crop_mm": fp.CROP_MM,
         "crop_lo_mm": fp.CROP_LO_MM.tolist(),
         "training": {
-            "scans_from_seed": SEED_BASE,
+            "scans_from_seed": first_seed,
             "validation_scans_from_seed": VAL_SEED,
             "estimates_per_scan": ESTIMATES_PER_SCAN,
             "steps": state["step"],
             "steps_before_this_run": state.get("earlier_steps", 0),
+            "started_from": state.get("started_from"),
             "palm_noise": palm_noise,
         },
         "validation": vals[-1],
@@ -325,7 +349,8 @@ def export(checkpoint: Path, out_dir: Path, command: str = "") -> Path:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m model_export.mri.fingerpose", description=__doc__.split("\n")[0])
     p.add_argument("--cache", type=Path, required=True, help="examples, logs and checkpoints")
-    p.add_argument("--scans", type=int, default=1500, help="training scans (seeds from 40000000)")
+    p.add_argument("--scans", type=int, default=1500, help="training scans")
+    p.add_argument("--first-seed", type=int, default=SEED_BASE, help="the training scans' first seed")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--epochs", type=float, default=4.0)
     p.add_argument("--lr", type=float, default=2e-3)
@@ -333,7 +358,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--resume", action="store_true", help="go on from OUT/last.pt")
     p.add_argument("--out", type=Path, help="checkpoints and logs (default: the cache)")
-    p.add_argument("--init", type=Path, help="start from this checkpoint's weights, fresh schedule")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's or exported net's weights, fresh schedule")
+    p.add_argument("--clip-grad", type=float, help="clip the gradient's norm to this")
     p.add_argument("--data-only", action="store_true", help="build the examples and stop")
     p.add_argument("--export", type=Path, help="export the trained net to this folder (models/mri)")
     return p
@@ -342,13 +368,15 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     build_cache(args.cache, list(range(VAL_SEED, VAL_SEED + N_VAL_SCANS)), args.workers, prefix="val")
-    build_cache(args.cache, list(range(SEED_BASE, SEED_BASE + args.scans)), args.workers)
+    build_cache(args.cache, list(range(args.first_seed, args.first_seed + args.scans)), args.workers)
     if args.data_only:
         return
-    ckpt = train(args.cache, args.epochs, args.lr, args.batch, args.resume, args.threads, args.out, args.init)
+    ckpt = train(
+        args.cache, args.epochs, args.lr, args.batch, args.resume, args.threads, args.out, args.init, args.clip_grad
+    )
     if args.export:
         command = "python -m model_export.mri.fingerpose " + " ".join(argv if argv is not None else sys.argv[1:])
-        print(export(ckpt, args.export, command))
+        print(export(ckpt, args.export, command, args.first_seed))
 
 
 if __name__ == "__main__":

@@ -53,6 +53,13 @@ def test_smoke_training_exports_a_net_the_pipeline_reads(tmp_path) -> None:
     with torch.no_grad():
         want = torch_net(torch.from_numpy(crops["volume"]), torch.from_numpy(crops["finger"])).numpy()
     np.testing.assert_allclose(out, want, atol=1e-3)
+    # Started from the exported net (batch norms folded), the torch net is that net, in training mode too.
+    folded = training.FingerPoseNet()
+    folded.init_from_onnx(path)
+    folded.train()
+    with torch.no_grad():
+        again = folded(torch.from_numpy(crops["volume"]), torch.from_numpy(crops["finger"])).numpy()
+    np.testing.assert_allclose(again, out, atol=1e-3)
     # Every answer is inside the crop (an expectation over its heatmap).
     hi = fp.CROP_LO_MM + fp.CROP_MM * np.array(fp.CROP_SHAPE)
     assert np.all((out >= fp.CROP_LO_MM) & (out <= hi))
@@ -68,3 +75,12 @@ def test_smoke_training_exports_a_net_the_pipeline_reads(tmp_path) -> None:
     manifest = json.loads((tmp_path / "models" / training.MANIFEST_NAME).read_text())
     assert manifest["training"]["steps"] == second["step"]
     assert manifest["training"]["steps_before_this_run"] == first["step"]
+    # A warm restart from the exported net: its validation at the start is the exported net's last one.
+    exported = tmp_path / "models" / "fingerpose.onnx"
+    again = training.train(cache, epochs=1.0, lr=1e-4, batch=4, resume=False, threads=1, out=tmp_path / "from_onnx",
+                           init=exported, clip_grad=1.0)  # fmt: skip
+    start = json.loads((tmp_path / "from_onnx" / "val.jsonl").read_text().splitlines()[0])
+    assert start["step"] == 0 and start["mean_mm"] == pytest.approx(manifest["validation"]["mean_mm"], abs=0.01)
+    state = torch.load(again, weights_only=False)
+    assert state["frozen_norm"] and state["earlier_steps"] == second["step"] + first["step"]
+    assert state["started_from"]["sha256"] == manifest["sha256"]
