@@ -937,7 +937,12 @@ def load_bonenet(path: str | Path | None = None, *, intra_threads: int = 0, veri
     Raises:
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
-    path = Path(path) if path is not None else default_bonenet_path()
+    return _load_beside_json(path, default_bonenet_path(), intra_threads, verify)
+
+
+def _load_beside_json(path: str | Path | None, default: Path, intra_threads: int, verify: bool) -> OnnxModel:
+    """A net ``path`` (``default`` when None) checked against the manifest of its own name beside it."""
+    path = Path(path) if path is not None else default
     return _load_checked(path, path.with_suffix(".json"), intra_threads, verify, view=None)
 
 
@@ -952,8 +957,7 @@ def load_fine_bonenet(path: str | Path | None = None, *, intra_threads: int = 0,
     Raises:
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
-    return load_bonenet(path if path is not None else default_fine_bonenet_path(), intra_threads=intra_threads,
-                        verify=verify)  # fmt: skip
+    return _load_beside_json(path, default_fine_bonenet_path(), intra_threads, verify)
 
 
 def default_finger_pose_path() -> Path:
@@ -967,8 +971,7 @@ def load_finger_pose(path: str | Path | None = None, *, intra_threads: int = 0, 
     Raises:
         ModelRuntimeError: missing file, checksum mismatch, or a file onnxruntime cannot load.
     """
-    return load_bonenet(path if path is not None else default_finger_pose_path(), intra_threads=intra_threads,
-                        verify=verify)  # fmt: skip
+    return _load_beside_json(path, default_finger_pose_path(), intra_threads, verify)
 
 
 def load_encoder(path: str | Path | None = None, *, intra_threads: int = 0, verify: bool = True) -> OnnxModel:
