@@ -41,6 +41,7 @@ from piano.fitting import FitResult, Fitter, ParamDerivative, ParamResidual
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import N_BONES, PianoModel
+from piano.parallel import thread_map
 from piano.result import Artifacts, Diagnostics, HandResult
 from piano.rotations import axis_angle_to_matrix
 
@@ -262,20 +263,28 @@ class BoneMap:
         search = np.full((n, *mask.shape), SDF_CLIP_MM, np.float32)
         sdf[:, ~self.fov] = 0.0
         search[:, ~self.fov] = OUTSIDE_FOV_MM
-        edges = []
         pad = int(np.ceil(SDF_CLIP_MM / SPACING_MM)) + 1
-        for part in range(n):
+
+        def part_fields(part: int) -> tuple[tuple[slice, ...], np.ndarray, np.ndarray, np.ndarray] | None:
             m = mask & (self.parts == part)
             found = np.argwhere(m)
             if not len(found):
-                edges.append(np.zeros((0, 3)))
-                continue
+                return None
             lo = np.maximum(found.min(axis=0) - pad, 0)
             hi = np.minimum(found.max(axis=0) + pad + 1, mask.shape)
             box: tuple[slice, ...] = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-            sdf[part][box] = _signed_distance(m[box], self.fov[box])
-            search[part][box] = _boundary_distance(m[box], self.fov[box])
-            edges.append((np.argwhere(_edge(m[box], self.fov[box])) + lo) * SPACING_MM + self.origin)
+            edge = (np.argwhere(_edge(m[box], self.fov[box])) + lo) * SPACING_MM + self.origin
+            return box, _signed_distance(m[box], self.fov[box]), _boundary_distance(m[box], self.fov[box]), edge
+
+        edges = []
+        for part, found in enumerate(thread_map(part_fields, range(n))):  # the parts' distance transforms at once
+            if found is None:
+                edges.append(np.zeros((0, 3)))
+                continue
+            box, signed, boundary, edge = found
+            sdf[part][box] = signed
+            search[part][box] = boundary
+            edges.append(edge)
         return MaskFields(sdf, search, edges)
 
     def sample(self, field: np.ndarray, world: np.ndarray, part: np.ndarray | None = None) -> np.ndarray:
@@ -550,39 +559,61 @@ class BoneFit:
         net's single mask, bone that the other (current) bones explain costs as much as a miss."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
+        if bones.parts is not None:  # each finger on its own parts' fields: the fingers are independent
+            found = thread_map(lambda f: self._search_finger(bones, fields.search, angles, f, theta, beta, trans, sign),
+                               FINGERS)  # fmt: skip
+            for rows, better in found:
+                if better is not None:
+                    angles[rows] = better[rows]
+            return angles_to_theta(frames, angles, theta[0])
         labels = None
-        bone_parts = bones.bone_parts(self.model)
         for finger in FINGERS:
-            free = None  # with parts, each bone is scored on its own part's field
-            if bones.parts is None:
-                if labels is None:  # the current bones (again after a finger changed)
-                    world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
-                    labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
-                others = (labels > 0) & ~np.isin(labels - 1, finger)
-                others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
-                free = np.where(others & mask, np.float32(SDF_CLIP_MM), fields.search[0])
-            beam = [(0.0, angles)]
-            levels = _search_grid(finger, metacarpal=bones.parts is not None)
-            for bone, flexion, abduction in levels:
-                candidates = []
-                for cost, a0 in beam:
-                    for f, b in [(a0[bone - 1, 0], a0[bone - 1, 1]), *itertools.product(flexion, abduction)]:
-                        a = a0.copy()
-                        a[bone - 1, :2] = f, b
-                        candidates.append((cost, a))
-                field = fields.search[bone_parts[bone]] if free is None else free
-                costs = np.array([c for c, _ in candidates]) + self._bone_cost(
-                    bones, field, np.stack([a for _, a in candidates]), theta[0], beta, trans, sign, bone
-                )
-                beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
-            current = sum(
-                float(self._bone_cost(bones, fields.search[bone_parts[b]] if free is None else free, angles[None],
-                                      theta[0], beta, trans, sign, b)[0])
-                for b, _, _ in levels
-            )  # fmt: skip
-            if beam[0][0] < SEARCH_GAIN * current:
-                angles, labels = beam[0][1], None
+            if labels is None:  # the current bones (again after a finger changed)
+                world = self.layer(angles_to_theta(frames, angles[None], theta[0][None]), beta[None], trans[None])
+                labels = rasterize_bones(self.model, world.vertices[0] * sign, mask.shape, bones.affine)
+            others = (labels > 0) & ~np.isin(labels - 1, finger)
+            others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
+            free = np.where(others & mask, np.float32(SDF_CLIP_MM), fields.search[0])
+            _, better = self._search_finger(bones, free[None], angles, finger, theta, beta, trans, sign)
+            if better is not None:
+                angles, labels = better, None
         return angles_to_theta(frames, angles, theta[0])
+
+    def _search_finger(
+        self, bones: BoneMap, search: np.ndarray, angles: np.ndarray, finger: tuple[int, ...], theta: np.ndarray,
+        beta: np.ndarray, trans: np.ndarray, sign: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
+        """One finger of :meth:`search_fingers`: the angle rows it searches, and ``angles`` with the beam's best
+        for them, or None when that is not enough better (:data:`SEARCH_GAIN`) than the current angles.
+        ``search [P, X, Y, Z]``: the boundary distance each bone is scored on, at its part (without the map's
+        parts one field for all)."""
+        bone_parts = bones.bone_parts(self.model) if bones.parts is not None else np.zeros(N_BONES, int)
+        beam = [(0.0, angles)]
+        levels = _search_grid(finger, metacarpal=bones.parts is not None)
+        for bone, flexion, abduction in levels:
+            candidates = []
+            for cost, a0 in beam:
+                for f, b in [(a0[bone - 1, 0], a0[bone - 1, 1]), *itertools.product(flexion, abduction)]:
+                    a = a0.copy()
+                    a[bone - 1, :2] = f, b
+                    candidates.append((cost, a))
+            costs = np.array([c for c, _ in candidates]) + self._bone_cost(
+                bones,
+                search[bone_parts[bone]],
+                np.stack([a for _, a in candidates]),
+                theta[0],
+                beta,
+                trans,
+                sign,
+                bone,
+            )
+            beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
+        current = sum(
+            float(self._bone_cost(bones, search[bone_parts[b]], angles[None], theta[0], beta, trans, sign, b)[0])
+            for b, _, _ in levels
+        )
+        rows = np.array([bone - 1 for bone, _, _ in levels])
+        return rows, beam[0][1] if beam[0][0] < SEARCH_GAIN * current else None
 
     def restart_thetas(self, theta: np.ndarray) -> list[np.ndarray]:
         """The starts of :meth:`fit_restarted` from ``theta [20, 3]`` (the palm and global rotation kept): the

@@ -29,6 +29,7 @@ from scipy import ndimage
 
 from piano.io.labels import rasterize_bones
 from piano.model import N_BONES, PianoModel
+from piano.parallel import thread_map
 from piano.runtime import Infer
 
 SPACING_MM = 1.0
@@ -97,49 +98,62 @@ def evidence_labels(
     ``reach_mm``: :data:`THRESHOLD` and :data:`REACH_MM`."""
     verts = np.asarray(vertices, dtype=np.float64)
     scan_affine = np.asarray(affine, dtype=np.float64)
-    inv = np.linalg.inv(scan_affine)
     out = np.zeros(shape, dtype=np.uint8, order="F")
-    missing = []
-    limit = np.log(threshold / (1.0 - threshold))
-    for fine in maps:
-        # Every bone is rasterised on the part's grid, so a voxel between two fingers goes to the nearer one.
-        fitted = rasterize_bones(model, verts, fine.prob.shape, fine.affine)
-        dist, nearest = ndimage.distance_transform_edt(fitted == 0, sampling=SPACING_MM, return_indices=True)
-        depth = ndimage.distance_transform_edt(fitted > 0, sampling=SPACING_MM)
-        signed = np.where(fitted > 0, 0.5 * SPACING_MM - depth, dist - 0.5 * SPACING_MM)  # mm, < 0 inside
-        p = np.clip(fine.prob.astype(np.float64), 1e-6, 1.0 - 1e-6)
-        score = (np.log(p / (1.0 - p)) - FIT_PRIOR_LOGIT * np.tanh(signed / FIT_PRIOR_MM)).astype(np.float32)
-        candidate = fitted[tuple(nearest)]
-        candidate[dist > reach_mm] = 0
-        voxels = np.bincount(fitted.ravel(), minlength=N_BONES + 1)
-        seen = np.bincount(fitted[fine.prob > threshold], minlength=N_BONES + 1)
-        to_fine = np.linalg.inv(fine.affine) @ scan_affine
-        for bone in fine.bones:
-            if not voxels[bone + 1]:
-                continue
-            if seen[bone + 1] < MIN_EVIDENCE * voxels[bone + 1]:
-                missing.append(bone)
-                continue
-            # The scan voxels within reach of this bone (its box): nearest neighbour into the fine grid first
-            # (cheap), then the probability trilinearly where this bone is the nearest.
-            mine = verts[model.vertex_bone == bone]
-            box = _scan_box(mine, reach_mm + SPACING_MM, inv, shape)
-            if box is None:
-                continue
-            lo, size = box
-            offset = to_fine[:3, :3] @ lo + to_fine[:3, 3]
-            near = ndimage.affine_transform(candidate, to_fine[:3, :3], offset=offset, output_shape=size, order=0,
-                                            mode="constant", cval=0, output=np.uint8)  # fmt: skip
-            idx = np.nonzero(near == bone + 1)
-            at = to_fine[:3, :3] @ np.stack(idx) + offset[:, None]
-            marked = ndimage.map_coordinates(score, at, order=1, mode="nearest") > limit
-            out[tuple(i[marked] + a for i, a in zip(idx, lo, strict=True))] = bone + 1
-    missing.sort()
+    # The parts are independent (scipy releases the GIL in them); their writes are applied in order, so a
+    # voxel two parts claim gets the later one's label as in a plain loop.
+    found = thread_map(lambda fine: _part_labels(model, verts, fine, shape, scan_affine, threshold, reach_mm), maps)
+    missing = sorted(bone for _, bones in found for bone in bones)
+    for writes, _ in found:
+        for index, label in writes:
+            out[index] = label
     if missing:
         raster = rasterize_bones(model, verts, shape, scan_affine, bones=missing)
         free = (out == 0) & (raster > 0)
         out[free] = raster[free]
     return out, missing
+
+
+def _part_labels(
+    model: PianoModel, verts: np.ndarray, fine: FineBoneMap, shape: tuple[int, int, int], scan_affine: np.ndarray,
+    threshold: float, reach_mm: float,
+) -> tuple[list[tuple[tuple[np.ndarray, ...], int]], list[int]]:  # fmt: skip
+    """One fine map's share of :func:`evidence_labels`: the scan voxels (index arrays) each of its bones
+    labels, and its bones with too little evidence."""
+    # Every bone is rasterised on the part's grid, so a voxel between two fingers goes to the nearer one.
+    fitted = rasterize_bones(model, verts, fine.prob.shape, fine.affine)
+    dist, nearest = ndimage.distance_transform_edt(fitted == 0, sampling=SPACING_MM, return_indices=True)
+    depth = ndimage.distance_transform_edt(fitted > 0, sampling=SPACING_MM)
+    signed = np.where(fitted > 0, 0.5 * SPACING_MM - depth, dist - 0.5 * SPACING_MM)  # mm, < 0 inside
+    p = np.clip(fine.prob.astype(np.float64), 1e-6, 1.0 - 1e-6)
+    score = (np.log(p / (1.0 - p)) - FIT_PRIOR_LOGIT * np.tanh(signed / FIT_PRIOR_MM)).astype(np.float32)
+    candidate = fitted[tuple(nearest)]
+    candidate[dist > reach_mm] = 0
+    voxels = np.bincount(fitted.ravel(), minlength=N_BONES + 1)
+    seen = np.bincount(fitted[fine.prob > threshold], minlength=N_BONES + 1)
+    inv = np.linalg.inv(scan_affine)
+    to_fine = np.linalg.inv(fine.affine) @ scan_affine
+    limit = np.log(threshold / (1.0 - threshold))
+    writes, missing = [], []
+    for bone in fine.bones:
+        if not voxels[bone + 1]:
+            continue
+        if seen[bone + 1] < MIN_EVIDENCE * voxels[bone + 1]:
+            missing.append(bone)
+            continue
+        # The scan voxels within reach of this bone (its box): nearest neighbour into the fine grid first
+        # (cheap), then the probability trilinearly where this bone is the nearest.
+        box = _scan_box(verts[model.vertex_bone == bone], reach_mm + SPACING_MM, inv, shape)
+        if box is None:
+            continue
+        lo, size = box
+        offset = to_fine[:3, :3] @ lo + to_fine[:3, 3]
+        near = ndimage.affine_transform(candidate, to_fine[:3, :3], offset=offset, output_shape=size, order=0,
+                                        mode="constant", cval=0, output=np.uint8)  # fmt: skip
+        idx = np.nonzero(near == bone + 1)
+        at = to_fine[:3, :3] @ np.stack(idx) + offset[:, None]
+        marked = ndimage.map_coordinates(score, at, order=1, mode="nearest") > limit
+        writes.append((tuple(i[marked] + a for i, a in zip(idx, lo, strict=True)), bone + 1))
+    return writes, missing
 
 
 def _oriented_grid(points: np.ndarray) -> tuple[tuple[int, int, int], np.ndarray]:

@@ -66,6 +66,7 @@ from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
 from piano.mri.geometry import principal_axes_of
 from piano.mri.labels import SPACING_MM as FINE_SPACING_MM
 from piano.mri.labels import Grid, evidence_labels, fine_bone_map, fine_grids
+from piano.parallel import thread_map
 from piano.result import Artifacts, Diagnostics, HandResult, result_to_json
 from piano.rotations import axis_angle_to_matrix, kabsch, matrix_to_axis_angle, rot6d_to_matrix
 from piano.runtime import Infer, OnnxModel, check_manifest
@@ -655,6 +656,9 @@ def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None 
 # to win only where its fit was trusted, which kept 1 of the 5 wrong (mean joint error 9.72 -> 9.17 mm); on 120
 # tuning scans (8000000-79, shifted 8500000-39) 115 -> 118 sides right. Between two untrusted fits the comparison
 # is weak evidence (docs/mri.md, Accuracy: on the evaluation sets it put 3 sides right and 6 wrong).
+# On 240 tuning scans (8000000-159, shifted 8500000-79) a limit of 1.7 mm put 3 more sides right (229 -> 232 of
+# 239) but doubled the second fits (66 -> 124); on the evaluation sets it put none right and one wrong and
+# raised the p50 time per scan by 20-60% (docs/mri.md, In detail, the side check): not adopted.
 SIDE_CHECK_SURFACE_MM = 2.0
 
 
@@ -887,8 +891,9 @@ def fine_images(volume: Volume, grids: list[Grid]) -> list[np.ndarray]:
     corners = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, -1)
     background = _scan_background(volume)
     margin = 2 * FINE_SPACING_MM * np.linalg.norm(np.linalg.inv(volume.affine)[:3, :3], axis=1)  # in voxels
-    images = []
-    for shape, affine in grids:
+
+    def image(grid: Grid) -> np.ndarray:
+        shape, affine = grid
         world = affine[:3, :3] @ (corners * (np.array(shape)[:, None] - 1)) + affine[:3, 3:4]
         # The grid's own corners in the scan's index space (a world-aligned box around an oblique grid in an
         # oblique scan would crop several times the voxels); the fingers' boxes cover far less than the hand's.
@@ -897,7 +902,9 @@ def fine_images(volume: Volume, grids: list[Grid]) -> list[np.ndarray]:
             region = volume.crop(np.floor(ijk.min(axis=0) - margin), np.ceil(ijk.max(axis=0) + margin) + 1)
         except InvalidInputError:  # the grid lies outside the scan
             region = volume
-        images.append(resample(region, affine, shape, background=background))
+        return resample(region, affine, shape, background=background)
+
+    images = thread_map(image, grids)
     lo, hi = np.percentile(np.concatenate([i.ravel() for i in images]), [1.0, 99.5])
     return [((i - lo) / max(float(hi - lo), 1e-6)).astype(np.float32) for i in images]
 
