@@ -559,9 +559,10 @@ class BoneFit:
         net's single mask, bone that the other (current) bones explain costs as much as a miss."""
         frames = self.fitter.frames
         angles = theta_to_angles(frames, theta)
+        bone_parts = bones.bone_parts(self.model)
         if bones.parts is not None:  # each finger on its own parts' fields: the fingers are independent
-            found = thread_map(lambda f: self._search_finger(bones, fields.search, angles, f, theta, beta, trans, sign),
-                               FINGERS)  # fmt: skip
+            found = thread_map(lambda f: self._search_finger(bones, fields.search, bone_parts, angles, f, theta, beta,
+                                                             trans, sign), FINGERS)  # fmt: skip
             for rows, better in found:
                 if better is not None:
                     angles[rows] = better[rows]
@@ -574,20 +575,19 @@ class BoneFit:
             others = (labels > 0) & ~np.isin(labels - 1, finger)
             others = ndimage.binary_dilation(others, iterations=PENALTY_DILATION)
             free = np.where(others & mask, np.float32(SDF_CLIP_MM), fields.search[0])
-            _, better = self._search_finger(bones, free[None], angles, finger, theta, beta, trans, sign)
+            _, better = self._search_finger(bones, free[None], bone_parts, angles, finger, theta, beta, trans, sign)
             if better is not None:
                 angles, labels = better, None
         return angles_to_theta(frames, angles, theta[0])
 
     def _search_finger(
-        self, bones: BoneMap, search: np.ndarray, angles: np.ndarray, finger: tuple[int, ...], theta: np.ndarray,
-        beta: np.ndarray, trans: np.ndarray, sign: np.ndarray,
+        self, bones: BoneMap, search: np.ndarray, bone_parts: np.ndarray, angles: np.ndarray, finger: tuple[int, ...],
+        theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, sign: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray | None]:  # fmt: skip
         """One finger of :meth:`search_fingers`: the angle rows it searches, and ``angles`` with the beam's best
         for them, or None when that is not enough better (:data:`SEARCH_GAIN`) than the current angles.
-        ``search [P, X, Y, Z]``: the boundary distance each bone is scored on, at its part (without the map's
-        parts one field for all)."""
-        bone_parts = bones.bone_parts(self.model) if bones.parts is not None else np.zeros(N_BONES, int)
+        ``search [P, X, Y, Z]``: the boundary distance each bone is scored on, at its part ``bone_parts``
+        (:meth:`BoneMap.bone_parts`; without the map's parts one field for all)."""
         beam = [(0.0, angles)]
         levels = _search_grid(finger, metacarpal=bones.parts is not None)
         for bone, flexion, abduction in levels:
@@ -598,15 +598,9 @@ class BoneFit:
                     a[bone - 1, :2] = f, b
                     candidates.append((cost, a))
             costs = np.array([c for c, _ in candidates]) + self._bone_cost(
-                bones,
-                search[bone_parts[bone]],
-                np.stack([a for _, a in candidates]),
-                theta[0],
-                beta,
-                trans,
-                sign,
+                bones, search[bone_parts[bone]], np.stack([a for _, a in candidates]), theta[0], beta, trans, sign,
                 bone,
-            )
+            )  # fmt: skip
             beam = [(costs[k], candidates[k][1]) for k in np.argsort(costs)[:BEAM]]
         current = sum(
             float(self._bone_cost(bones, search[bone_parts[b]], angles[None], theta[0], beta, trans, sign, b)[0])
