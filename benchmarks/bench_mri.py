@@ -6,8 +6,9 @@ Run: ``PIANO_MODEL=../shared/piano_model/PIANO_RIGHT_dict.pkl .venv/bin/python b
 gzipped NIfTI, so every repeat does what a request does: decode the NIfTI bytes, find the hand, crop and
 resample, run the encoder (onnxruntime, both mirror images), the layer, the second centred pass, the
 refinement on the bone net's mask (when one is committed; started from the finger pose net's joints when
-that is committed, as the service runs it), the labels from evidence (the fine bone net, when
-one is committed: :mod:`piano.mri.labels`), the label volume in the input grid and the GLB.
+that is committed, as the service runs it), the refit to the fine bone net's evidence and the labels from it
+(when a fine bone net is committed: :mod:`piano.mri.finefit`, :mod:`piano.mri.labels`), the label volume in the
+input grid and the GLB.
 Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's maximum resident set size
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
 
@@ -154,7 +155,12 @@ def main() -> None:
             "the bone net on the scan resampled to 2 mm around the estimate, "
             + ("the finger pose net's joints as the bone fit's start, " if finger_pose is not None else "")
             + "PIANO fitted onto the bone mask (finger search, 4 rounds of Levenberg-Marquardt), layer"
-            + (", the labels from evidence (the fine bone net on 1 mm grids over the fitted bones)." if fine else ".")
+            + (
+                ", the fine bone net on 1 mm grids over the fitted bones, PIANO refitted to its evidence (two "
+                "passes), the labels from that evidence."
+                if fine
+                else "."
+            )
             if bonenet is not None
             else "layer (no bone net committed)."
         )

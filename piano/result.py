@@ -65,7 +65,9 @@ class Diagnostics(TypedDict, total=False):
     ``hand_bone_ml``, ``centroid_mm`` (the weighted RMS distance of the fitted bones' centroids from the
     labelled ones, evidence pipeline), ``labels_source`` (what the label volume is made from: ``"evidence"``,
     the image's bones labelled by the fit, or ``"piano_fit"``, the fitted bones rasterised),
-    ``labels_fit_bones`` (with evidence: the bones rasterised from the fit for want of it).
+    ``labels_fit_bones`` (with evidence: the bones rasterised from the fit for want of it), ``fine_refit``
+    (with evidence: the bones were refitted to the 1 mm evidence, :mod:`piano.mri.finefit`) and
+    ``fine_surface_mm`` (the mean distance of the bones from that evidence's boundaries).
 
     Photos (``camera_mm``): ``keypoints_2d_px [21, 2]`` (the detector's, MediaPipe order),
     ``fitted_keypoints_2d_px [21, 2]``, ``joints_2d_px [25, 2]``, ``world_keypoints_mm [21, 3]`` (the
@@ -93,6 +95,8 @@ class Diagnostics(TypedDict, total=False):
     centroid_mm: float
     labels_source: str
     labels_fit_bones: list[int]
+    fine_refit: bool
+    fine_surface_mm: float
     # photos
     keypoints_2d_px: np.ndarray
     fitted_keypoints_2d_px: np.ndarray

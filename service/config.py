@@ -40,8 +40,8 @@ class Settings(BaseSettings):
     mri_model_dir: Path = Field(_ROOT / "models" / "mri", description="the trained MRI encoder (+ manifest)")
     mri_labels_from_evidence: bool = Field(
         True,
-        description="label volumes from the fine bone net's evidence (bonenet_fine.onnx, 0.35-0.5 s more per "
-        "scan); False: the fitted bones rasterised",
+        description="the bones refitted to the fine bone net's evidence (bonenet_fine.onnx) and label volumes "
+        "from it (about 1.4 s more per 384x384x128 scan on 2 cores); False: the bone fit's bones rasterised",
     )
     mri_restart_fits: bool = Field(
         False,

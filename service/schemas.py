@@ -65,7 +65,8 @@ class Hand(BaseModel):
         None,
         description="how the hand was found and how sure the pipeline is (piano.result.Diagnostics): photo "
         "keypoints (px), camera, fit errors; MRI refinement, side source, fingers_uncertain, joint_sigma_mm, "
-        "labels_source (the label volume from the image's evidence or the fit rasterised)",
+        "labels_source (the label volume from the image's evidence or the fit rasterised), fine_refit (the bones "
+        "refitted to the 1 mm evidence)",
     )
 
 

@@ -231,16 +231,19 @@ FINGER_OFF_MM = 10.0  # a finger whose joints are farther than this on average i
 
 
 def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path | None,
-                    finger_pose_path: Path | None = None) -> dict:  # fmt: skip
+                    finger_pose_path: Path | None = None, fine_bonenet_path: Path | None = None) -> dict:  # fmt: skip
     """:data:`piano.mri.pipeline.BONE_SURFACE_MAX_MM` from tuning scans (``n`` normal, ``n // 2`` shifted): per scan the
     bone fit's surface distance and the joint error with and without the refinement; the limit is the
-    surface distance up to which trusting the fit gives the lowest mean joint error."""
+    surface distance up to which trusting the fit gives the lowest mean joint error. With ``fine_bonenet_path``
+    the joints are those of the fit refitted to the fine net's evidence (:mod:`piano.mri.finefit`), as the
+    pipeline returns them."""
     from piano.io.volume import Volume
 
     model = PianoModel.load()
     layer, fitter = NumpyPiano(model, 10), Fitter(model, 10)
     encoder, bonenet = mri.load_encoder(encoder_path), mri.load_bonenet(bonenet_path)
     finger_pose = mri.load_finger_pose(finger_pose_path) if finger_pose_path else None
+    fine_bonenet = mri.load_fine_bonenet(fine_bonenet_path) if fine_bonenet_path else None
     bone_fit = BoneFit(model, fitter)
     joint_finger = _joint_fingers(model)
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
@@ -259,7 +262,7 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
             continue
         (fitted,) = mri.predict(
             volume, encoder, model, layer=layer, fitter=fitter, bonenet=bonenet, bone_fit=bone_fit, trust=trust,
-            finger_pose=finger_pose,
+            finger_pose=finger_pose, fine_bonenet=fine_bonenet,
         )  # fmt: skip
         err = metrics.per_joint_error(fitted.joints, s["joints"])
         plain_err = metrics.per_joint_error(plain.joints, s["joints"])
@@ -791,8 +794,11 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.calibrate_bones:
         tune_cache = cache.with_name("tune_cache") if cache else None
-        result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache, finger_pose_path)
+        fine_path = Path(args.fine_bonenet) if args.fine_bonenet else None
+        result = calibrate_bones(args.encoder, bonenet_path, args.calibrate_bones, tune_cache, finger_pose_path,
+                                 fine_path)  # fmt: skip
         result["finger_pose"] = finger_pose_path.name if finger_pose_path else None  # the fits it was made with
+        result["fine_bonenet"] = fine_path.name if fine_path else None
         print(json.dumps({k: v for k, v in result.items() if k != "cases"}, indent=1))
         if not args.no_manifest:
             _add_to_manifest(bonenet_path.with_suffix(".json"), "surface_calibration", result)

@@ -8,8 +8,9 @@ Modules, in the order the data flows:
   (the finger pose net), the bone fit's start;
 - :mod:`piano.mri.bones`: the bone net's map (:class:`~piano.mri.bones.BoneMap`) and PIANO fitted to its
   boundaries (:class:`~piano.mri.bones.BoneFit`);
-- :mod:`piano.mri.labels`: the label volume from the image's evidence (the fine bone net at 1 mm) named by
-  the fitted bones;
+- :mod:`piano.mri.labels`: the fine bone net's maps at 1 mm over each part of the fitted hand, and the label
+  volume from that evidence named by the fitted bones;
+- :mod:`piano.mri.finefit`: PIANO refitted to those maps before they are labelled;
 - :mod:`piano.mri.geometry` and :mod:`piano.mri.evidence`: the evidence-first successor, the hand read from
   the bone map alone (which bone each voxel is, a first pose from the bones' centroids);
 - :mod:`piano.mri.cli`: ``piano mri``.

@@ -299,22 +299,29 @@ class BoneMap:
                         ) -> np.ndarray:  # fmt: skip
         """The gradient (per mm) of :meth:`sample` of a field at world points ``[..., 3]``: ``[..., 3]``, 0 beyond
         the grid. ``steps``: the field's differences along each axis (:func:`cell_steps`); ``part`` as in
-        :meth:`sample`.
-
-        Along an axis the trilinear field is linear within a cell, so its derivative there is the cell's
-        difference along that axis, interpolated bilinearly across the other two.
-        """
+        :meth:`sample` (:func:`trilinear_gradient`)."""
         idx = ((world - self.origin) / SPACING_MM).reshape(-1, 3).T
-        lead = [] if part is None else [np.broadcast_to(part, world.shape[:-1]).reshape(-1).astype(np.float64)]
-        out = np.zeros(idx.shape[::-1])
-        for axis in range(3):
-            n = steps[axis].shape[len(lead) + axis] + 1
-            inside = (idx[axis] >= 0) & (idx[axis] <= n - 1)
-            at = idx[:, inside].copy()
-            at[axis] = np.clip(np.floor(at[axis]), 0, n - 2)  # the cell, on the differences' own grid
-            at = np.vstack([p[inside] for p in lead] + [at])
-            out[inside, axis] = ndimage.map_coordinates(steps[axis], at, order=1, mode="nearest") / SPACING_MM
-        return out.reshape(world.shape)
+        lead = None if part is None else np.broadcast_to(part, world.shape[:-1]).reshape(-1)
+        return (trilinear_gradient(steps, idx, lead) / SPACING_MM).reshape(world.shape)
+
+
+def trilinear_gradient(steps: tuple[np.ndarray, ...], idx: np.ndarray, part: np.ndarray | None = None) -> np.ndarray:
+    """The gradient (per voxel step) of a trilinearly interpolated field at grid positions ``idx [3, N]``
+    (voxel indices): ``[N, 3]``, 0 beyond the grid. ``steps``: the field's differences along each axis
+    (:func:`cell_steps`); ``part [N]``: the leading index of a stack of fields ``[P, X, Y, Z]`` per position.
+
+    Along an axis the trilinear field is linear within a cell, so its derivative there is the cell's
+    difference along that axis, interpolated bilinearly across the other two."""
+    lead = [] if part is None else [np.asarray(part).astype(np.float64)]
+    out = np.zeros(idx.shape[::-1])
+    for axis in range(3):
+        n = steps[axis].shape[len(lead) + axis] + 1
+        inside = (idx[axis] >= 0) & (idx[axis] <= n - 1)
+        at = idx[:, inside].copy()
+        at[axis] = np.clip(np.floor(at[axis]), 0, n - 2)  # the cell, on the differences' own grid
+        at = np.vstack([p[inside] for p in lead] + [at])
+        out[inside, axis] = ndimage.map_coordinates(steps[axis], at, order=1, mode="nearest")
+    return out
 
 
 def cell_steps(field: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -473,7 +480,7 @@ class BoneFit:
             if search and round_ in SEARCH_ROUNDS:
                 theta = self.search_fingers(bones, mask, fields, theta, beta, trans, sign)
             world = self.points(theta[None], beta[None], trans[None])[0] * sign
-            edge, nearest, dist = _correspondences(world, parts, fields.edges)
+            edge, nearest, dist = correspondences(world, parts, fields.edges)
             keep = np.flatnonzero(dist <= radius)
             if len(keep) > MAX_COVERAGE_POINTS:
                 keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
@@ -543,7 +550,7 @@ class BoneFit:
         fingers = [visible & (self.vertex_finger == f) for f in range(1, 6)]
         by_finger = np.array([sdf[f].mean() if f.any() else np.nan for f in fingers])
         coverage = 0.0
-        _, _, dist = _correspondences(world, np.broadcast_to(parts, len(world)), fields.edges)
+        _, _, dist = correspondences(world, np.broadcast_to(parts, len(world)), fields.edges)
         near = dist <= COVERAGE_RADIUS_MM[0]
         if near.any():
             coverage = float(np.mean(dist[near] <= 2 * SPACING_MM))
@@ -665,7 +672,7 @@ class BoneFit:
         return np.mean(bones.sample(field, world) ** 2, axis=1)
 
 
-def _correspondences(
+def correspondences(
     world: np.ndarray, parts: np.ndarray, edges: list[np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each part's boundary voxels (world) with their nearest point of ``world [S, 3]`` of the same part

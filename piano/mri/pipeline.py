@@ -22,8 +22,9 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) is tried again as the other side's hand (from the
    encoder's other view), which wins if its fit is better, trusted or not: ``extras["side_source"]`` says
    ``"bone_fit"`` then.
-6. With a fine bone net, :mod:`piano.mri.labels` — the scan resampled to 1 mm over each part of the fitted hand,
-   the fine net's bone voxels in the input's own grid named by the nearest fitted bone (``artifacts["labels"]``).
+6. With a fine bone net, :mod:`piano.mri.labels` and :mod:`piano.mri.finefit` — the scan resampled to 1 mm over
+   each part of the fitted hand, PIANO refitted to the fine net's bone voxels, and those voxels in the input's own
+   grid named by the nearest refitted bone (``artifacts["labels"]``).
 7. :func:`label_volume` — those labels, or the posed bones rasterised in the input's own grid
    (:func:`piano.io.labels.rasterize_bones`).
 
@@ -63,6 +64,7 @@ from piano.mri.bones import (
     world_result,
 )  # fmt: skip
 from piano.mri.bones import SPACING_MM as BONE_SPACING_MM
+from piano.mri.finefit import FineFit
 from piano.mri.geometry import principal_axes_of
 from piano.mri.labels import SPACING_MM as FINE_SPACING_MM
 from piano.mri.labels import Grid, evidence_labels, fine_bone_map, fine_grids
@@ -427,9 +429,10 @@ def predict(
             estimate is finally fitted to the image's bones on a 2 mm grid (:mod:`piano.mri.bones`).
         bone_fit: a prebuilt :class:`piano.mri.bones.BoneFit` for ``bonenet``.
         trust: the calibrated limits (:class:`MriTrust`; default: the committed models').
-        fine_bonenet: the fine bone net (:func:`load_fine_bonenet`). With it and a trusted bone fit, the label
-            volume is the image's bone evidence labelled by the fitted bones (:mod:`piano.mri.labels`), kept in
-            ``artifacts["labels"]`` for :func:`label_volume`.
+        fine_bonenet: the fine bone net (:func:`load_fine_bonenet`). With it and a trusted bone fit, the bones are
+            refitted to its 1 mm maps (:mod:`piano.mri.finefit`) and the label volume is the image's bone evidence
+            labelled by the refitted bones (:mod:`piano.mri.labels`), kept in ``artifacts["labels"]`` for
+            :func:`label_volume`.
         finger_pose: the finger pose net (:func:`load_finger_pose`). With it and a ``bonenet``, the bone fit starts
             from the fingers the net reads on the bone map (:func:`finger_pose_start`), not the encoder's.
 
@@ -441,7 +444,8 @@ def predict(
         ``bone_fit_restarted`` (the first fit was poor, above :attr:`MriTrust.restart_surface_mm`, and was fitted
         again from other starts); ``joint_sigma_mm [25, 3]`` each joint's standard deviation per world axis
         (:data:`JOINT_SIGMA_MM`); ``labels_source`` (``"evidence"`` or ``"piano_fit"``) and, from evidence,
-        ``labels_fit_bones`` (the bones rasterised from the fit instead: too little evidence).
+        ``labels_fit_bones`` (the bones rasterised from the fit instead: too little evidence), ``fine_refit`` and
+        ``fine_surface_mm`` (the refit to the fine maps was kept; the bones' mean distance from that evidence).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -485,12 +489,12 @@ def predict(
                 est, side_source, kept_bones = alt, "bone_fit", bones
     else:
         kept_bones = None
-    pred = est.pred
     artifacts = Artifacts(bone_map=kept_bones) if kept_bones is not None else Artifacts()
     labels: Diagnostics = {"labels_source": "piano_fit"}
     if fine_bonenet is not None and est.refinement == "bones":
-        artifacts["labels"], fit_bones = _labels_from_evidence(fine_bonenet, volume, model, est.world_vertices)
-        labels = {"labels_source": "evidence", "labels_fit_bones": fit_bones}
+        assert bone_fit is not None  # a trusted bone fit was made
+        est, artifacts["labels"], labels = _evidence_refined(fine_bonenet, volume, est, bone_fit, layer)
+    pred = est.pred
     return [
         HandResult(
             side="left" if est.mirrored else "right",
@@ -618,16 +622,19 @@ RESTART_SURFACE_MM = 1.9
 # A finger of a trusted bone fit whose visible bones lie farther than this (mean mm) from the bone net's
 # boundaries is reported uncertain (``fingers_uncertain``). `python -m model_export.mri.evaluate
 # --calibrate-bones 32` chooses it on tuning scans (the limit that best tells fingers more than 10 mm off from
-# the others, Youden's J) and stores it in bonenet.json.
-FINGER_SURFACE_TRUST_MM = 1.85
+# the others, Youden's J) and stores it in bonenet.json (the fits refitted to the fine net's evidence, as the
+# pipeline returns them: 1.78 mm; 1.85 for the bone fit alone).
+FINGER_SURFACE_TRUST_MM = 1.78
 # Each joint's standard deviation per world axis (mm), ``extras["joint_sigma_mm"]``: for a trusted bone fit,
 # binned by how far the joint's finger sits from the mask's boundaries (JOINT_SIGMA_EDGES_MM; the carpal
 # joint by the whole hand's distance, a finger outside the field of view in the last bin); for the encoder's
 # estimate, one value. `python -m model_export.mri.evaluate --calibrate-bones 32` chooses them on the tuning
 # scans (the root mean square error per axis of the joints in each bin) and stores them in bonenet.json.
-# For the committed bone net and finger pose net (48 tuning scans, 37 fits trusted; 925 joints, about 230 per bin):
+# For the committed bone net, finger pose net and fine bone net, the trusted fits refitted to the fine net's
+# evidence (48 tuning scans, 37 fits trusted; 925 joints, about 230 per bin; the bone fit alone: 2.41, 7.0, 6.64,
+# 13.63 mm):
 JOINT_SIGMA_EDGES_MM = (1.4, 1.57, 1.78)
-JOINT_SIGMA_MM = (2.41, 7.0, 6.64, 13.63)
+JOINT_SIGMA_MM = (1.97, 6.98, 6.51, 13.51)
 ENCODER_JOINT_SIGMA_MM = 21.07
 
 
@@ -865,16 +872,29 @@ def map_image(volume: Volume, shape: tuple[int, int, int], affine: np.ndarray) -
     return normalise(resample(region, affine, shape, background=_scan_background(volume)))
 
 
-def _labels_from_evidence(fine_bonenet: Infer, volume: Volume, model: PianoModel, vertices: np.ndarray
-                          ) -> tuple[Volume, list[int]]:  # fmt: skip
-    """:mod:`piano.mri.labels` on ``volume`` for the fitted ``vertices`` (world mm): the label volume on the
-    scan's grid and the bones rasterised from the fit instead."""
-    parts = fine_grids(model, vertices)
+def _evidence_refined(fine_bonenet: Infer, volume: Volume, est: _Estimate, bone_fit: BoneFit, layer: NumpyPiano
+                      ) -> tuple[_Estimate, Volume, Diagnostics]:  # fmt: skip
+    """The fine bone net over each part of ``est``'s fitted hand (:mod:`piano.mri.labels`), PIANO refitted to
+    its maps (:mod:`piano.mri.finefit`; kept where its bones sit closer to them), and the label volume on the
+    scan's grid from that evidence named by the refitted bones, with what the result's ``extras`` say of it."""
+    model = bone_fit.model
+    parts = fine_grids(model, est.world_vertices)
     images = fine_images(volume, [(shape, grid) for _, shape, grid in parts])
     fine = [fine_bone_map(fine_bonenet, image, grid, bones)
             for (bones, _, grid), image in zip(parts, images, strict=True)]  # fmt: skip
-    labels, fit_bones = evidence_labels(model, vertices, fine, volume.shape, volume.affine)
-    return Volume(labels, volume.affine), fit_bones
+    fovs = [BoneMap.fov_of(volume, m.prob.shape, m.affine) for m in fine]
+    refit = FineFit(bone_fit).fit(fine, fovs, est.theta, est.beta, est.trans, est.mirrored)
+    refitted = refit.surface_mm < refit.surface_before_mm
+    if refitted:
+        theta, beta, trans = refit.fit.theta, refit.fit.beta, refit.fit.trans
+        out = layer(theta[None], beta[None], trans[None])
+        est = dataclasses.replace(est, theta=theta, beta=beta, trans=trans, out=out)
+    labels, fit_bones = evidence_labels(model, est.world_vertices, fine, volume.shape, volume.affine)
+    quality: Diagnostics = {**est.bone_quality}
+    quality["fine_refit"] = refitted
+    quality["fine_surface_mm"] = refit.surface_mm if refitted else refit.surface_before_mm
+    est = dataclasses.replace(est, bone_quality=quality)
+    return est, Volume(labels, volume.affine), {"labels_source": "evidence", "labels_fit_bones": fit_bones}
 
 
 def _scan_background(volume: Volume) -> float:

@@ -162,6 +162,7 @@ def test_predict_labels_the_scans_bones_and_says_so(model, demo_poses, monkeypat
     (hand,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids), fine_bonenet=fine)
     assert hand.extras["refinement"] == "bones" and fine.calls == 6
     assert hand.extras["labels_source"] == "evidence" and hand.extras["labels_fit_bones"] == []
+    assert hand.extras["fine_refit"] and hand.extras["fine_surface_mm"] < 0.5  # refitted to the 1 mm evidence
     labels = mri.label_volume(model, hand, volume.shape, volume.affine)
     assert labels is hand.artifacts["labels"].data
     true = rasterize_bones(model, verts, volume.shape, volume.affine)
