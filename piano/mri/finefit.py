@@ -163,7 +163,7 @@ class FineFit:
         """The data term and its linearisation (as :meth:`BoneFit._data_term`, each part on its own grid)."""
         w_surface = np.sqrt(DATA_WEIGHT / len(parts))
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
-        groups = [(e, np.flatnonzero(parts == k)) for k, e in enumerate(evidence)]
+        groups = [(e, _as_slice(np.flatnonzero(parts == k))) for k, e in enumerate(evidence)]
 
         def surface(v: np.ndarray) -> np.ndarray:
             out = np.zeros(v.shape[:-1])
@@ -177,12 +177,21 @@ class FineFit:
             return np.concatenate([w_surface * surface(v), w_cover * cover], axis=1)
 
         def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans)) * sign
+            v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans))
+            v *= sign
             dv = v[1:] - v[0]  # exact point differences, 0 for points a row does not move
             g = np.zeros((len(parts), 3))
             for e, index in groups:
                 g[index] = e.gradient(v[0, index])
             s = np.einsum("psc,sc->ps", dv, g)
-            return np.concatenate([w_surface * s, w_cover * dv[:, corr].reshape(len(dv), -1)], axis=1)
+            return np.concatenate([w_surface * s, w_cover * np.take(dv, corr, axis=1).reshape(len(dv), -1)], axis=1)
 
         return residual, derivative
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice where it is one run (the points are sorted by bone and a part's bones are
+    consecutive ids): views instead of copies in the solver's inner loop."""
+    if len(index) and np.all(np.diff(index) == 1):
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
