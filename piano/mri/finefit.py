@@ -30,6 +30,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from piano.fitting import FitResult, ParamDerivative, ParamResidual
+from piano.model import N_BONES
 from piano.mri.bones import BoneFit, PosedPoints, cell_steps, correspondences, layer_sign, trilinear_gradient
 from piano.mri.labels import FineBoneMap
 from piano.parallel import thread_map
@@ -119,7 +120,7 @@ class FineFit:
         """Fit from ``theta, beta, trans`` (layer frame; ``mirrored`` as in the bone fit) to ``maps``
         (:func:`piano.mri.labels.fine_grids` order, one per part) with their fields of view ``fovs``."""
         sign = layer_sign(mirrored)
-        part_of_bone = np.full(int(np.max(self.points.bone)) + 1, -1)
+        part_of_bone = np.full(N_BONES, -1)
         for part, fine in enumerate(maps):
             part_of_bone[list(fine.bones)] = part
         parts = part_of_bone[self.points.bone]  # each sampled vertex's map

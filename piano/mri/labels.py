@@ -113,30 +113,21 @@ def evidence_labels(
     return out, missing
 
 
-def fitted_on_grid(model: PianoModel, vertices: np.ndarray, fine: FineBoneMap, reach_mm: float = REACH_MM
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """The fitted bones (``vertices [3345, 3]``, world mm) on a fine map's grid: their label volume (bone id +
-    1), each voxel's distance (mm) to the nearest fitted bone voxel (0 inside one) and that bone's label where
-    it lies within ``reach_mm`` (0 elsewhere). Every bone is rasterised on the part's grid, so a voxel between
-    two fingers goes to the nearer one."""
-    fitted = rasterize_bones(model, vertices, fine.prob.shape, fine.affine)
-    dist, nearest = ndimage.distance_transform_edt(fitted == 0, sampling=SPACING_MM, return_indices=True)
-    candidate = fitted[tuple(nearest)]
-    candidate[dist > reach_mm] = 0
-    return fitted, dist, candidate
-
-
 def _part_labels(
     model: PianoModel, verts: np.ndarray, fine: FineBoneMap, shape: tuple[int, int, int], scan_affine: np.ndarray,
     threshold: float, reach_mm: float,
 ) -> tuple[list[tuple[tuple[np.ndarray, ...], int]], list[int]]:  # fmt: skip
     """One fine map's share of :func:`evidence_labels`: the scan voxels (index arrays) each of its bones
     labels, and its bones with too little evidence."""
-    fitted, dist, candidate = fitted_on_grid(model, verts, fine, reach_mm)
+    # Every bone is rasterised on the part's grid, so a voxel between two fingers goes to the nearer one.
+    fitted = rasterize_bones(model, verts, fine.prob.shape, fine.affine)
+    dist, nearest = ndimage.distance_transform_edt(fitted == 0, sampling=SPACING_MM, return_indices=True)
     depth = ndimage.distance_transform_edt(fitted > 0, sampling=SPACING_MM)
     signed = np.where(fitted > 0, 0.5 * SPACING_MM - depth, dist - 0.5 * SPACING_MM)  # mm, < 0 inside
     p = np.clip(fine.prob.astype(np.float64), 1e-6, 1.0 - 1e-6)
     score = (np.log(p / (1.0 - p)) - FIT_PRIOR_LOGIT * np.tanh(signed / FIT_PRIOR_MM)).astype(np.float32)
+    candidate = fitted[tuple(nearest)]
+    candidate[dist > reach_mm] = 0
     voxels = np.bincount(fitted.ravel(), minlength=N_BONES + 1)
     seen = np.bincount(fitted[fine.prob > threshold], minlength=N_BONES + 1)
     inv = np.linalg.inv(scan_affine)
