@@ -120,3 +120,23 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
     d = np.sign(np.linalg.det(u @ vt))
     r = u @ np.diag([1.0, 1.0, d]) @ vt
     return r, cd - r @ cs
+
+
+def axis_angle_left_jacobian(aa: np.ndarray) -> np.ndarray:
+    """The left Jacobian ``[..., 3, 3]`` of the exponential map at axis-angle ``aa [..., 3]`` (numpy).
+
+    ``exp(aa + d) = exp(J d) exp(aa)`` to first order in ``d``: a small change ``d`` of an axis-angle turns
+    the rotation by ``J d`` (axis-angle) in the frame the rotation maps into.
+    ``J = I + (1 - cos t) / t^2 [aa]x + (t - sin t) / t^3 [aa]x^2`` with ``t = |aa|``.
+    """
+    aa = np.asarray(aa, dtype=np.float64)
+    t2 = np.sum(aa * aa, axis=-1)[..., None, None]
+    t = np.sqrt(t2)
+    small = t2 < 1e-8  # the series' next terms are below 1e-9 there
+    safe_t, safe_t2 = np.where(small, 1.0, t), np.where(small, 1.0, t2)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe_t)) / safe_t2)
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (safe_t - np.sin(safe_t)) / (safe_t2 * safe_t))
+    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
+    zero = np.zeros_like(x)
+    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(*aa.shape[:-1], 3, 3)
+    return np.eye(3) + a * k + b * (k @ k)

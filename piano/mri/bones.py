@@ -17,11 +17,11 @@ the search includes the metacarpals. This module moves PIANO so its bone surface
   explain counts as a miss.
 
 The priors are those of every fit (:class:`piano.fitting.Fitter`: joint limits, beta prior, a pull toward
-the start). The solver's Jacobian of the data term is its linearisation (exact differences of the posed
-points, times the trilinear distance field's own gradient), not differences of distance samples: that
-skips 70-odd resamplings of the field per iteration. Voxels outside the scan's field of view carry no
-evidence: there the fit's distance field is 0 and the FOV's edge is no bone surface, so cut-off bones keep
-their start.
+the start). The solver's Jacobian of the data term is its linearisation (the posed points' first-order
+motion, :meth:`PosedPoints.linearised`, times the trilinear distance field's own gradient), not differences of
+distance samples: that skips 70-odd posings of the points and resamplings of the field per iteration. Voxels
+outside the scan's field of view carry no evidence: there the fit's distance field is 0 and the FOV's edge is
+no bone surface, so cut-off bones keep their start.
 
 Frames: the bone map is on a world-aligned grid (world RAS mm); the fit runs in the layer frame of the
 result (the world, or the world with x negated for a left hand, as in :mod:`piano.mri`).
@@ -43,7 +43,7 @@ from piano.io.volume import Volume
 from piano.model import N_BONES, PianoModel
 from piano.parallel import thread_map
 from piano.result import Artifacts, Diagnostics, HandResult
-from piano.rotations import axis_angle_to_matrix
+from piano.rotations import axis_angle_left_jacobian, axis_angle_to_matrix
 
 SPACING_MM = 2.0
 MARGIN_MM = 20.0
@@ -311,16 +311,28 @@ def trilinear_gradient(steps: tuple[np.ndarray, ...], idx: np.ndarray, part: np.
     (:func:`cell_steps`); ``part [N]``: the leading index of a stack of fields ``[P, X, Y, Z]`` per position.
 
     Along an axis the trilinear field is linear within a cell, so its derivative there is the cell's
-    difference along that axis, interpolated bilinearly across the other two."""
-    lead = [] if part is None else [np.asarray(part).astype(np.float64)]
+    difference along that axis, interpolated bilinearly across the other two (clamped at the grid's edges,
+    as the field's own samples are)."""
     out = np.zeros(idx.shape[::-1])
     for axis in range(3):
-        n = steps[axis].shape[len(lead) + axis] + 1
-        inside = (idx[axis] >= 0) & (idx[axis] <= n - 1)
-        at = idx[:, inside].copy()
-        at[axis] = np.clip(np.floor(at[axis]), 0, n - 2)  # the cell, on the differences' own grid
-        at = np.vstack([p[inside] for p in lead] + [at])
-        out[inside, axis] = ndimage.map_coordinates(steps[axis], at, order=1, mode="nearest")
+        field = steps[axis]
+        shape = field.shape[-3:]
+        flat = field.reshape(-1)
+        base = (
+            np.zeros(idx.shape[1], dtype=np.int64) if part is None else np.asarray(part, np.int64) * int(np.prod(shape))
+        )
+        stride = np.array([shape[1] * shape[2], shape[2], 1])
+        cell = np.clip(np.floor(idx[axis]), 0, shape[axis] - 1).astype(np.int64)  # on the differences' own grid
+        base = base + cell * stride[axis]
+        corners = [(base, np.ones(idx.shape[1]))]
+        for other in (a for a in range(3) if a != axis):
+            x = np.clip(idx[other], 0, shape[other] - 1)
+            lo = np.minimum(np.floor(x), max(shape[other] - 2, 0)).astype(np.int64)
+            f = x - lo
+            hi = np.minimum(lo + 1, shape[other] - 1)
+            corners = [(i + j * stride[other], w * g) for i, w in corners for j, g in ((lo, 1 - f), (hi, f))]
+        inside = (idx[axis] >= 0) & (idx[axis] <= shape[axis])
+        out[:, axis] = np.where(inside, sum(w * flat[i] for i, w in corners), 0.0)
     return out
 
 
@@ -338,6 +350,41 @@ def map_grid(vertices: np.ndarray, margin_mm: float = MARGIN_MM) -> tuple[tuple[
     affine = np.diag([SPACING_MM, SPACING_MM, SPACING_MM, 1.0])
     affine[:3, 3] = lo
     return (int(size[0]), int(size[1]), int(size[2])), affine
+
+
+@dataclass(frozen=True)
+class PointMotion:
+    """Points and their first-order motion from :meth:`PosedPoints.linearised`: a point's change to row ``k``
+    is ``rates[bone, k] @ basis[:, point]`` (its bone's turn, its joint's move and the shape's change, each
+    times what a unit of it does to the point), so a Jacobian's projections need no ``[K, S, 3]`` array."""
+
+    points: np.ndarray  # [S, 3] row 0's points
+    rates: np.ndarray  # [20, K, R] per bone and row: turn (3), joint move (3), shape change (n)
+    basis: np.ndarray  # [R, S, 3] per point, its motion per unit of each rate
+    bone: np.ndarray  # [S] each point's bone
+    runs: list[tuple[int, slice]]  # each bone's points (they are sorted by bone)
+
+    def along(self, direction: np.ndarray) -> np.ndarray:
+        """``[K, S]``: each point's change along its ``direction [S, 3]`` (e.g. a distance field's gradient)."""
+        projected = np.einsum("rsc,sc->rs", self.basis, direction)
+        out = np.empty((self.rates.shape[1], len(self.bone)))
+        for b, run in self.runs:
+            out[:, run] = self.rates[b] @ projected[:, run]
+        return out
+
+    def at(self, index: np.ndarray | None = None) -> np.ndarray:
+        """``[K, len(index), 3]``: the change of the points ``index`` (default: all; fastest sorted by bone)."""
+        index = np.arange(len(self.bone)) if index is None else np.asarray(index)
+        order = np.argsort(self.bone[index], kind="stable")  # one product per bone, on contiguous runs
+        bone, basis = self.bone[index[order]], self.basis[:, index[order]]
+        cuts = [0, *(np.flatnonzero(np.diff(bone)) + 1), len(bone)] if len(bone) else []
+        r, k = len(basis), self.rates.shape[1]
+        out = np.empty((k, len(bone), 3))
+        for lo, hi in itertools.pairwise(cuts):
+            out[:, lo:hi] = (self.rates[bone[lo]] @ basis[:, lo:hi].reshape(r, -1)).reshape(k, -1, 3)
+        if np.any(np.diff(order) < 0):
+            out[:, order] = out.copy()
+        return out
 
 
 class PosedPoints:
@@ -392,39 +439,63 @@ class PosedPoints:
                 self.subtree[p, c] = True
                 p = self.parent_bone[p]
 
-    def moved(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-        """``[B, 20]``: which bones' points of each row can differ from row 0's. A row that changes only some
-        bones' local rotations (as a finite-difference Jacobian's rows do) moves their subtrees alone."""
-        rotated = np.any(theta != theta[:1], axis=2)  # [B, 20]
-        everything = rotated[:, 0] | np.any(beta != beta[:1], axis=1) | np.any(trans != trans[:1], axis=1)
-        moved = (rotated.astype(np.int32) @ self.subtree.astype(np.int32)) > 0
-        moved[everything] = True
-        moved[0] = True
-        return moved
-
-    def __call__(
-        self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray, moved: np.ndarray | None = None
-    ) -> np.ndarray:
-        """``[B, S, 3]`` (vertices :attr:`index`, sorted by bone) for ``theta [B, 20, 3]``, ``beta [B, n]``,
-        ``trans [B, 3]``. With ``moved`` (:meth:`moved`), the points of bones a row does not move are row 0's
-        (the same numbers, not computed again)."""
-        k = len(theta)
+    def _world_rotations(self, theta: np.ndarray) -> np.ndarray:
+        """``[B, 20, 3, 3]``: each bone's rotation in the layer frame (its own and its ancestors')."""
         local = axis_angle_to_matrix(np.asarray(theta, dtype=np.float64))
         world = np.empty_like(local)
         for b, p in enumerate(self.parent_bone):  # bones are in tree order
             world[:, b] = local[:, b] if p < 0 else world[:, p] @ local[:, b]
+        return world
+
+    def __call__(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        """``[B, S, 3]`` (vertices :attr:`index`, sorted by bone) for ``theta [B, 20, 3]``, ``beta [B, n]``,
+        ``trans [B, 3]``."""
+        k = len(theta)
+        world = self._world_rotations(theta)
         posed_joints = self.layer(theta, beta, trans, with_vertices=False).joints  # [B, 25, 3]
         rest = (self.rest + beta @ self.rest_shape).reshape(k, -1, 3)
         joint_rest = (self.joint_rest + beta @ self.joint_shape).reshape(k, -1, 3)
         out = np.empty_like(rest)
         for b, run in self.runs:
             j = self.bone_joint[b]
-            rows = slice(None) if moved is None else np.flatnonzero(moved[:, b])
-            out[rows, run] = (rest[rows, run] - joint_rest[rows, j, None]) @ np.swapaxes(world[rows, b], 1, 2)
-            out[rows, run] += posed_joints[rows, j, None]
-            if moved is not None:
-                out[~moved[:, b], run] = out[0, run]
+            out[:, run] = (rest[:, run] - joint_rest[:, j, None]) @ np.swapaxes(world[:, b], 1, 2)
+            out[:, run] += posed_joints[:, j, None]
         return out
+
+    def linearised(self, theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> PointMotion:
+        """The points of row 0 and their change to each other row, to first order (rows 1.. are row 0 moved
+        by a tiny step, as a Jacobian's rows are), without posing every row.
+
+        A point moves with its joint, turns with its bone (a small change ``d`` of a bone's axis-angle turns
+        it and its subtree by ``R_parent J_l(theta) d`` about its joint: :func:`axis_angle_left_jacobian`)
+        and stretches with the shape; the joints' own change comes from one joints-only pass of the layer.
+        """
+        n = len(self.rest_shape)
+        theta0 = np.asarray(theta[0], dtype=np.float64)
+        world = self._world_rotations(theta0[None])[0]  # [20, 3, 3]
+        parent = np.where((self.parent_bone >= 0)[:, None, None], world[np.maximum(self.parent_bone, 0)], np.eye(3))
+        turn = np.einsum("bij,bjk->bik", parent, axis_angle_left_jacobian(theta0))
+        spin = np.einsum("bij,kbj->kbi", turn, theta[1:] - theta0)  # [K, 20, 3] each bone's own turn
+        spin = np.einsum("kbi,bc->kci", spin, self.subtree.astype(np.float64))  # with its ancestors'
+        joints = self.layer(theta, beta, trans, with_vertices=False).joints  # [B, 25, 3]
+        moves = (joints[1:] - joints[0])[:, self.bone_joint]  # [K, 20, 3] each bone's joint
+        dbeta = np.broadcast_to((beta[1:] - beta[0])[:, None], (len(spin), N_BONES, n))
+        joint = self.bone_joint[self.bone]  # [S]
+        arm = (self.rest + beta[0] @ self.rest_shape).reshape(-1, 3)
+        arm = arm - (self.joint_rest + beta[0] @ self.joint_shape).reshape(-1, 3)[joint]
+        for b, run in self.runs:
+            arm[run] = arm[run] @ world[b].T  # the point from its joint, posed
+        shape_arm = self.rest_shape.reshape(n, -1, 3) - self.joint_shape.reshape(n, -1, 3)[:, joint]
+        # Per point, its motion per unit of (spin, joint move, shape): rows e_i x arm, e_i, the turned shape arm.
+        basis = np.zeros((6 + n, len(arm), 3))
+        basis[0, :, 1], basis[0, :, 2] = -arm[:, 2], arm[:, 1]
+        basis[1, :, 0], basis[1, :, 2] = arm[:, 2], -arm[:, 0]
+        basis[2, :, 0], basis[2, :, 1] = -arm[:, 1], arm[:, 0]
+        basis[3:6] = np.eye(3)[:, None, :]
+        for b, run in self.runs:
+            basis[6:, run] = shape_arm[:, run] @ world[b].T
+        rates = np.ascontiguousarray(np.concatenate([spin, moves, dbeta], axis=2).transpose(1, 0, 2))  # [20, K, 6 + n]
+        return PointMotion(arm + joints[0, joint], rates, basis, self.bone, self.runs)
 
 
 @dataclass(frozen=True)
@@ -504,6 +575,8 @@ class BoneFit:
         w_surface = np.sqrt(DATA_WEIGHT / len(self.points.index))
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
         steps = cell_steps(sdf)
+        order = np.argsort(self.points.bone[corr], kind="stable")  # the Jacobian's products then run per bone
+        points, corr = points[order], corr[order]
 
         def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
             v = self.points(theta, beta, trans) * sign
@@ -511,12 +584,10 @@ class BoneFit:
             return np.concatenate([w_surface * bones.sample(sdf, v, parts), w_cover * cover], axis=1)
 
         def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            # The rows each move one parameter: most move one finger's points, the rest are row 0's.
-            v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans)) * sign
-            dv = v[1:] - v[0]  # exact point differences, 0 for points a row does not move
-            g = bones.sample_gradient(steps, v[0], parts)  # [S, 3]
-            surface = np.einsum("psc,sc->ps", dv, g)
-            return np.concatenate([w_surface * surface, w_cover * dv[:, corr].reshape(len(dv), -1)], axis=1)
+            motion = self.points.linearised(theta, beta, trans)
+            g = bones.sample_gradient(steps, motion.points * sign, parts)  # [S, 3] world
+            cover = (motion.at(corr) * sign).reshape(len(theta) - 1, -1)
+            return np.concatenate([w_surface * motion.along(g * sign), w_cover * cover], axis=1)
 
         return residual, derivative
 

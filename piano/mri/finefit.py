@@ -165,6 +165,8 @@ class FineFit:
         w_surface = np.sqrt(DATA_WEIGHT / len(parts))
         w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
         groups = [(e, _as_slice(np.flatnonzero(parts == k))) for k, e in enumerate(evidence)]
+        order = np.argsort(self.points.bone[corr], kind="stable")  # the Jacobian's products then run per bone
+        points, corr = points[order], corr[order]
 
         def surface(v: np.ndarray) -> np.ndarray:
             out = np.zeros(v.shape[:-1])
@@ -178,14 +180,13 @@ class FineFit:
             return np.concatenate([w_surface * surface(v), w_cover * cover], axis=1)
 
         def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(theta, beta, trans, self.points.moved(theta, beta, trans))
-            v *= sign
-            dv = v[1:] - v[0]  # exact point differences, 0 for points a row does not move
+            motion = self.points.linearised(theta, beta, trans)
+            v0 = motion.points * sign
             g = np.zeros((len(parts), 3))
             for e, index in groups:
-                g[index] = e.gradient(v[0, index])
-            s = np.einsum("psc,sc->ps", dv, g)
-            return np.concatenate([w_surface * s, w_cover * np.take(dv, corr, axis=1).reshape(len(dv), -1)], axis=1)
+                g[index] = e.gradient(v0[index])
+            cover = (motion.at(corr) * sign).reshape(len(theta) - 1, -1)
+            return np.concatenate([w_surface * motion.along(g * sign), w_cover * cover], axis=1)
 
         return residual, derivative
 

@@ -273,8 +273,7 @@ class CentroidFit:
             return ((self.points(th, beta, trans) - target) * sw).reshape(len(th), -1)
 
         def derivative(th: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(th, beta, trans, self.points.moved(th, beta, trans))
-            return ((v[1:] - v[0]) * sw).reshape(len(v) - 1, -1)
+            return (self.points.linearised(th, beta, trans).at() * sw).reshape(len(th) - 1, -1)
 
         # Fingers straight, half and well curled: a curled hand is out of a straight start's reach, and
         # the shape is held until the pose is found (else a shrunken hand can stand in for a curled one).

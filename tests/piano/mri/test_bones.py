@@ -12,7 +12,7 @@ from piano.fitting import Fitter
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import N_BONES
-from piano.mri.bones import N_PARTS, SPACING_MM, BoneFit, BoneMap, PosedPoints, map_grid
+from piano.mri.bones import N_PARTS, SPACING_MM, BoneFit, BoneMap, PosedPoints, cell_steps, map_grid
 
 
 @pytest.fixture(scope="module")
@@ -32,22 +32,51 @@ def test_posed_points_are_the_layer_vertices(model, bone_fit) -> None:
     np.testing.assert_allclose(points(theta, beta, trans), want, atol=1e-9)
 
 
-def test_posed_points_of_jacobian_rows_reuse_row_zero(model, bone_fit) -> None:
-    """Rows that move one finger angle recompute that finger's points only, and give the same numbers."""
+def test_linearised_points_move_as_the_layer_vertices(model, bone_fit) -> None:
+    """The points' first-order motion (the fits' Jacobian) matches differences of the whole layer's vertices
+    for rows that turn one finger bone, the root, change the shape or move the hand."""
     rng = np.random.default_rng(2)
-    theta = np.repeat(rng.normal(0, 0.4, (1, 20, 3)), 5, axis=0)
-    beta = np.repeat(rng.normal(0, 300, (1, 10)), 5, axis=0)
-    trans = np.repeat(rng.normal(0, 50, (1, 3)), 5, axis=0)
-    theta[1, 7, 0] += 1e-6  # dis2: itself only
-    theta[2, 4, 2] += 1e-6  # met2: the index finger
-    beta[3, 2] += 1e-3  # shape: everything
-    trans[4, 1] += 1e-6
+    step = 1e-6
+    theta = np.repeat(rng.normal(0, 0.4, (1, 20, 3)), 6, axis=0)
+    beta = np.repeat(rng.normal(0, 300, (1, 10)), 6, axis=0)
+    trans = np.repeat(rng.normal(0, 50, (1, 3)), 6, axis=0)
+    theta[1, 7, 0] += step  # dis2: itself only
+    theta[2, 4] += step * np.array([0.3, -0.5, 0.8])  # met2: the index finger
+    theta[3, 0, 1] += step  # the root: everything
+    beta[4, 2] += 1e-3  # shape
+    trans[5, 1] += step
     points = bone_fit.points
-    moved = points.moved(theta, beta, trans)
-    assert moved[0].all() and moved[3].all() and moved[4].all()
-    assert np.flatnonzero(moved[1]).tolist() == [7]
-    assert np.flatnonzero(moved[2]).tolist() == [4, 5, 6, 7]
-    np.testing.assert_array_equal(points(theta, beta, trans, moved), points(theta, beta, trans))
+    motion = points.linearised(theta, beta, trans)
+    vertices = bone_fit.fitter.layer(theta, beta, trans).vertices[:, points.index]
+    want = vertices[1:] - vertices[0]
+    np.testing.assert_allclose(motion.points, vertices[0], atol=1e-9)
+    scale = np.abs(want).max(axis=(1, 2), keepdims=True)
+    assert np.all(np.abs(motion.at() - want) <= 1e-4 * scale + 1e-12)
+    assert np.abs(want[0, points.bone != 7]).max() == 0 and np.abs(motion.at()[0, points.bone != 7]).max() == 0
+    index = rng.integers(0, len(points.index), 300)  # any subset, in any order
+    np.testing.assert_allclose(motion.at(index), motion.at()[:, index], atol=1e-15)
+    direction = rng.normal(size=(len(points.index), 3))
+    np.testing.assert_allclose(motion.along(direction), np.einsum("ksc,sc->ks", motion.at(), direction), atol=1e-12)
+
+
+def test_trilinear_gradient_is_the_sampled_fields_slope() -> None:
+    """The distance field's gradient (the fits' Jacobian) is the slope of the field's own trilinear samples,
+    per part of a stacked field, and 0 beyond the grid along an axis."""
+    rng = np.random.default_rng(3)
+    shape = (3, 12, 14, 10)
+    field = rng.normal(size=shape)
+    bones = BoneMap(np.zeros(shape[1:], np.float32), np.diag([SPACING_MM] * 3 + [1.0]), np.ones(shape[1:], bool))
+    world = rng.uniform(0.2, 1.0, (400, 3)) * (np.array(shape[1:]) - 1.2) * SPACING_MM  # off the voxel planes
+    part = rng.integers(0, 3, 400)
+    grad = bones.sample_gradient(cell_steps(field), world, part)
+    h = 1e-5
+    for axis in range(3):
+        dx = np.eye(3)[axis] * h
+        slope = (bones.sample(field, world + dx, part) - bones.sample(field, world - dx, part)) / (2 * h)
+        np.testing.assert_allclose(grad[:, axis], slope, atol=1e-6)
+    outside = np.array([[-3.0, 5.0, 5.0], [5.0, 5.0, SPACING_MM * 10 + 1.0]])
+    g = bones.sample_gradient(cell_steps(field), outside, np.zeros(2, int))
+    assert g[0, 0] == 0 and g[1, 2] == 0 and np.all(np.isfinite(g))
 
 
 def test_map_grid_covers_the_bones_with_a_margin() -> None:
