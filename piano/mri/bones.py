@@ -30,6 +30,7 @@ result (the world, or the world with x negated for a left hand, as in :mod:`pian
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -543,6 +544,7 @@ class BoneFit:
         sign = layer_sign(mirrored)
         mask = bones.mask
         fields = bones.fields()
+        steps = cell_steps(fields.sdf)
         parts = self.point_parts(bones)
         theta, beta, trans = (np.asarray(a, dtype=np.float64) for a in (theta, beta, trans))
         rng = np.random.default_rng(0)
@@ -555,7 +557,10 @@ class BoneFit:
             keep = np.flatnonzero(dist <= radius)
             if len(keep) > MAX_COVERAGE_POINTS:
                 keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
-            residual, derivative = self._data_term(bones, fields.sdf, edge[keep], nearest[keep], sign, parts)
+            residual, derivative = surface_and_coverage(
+                self.points, sign, DATA_WEIGHT, lambda v: bones.sample(fields.sdf, v, parts),
+                lambda v: bones.sample_gradient(steps, v, parts), edge[keep], nearest[keep],
+            )  # fmt: skip
             if joint_targets:
                 residual, derivative = self._held(residual, derivative, joint_targets)
             fit = self.fitter.fit_parameters(
@@ -564,32 +569,6 @@ class BoneFit:
             theta, beta, trans = fit.theta, fit.beta, fit.trans
         assert fit is not None
         return self._quality(bones, fields, fit, sign)
-
-    def _data_term(
-        self, bones: BoneMap, sdf: np.ndarray, points: np.ndarray, corr: np.ndarray, sign: np.ndarray,
-        parts: np.ndarray,
-    ) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
-        """The data term for :meth:`Fitter.fit_parameters` and its linearisation: signed distances ``sdf [P, X,
-        Y, Z]`` of the sampled vertices (:attr:`points`, each in its part's field) and offsets of the mask
-        boundary ``points`` (world) from their vertices ``corr``."""
-        w_surface = np.sqrt(DATA_WEIGHT / len(self.points.index))
-        w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
-        steps = cell_steps(sdf)
-        order = np.argsort(self.points.bone[corr], kind="stable")  # the Jacobian's products then run per bone
-        points, corr = points[order], corr[order]
-
-        def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(theta, beta, trans) * sign
-            cover = (v[:, corr] - points).reshape(len(v), -1)
-            return np.concatenate([w_surface * bones.sample(sdf, v, parts), w_cover * cover], axis=1)
-
-        def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            motion = self.points.linearised(theta, beta, trans)
-            g = bones.sample_gradient(steps, motion.points * sign, parts)  # [S, 3] world
-            cover = (motion.at(corr) * sign).reshape(len(theta) - 1, -1)
-            return np.concatenate([w_surface * motion.along(g * sign), w_cover * cover], axis=1)
-
-        return residual, derivative
 
     def _held(self, residual: ParamResidual, derivative: ParamDerivative, targets: dict[int, np.ndarray]
               ) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
@@ -741,6 +720,35 @@ class BoneFit:
         points = self.bone_points[bone]
         world = points(theta, np.broadcast_to(beta, (k, len(beta))), np.broadcast_to(trans, (k, 3))) * sign
         return np.mean(bones.sample(field, world) ** 2, axis=1)
+
+
+def surface_and_coverage(
+    points: PosedPoints, sign: np.ndarray, weight: float, distance: Callable[[np.ndarray], np.ndarray],
+    gradient: Callable[[np.ndarray], np.ndarray], targets: np.ndarray, corr: np.ndarray,
+) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
+    """The data terms of a fit to bone evidence, for :meth:`Fitter.fit_parameters`, and their linearisation:
+    the signed distance of the posed ``points`` (world: the layer frame times ``sign``; ``distance(world [B, S,
+    3]) -> [B, S]`` mm, ``gradient(world [S, 3]) -> [S, 3]`` per mm) and the offsets of the evidence's boundary
+    voxels ``targets [C, 3]`` (world mm) from their points ``corr [C]``; each term weighs like ``weight``
+    millimetre residuals. The Jacobian is the points' first-order motion (:meth:`PosedPoints.linearised`)
+    times the field's own gradient."""
+    w_surface = np.sqrt(weight / len(points.index))
+    w_cover = np.sqrt(weight / max(3 * len(targets), 1))
+    order = np.argsort(points.bone[corr], kind="stable")  # the Jacobian's products then run per bone
+    targets, corr = targets[order], corr[order]
+
+    def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        v = points(theta, beta, trans) * sign
+        cover = (v[:, corr] - targets).reshape(len(v), -1)
+        return np.concatenate([w_surface * distance(v), w_cover * cover], axis=1)
+
+    def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
+        motion = points.linearised(theta, beta, trans)
+        g = gradient(motion.points * sign)  # [S, 3] world
+        cover = (motion.at(corr) * sign).reshape(len(theta) - 1, -1)
+        return np.concatenate([w_surface * motion.along(g * sign), w_cover * cover], axis=1)
+
+    return residual, derivative
 
 
 def correspondences(

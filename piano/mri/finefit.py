@@ -24,14 +24,23 @@ of the result (the world, or the world with x negated for a left hand), as the b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from piano.fitting import FitResult, ParamDerivative, ParamResidual
+from piano.fitting import FitResult
 from piano.model import N_BONES
-from piano.mri.bones import BoneFit, PosedPoints, cell_steps, correspondences, layer_sign, trilinear_gradient
+from piano.mri.bones import (
+    BoneFit,
+    PosedPoints,
+    cell_steps,
+    correspondences,
+    layer_sign,
+    surface_and_coverage,
+    trilinear_gradient,
+)
 from piano.mri.labels import FineBoneMap
 from piano.parallel import thread_map
 
@@ -131,6 +140,7 @@ class FineFit:
         for _ in range(PASSES):
             vertices = self.bone_fit.layer(theta[None], beta[None], trans[None]).vertices[0] * sign
             evidence = self._evidence(maps, fovs, vertices)
+            groups = [(e, _as_slice(np.flatnonzero(parts == k))) for k, e in enumerate(evidence)]
             if before is None:
                 before = self._surface(evidence, parts, self.points(theta[None], beta[None], trans[None])[0] * sign)
             for radius in COVERAGE_RADIUS_MM:
@@ -139,7 +149,10 @@ class FineFit:
                 keep = np.flatnonzero(dist <= radius)
                 if len(keep) > MAX_COVERAGE_POINTS:
                     keep = rng.choice(keep, MAX_COVERAGE_POINTS, replace=False)
-                residual, derivative = self._data_term(evidence, parts, edge[keep], nearest[keep], sign)
+                residual, derivative = surface_and_coverage(
+                    self.points, sign, DATA_WEIGHT, partial(_sample, groups), partial(_gradient, groups),
+                    edge[keep], nearest[keep],
+                )  # fmt: skip
                 fit = self.bone_fit.fitter.fit_parameters(
                     residual, theta=theta, beta=beta, trans=trans, max_iter=LM_ITERATIONS, derivative=derivative
                 )
@@ -159,36 +172,22 @@ class FineFit:
         values = np.concatenate(found)
         return float(values.mean()) if values.size else float("inf")
 
-    def _data_term(self, evidence: list[PartEvidence], parts: np.ndarray, points: np.ndarray, corr: np.ndarray,
-                   sign: np.ndarray) -> tuple[ParamResidual, ParamDerivative]:  # fmt: skip
-        """The data term and its linearisation (as :meth:`BoneFit._data_term`, each part on its own grid)."""
-        w_surface = np.sqrt(DATA_WEIGHT / len(parts))
-        w_cover = np.sqrt(DATA_WEIGHT / max(3 * len(points), 1))
-        groups = [(e, _as_slice(np.flatnonzero(parts == k))) for k, e in enumerate(evidence)]
-        order = np.argsort(self.points.bone[corr], kind="stable")  # the Jacobian's products then run per bone
-        points, corr = points[order], corr[order]
 
-        def surface(v: np.ndarray) -> np.ndarray:
-            out = np.zeros(v.shape[:-1])
-            for e, index in groups:
-                out[:, index] = e.sample(v[:, index])
-            return out
+def _sample(groups: list[tuple[PartEvidence, slice | np.ndarray]], world: np.ndarray) -> np.ndarray:
+    """Each point's signed distance ``[B, S]`` from its part's evidence (``groups``: each part's evidence and
+    its points) at ``world [B, S, 3]``."""
+    out = np.zeros(world.shape[:-1])
+    for e, index in groups:
+        out[:, index] = e.sample(world[:, index])
+    return out
 
-        def residual(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            v = self.points(theta, beta, trans) * sign
-            cover = (v[:, corr] - points).reshape(len(v), -1)
-            return np.concatenate([w_surface * surface(v), w_cover * cover], axis=1)
 
-        def derivative(theta: np.ndarray, beta: np.ndarray, trans: np.ndarray) -> np.ndarray:
-            motion = self.points.linearised(theta, beta, trans)
-            v0 = motion.points * sign
-            g = np.zeros((len(parts), 3))
-            for e, index in groups:
-                g[index] = e.gradient(v0[index])
-            cover = (motion.at(corr) * sign).reshape(len(theta) - 1, -1)
-            return np.concatenate([w_surface * motion.along(g * sign), w_cover * cover], axis=1)
-
-        return residual, derivative
+def _gradient(groups: list[tuple[PartEvidence, slice | np.ndarray]], world: np.ndarray) -> np.ndarray:
+    """The gradient ``[S, 3]`` of :func:`_sample` at ``world [S, 3]``."""
+    out = np.zeros(world.shape)
+    for e, index in groups:
+        out[index] = e.gradient(world[index])
+    return out
 
 
 def _as_slice(index: np.ndarray) -> slice | np.ndarray:

@@ -12,7 +12,17 @@ from piano.fitting import Fitter
 from piano.io.labels import rasterize_bones
 from piano.io.volume import Volume
 from piano.model import N_BONES
-from piano.mri.bones import N_PARTS, SPACING_MM, BoneFit, BoneMap, PosedPoints, cell_steps, map_grid
+from piano.mri.bones import (
+    DATA_WEIGHT,
+    N_PARTS,
+    SPACING_MM,
+    BoneFit,
+    BoneMap,
+    PosedPoints,
+    cell_steps,
+    map_grid,
+    surface_and_coverage,
+)
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +134,7 @@ def test_signed_distance_and_field_of_view() -> None:
 
 
 def test_data_term_linearisation_matches_finite_differences(model, demo_poses, bone_fit) -> None:
-    """The fit's Jacobian (exact point differences times the distance field's gradient) is the data term's
+    """The fit's Jacobian (the points' first-order motion times the distance field's gradient) is the data term's
     own, wherever the field is smooth: here a linear one, whose central-difference gradient is exact."""
     theta, beta, trans = demo_poses[3].copy(), np.linspace(-200, 100, 10), np.array([3.0, -4.0, 10.0])
     verts = bone_fit.fitter.layer(theta[None], beta[None], trans[None]).vertices[0]
@@ -137,7 +147,10 @@ def test_data_term_linearisation_matches_finite_differences(model, demo_poses, b
     edge = verts[rng.choice(len(verts), 50, replace=False)] + rng.normal(0, 1.0, (50, 3))
     corr = rng.choice(len(bone_fit.points.index), 50, replace=False)
     parts = np.zeros(len(bone_fit.points.index), int)
-    residual, derivative = bone_fit._data_term(bones, sdf[None], edge, corr, np.ones(3), parts)
+    residual, derivative = surface_and_coverage(
+        bone_fit.points, np.ones(3), DATA_WEIGHT, lambda v: bones.sample(sdf[None], v, parts),
+        lambda v: bones.sample_gradient(cell_steps(sdf[None]), v, parts), edge, corr,
+    )  # fmt: skip
 
     frames = bone_fit.fitter.frames
     x = np.concatenate([theta[0], theta_to_angles(frames, theta).ravel(), beta / 300.0, trans])
