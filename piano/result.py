@@ -58,8 +58,10 @@ class Diagnostics(TypedDict, total=False):
 
     MRI (``world_ras_mm``): ``refinement`` ("bones": fitted to the bone map, "joints": the encoder's
     estimate), ``side_source`` (encoder / bone_fit / centroids / request), ``bone_surface_mm`` (mean distance
-    of the fitted bones from the bone map's boundaries), ``bone_coverage``, ``bone_fit_restarted`` (the first bone
-    fit was poor and the fit was made again from other starts), ``finger_surface_mm`` (per finger,
+    of the fitted bones from the bone map's boundaries), ``bone_coverage``, ``bone_pose_nll`` (how unlikely
+    the fitted pose is among hands: the pose prior's negative log-density, up to a constant),
+    ``bone_fit_restarted`` (the first bone fit was poor and the fit was made again from other starts),
+    ``finger_surface_mm`` (per finger,
     ``None`` where not seen), ``fingers_uncertain`` (finger names not to rely on), ``p_right`` (the encoder's
     side probability), ``crop_affine [4, 4]`` (encoder crop voxel -> world), ``foreground_ml``,
     ``hand_bone_ml``, ``centroid_mm`` (the weighted RMS distance of the fitted bones' centroids from the
@@ -85,6 +87,7 @@ class Diagnostics(TypedDict, total=False):
     side_source: str
     bone_surface_mm: float
     bone_coverage: float
+    bone_pose_nll: float
     bone_fit_restarted: bool
     finger_surface_mm: dict[str, float | None]
     fingers_uncertain: list[str]

@@ -249,7 +249,8 @@ def calibrate_bones(encoder_path: Path, bonenet_path: Path, n: int, cache: Path 
     # Every fit trusted, and none checked against the other side (with every fit trusted, the check would
     # take the other side whenever it fits closer): the first side's fit is what the limit is chosen on.
     trust = dataclasses.replace(mri.MriTrust.from_manifests(encoder_path, bonenet_path),
-                                bone_surface_max_mm=float("inf"), side_check_surface_mm=float("inf"))  # fmt: skip
+                                bone_surface_max_mm=float("inf"), side_check_surface_mm=float("inf"),
+                                side_check_pose_nll=float("inf"))  # fmt: skip
     rows = []
     seeds = [(TUNING_SEEDS[False] + i, False) for i in range(n)]
     seeds += [(TUNING_SEEDS[True] + i, True) for i in range(n // 2)]
@@ -567,7 +568,7 @@ def write_report(
             f"{ho['refined_by_bones']} of {ho['found']} held-out and {sh['refined_by_bones']} of "
             f"{sh['found']} shifted results (the others kept the encoder's estimate); the side was checked against"
             f" the other side's bone fit for {ho.get('side_checked', 0)} held-out and {sh.get('side_checked', 0)}"
-            f" shifted scans (`piano.mri.pipeline.SIDE_CHECK_SURFACE_MM`) and taken from it for"
+            f" shifted scans (`piano.mri.pipeline.SIDE_CHECK_SURFACE_MM`, `SIDE_CHECK_POSE_NLL`) and taken from it for"
             f" {ho.get('side_from_bone_fit', 0)} and {sh.get('side_from_bone_fit', 0)}."
             if bonenet_manifest
             else " No bone net: the encoder's estimate, fitted to its regressed joints."

@@ -504,12 +504,14 @@ class BoneFitResult:
     """A :class:`FitResult` in the layer frame plus how well the bones sit on the mask: ``surface_mm`` (mean
     absolute signed distance of the visible vertices), ``finger_surface_mm [5]`` (the same per finger, thumb
     to little, each with its metacarpal; NaN for a finger outside the field of view) and ``coverage`` (share
-    of the mask's boundary voxels near the hand within 2 voxels of a vertex)."""
+    of the mask's boundary voxels near the hand within 2 voxels of a vertex), and ``pose_nll``: how unlikely the
+    fitted pose is among hands (:meth:`BoneFit.pose_nll`)."""
 
     fit: FitResult
     surface_mm: float
     coverage: float
     finger_surface_mm: np.ndarray
+    pose_nll: float
 
 
 class BoneFit:
@@ -527,6 +529,14 @@ class BoneFit:
         ]
         self.bone_part = part_of_bone(model)
         self.vertex_finger = self.bone_part[vertex_bone]
+
+    def pose_nll(self, theta: np.ndarray) -> float:
+        """The negative log-density (up to a constant) of the pose ``theta [20, 3]`` under the pose prior of the
+        synthetic hands (:class:`piano.anatomy.PosePrior`; the global rotation does not count). A hand of one side
+        fitted to the other side's bones can lay them on the mask only with fingers bent as hands seldom bend, so
+        this tells the sides apart where the bone surface distance alone cannot (``piano.mri.pipeline``)."""
+        angles = theta_to_angles(self.fitter.frames, np.asarray(theta, np.float64))
+        return float(0.5 * np.sum(self.fitter.pose_prior.residual(angles) ** 2))
 
     def point_parts(self, bones: BoneMap) -> np.ndarray:
         """The part (index into :class:`MaskFields`) of each of :attr:`points`: its part with the map's
@@ -604,7 +614,7 @@ class BoneFit:
         near = dist <= COVERAGE_RADIUS_MM[0]
         if near.any():
             coverage = float(np.mean(dist[near] <= 2 * SPACING_MM))
-        return BoneFitResult(fit, surface, coverage, by_finger)
+        return BoneFitResult(fit, surface, coverage, by_finger, self.pose_nll(fit.theta))
 
     def search_fingers(
         self, bones: BoneMap, mask: np.ndarray, fields: MaskFields, theta: np.ndarray, beta: np.ndarray,

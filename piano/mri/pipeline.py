@@ -19,9 +19,9 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    ``HandResult.mirror = diag(-1, 1, 1, 1)``).
 5. With a bone net, :func:`bone_map` and :class:`piano.mri.bones.BoneFit` — the image resampled to a 2 mm grid
    around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched). With
-   ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) is tried again as the other side's hand (from the
-   encoder's other view), which wins if its fit is better, trusted or not: ``extras["side_source"]`` says
-   ``"bone_fit"`` then.
+   ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) or an unlikely pose (:data:`SIDE_CHECK_POSE_NLL`)
+   is tried again as the other side's hand (from the encoder's other view), which wins if its fit is better
+   (bone surface and pose together), trusted or not: ``extras["side_source"]`` says ``"bone_fit"`` then.
 6. With a fine bone net, :mod:`piano.mri.labels` and :mod:`piano.mri.finefit` — the scan resampled to 1 mm over
    each part of the fitted hand, PIANO refitted to the fine net's bone voxels, and those voxels in the input's own
    grid named by the nearest refitted bone (``artifacts["labels"]``).
@@ -416,8 +416,9 @@ def predict(
         encoder: the MRI encoder (``{"volume": [B,1,G,G,G]} -> rot6d, beta, trans, logits``).
         model: the PIANO model (for the layer).
         side: ``"auto"`` (the encoder decides; with a ``bonenet``, a fit farther than
-            :data:`SIDE_CHECK_SURFACE_MM` from the bone mask is checked against the other side's), ``"left"`` or
-            ``"right"`` (kept as given).
+            :data:`SIDE_CHECK_SURFACE_MM` from the bone mask or with a pose less likely than
+            :data:`SIDE_CHECK_POSE_NLL` is checked against the other side's), ``"left"`` or ``"right"`` (kept as
+            given).
         layer: a prebuilt :class:`NumpyPiano` (saves ~10 ms per call).
         recenter: crop a second time around the first estimate's hand centre and predict again
             (the encoder was trained on crops centred on the tissue centroid ± jitter; the second crop puts
@@ -439,8 +440,8 @@ def predict(
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
-        ``"request"``) and, with a bone net, ``bone_surface_mm`` and ``bone_coverage`` of the kept side's fit,
-        its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`),
+        ``"request"``) and, with a bone net, ``bone_surface_mm``, ``bone_coverage`` and ``bone_pose_nll`` of the
+        kept side's fit, its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`),
         ``bone_fit_restarted`` (the first fit was poor, above :attr:`MriTrust.restart_surface_mm`, and was fitted
         again from other starts); ``joint_sigma_mm [25, 3]`` each joint's standard deviation per world axis
         (:data:`JOINT_SIGMA_MM`); ``labels_source`` (``"evidence"`` or ``"piano_fit"``) and, from evidence,
@@ -476,16 +477,18 @@ def predict(
         bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer, trust, finger_pose)
         kept_bones: BoneMap | None = bones
-        if est.surface_mm > trust.side_check_surface_mm and other is not None:
+        if _side_in_doubt(est, trust) and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
-            # one, but its bones fit badly): the other side's estimate, refined the same way, wins if its fit
-            # is better, even where neither is trusted (the side is then still the better fit's, and the
-            # result that side's estimate). Both cover the same tissue, so the bone map is usually reused.
+            # one, but its bones fit badly or only bent as hands seldom bend): the other side's estimate, refined
+            # the same way, wins if its fit is better, even where neither is trusted (the side is then still the
+            # better fit's, and the result that side's estimate). Both cover the same tissue, so the bone map is
+            # usually reused.
             alt = _estimate(other, not mirrored, *args)
             if not bones.covers(alt.world_vertices, MARGIN_MM / 2):
                 bones = bone_map(bonenet, volume, alt.world_vertices, model)
             alt = _bone_refined(alt, bones, bone_fit, layer, trust, finger_pose)
-            if alt.surface_mm < est.surface_mm and hand_confidence(alt.pred, trust) >= trust.min_confidence:
+            better = _side_score(alt, trust) < _side_score(est, trust)
+            if better and hand_confidence(alt.pred, trust) >= trust.min_confidence:
                 est, side_source, kept_bones = alt, "bone_fit", bones
     else:
         kept_bones = None
@@ -540,6 +543,10 @@ class _Estimate:
         return float(self.bone_quality.get("bone_surface_mm", np.inf))
 
     @property
+    def pose_nll(self) -> float:
+        return float(self.bone_quality.get("bone_pose_nll", 0.0))
+
+    @property
     def sign(self) -> np.ndarray:
         """Layer frame -> world, per axis."""
         return layer_sign(self.mirrored)
@@ -570,6 +577,17 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
 
 
+def _side_in_doubt(est: _Estimate, trust: MriTrust) -> bool:
+    """Whether ``est``'s bone fit is poor or implausible enough to be checked against the other side's."""
+    return est.surface_mm > trust.side_check_surface_mm or est.pose_nll > trust.side_check_pose_nll
+
+
+def _side_score(est: _Estimate, trust: MriTrust) -> float:
+    """How well ``est``'s bone fit explains the bones, lower is better: its bone surface (mm) plus its pose's
+    implausibility (:attr:`MriTrust.side_pose_mm_per_nll` mm per unit of ``pose_nll``)."""
+    return est.surface_mm + trust.side_pose_mm_per_nll * est.pose_nll
+
+
 def finger_pose_start(est: _Estimate, bones: BoneMap, finger_pose: Infer, fitter: Fitter) -> FitResult:
     """The bone fit's start for ``est``: its palm, with each finger's joints where the finger pose net reads
     them on ``bones`` (:mod:`piano.mri.fingerpose`), PIANO fitted to those joints (layer frame)."""
@@ -592,7 +610,8 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
         fitted = bone_fit.fit_restarted(bones, fitted, est.theta, est.beta, est.trans, est.mirrored)
     trusted = fitted.surface_mm <= trust.bone_surface_max_mm
     quality: Diagnostics = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage,
-                            "bone_fit_restarted": restarted, **finger_quality(fitted, trusted, trust)}  # fmt: skip
+                            "bone_pose_nll": fitted.pose_nll, "bone_fit_restarted": restarted,
+                            **finger_quality(fitted, trusted, trust)}  # fmt: skip
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
     quality["joint_sigma_mm"] = trust.joint_sigma(bone_fit.model, fitted)
@@ -667,6 +686,16 @@ def finger_quality(fitted: BoneFitResult, trusted: bool, trust: MriTrust | None 
 # 239) but doubled the second fits (66 -> 124); on the evaluation sets it put none right and one wrong and
 # raised the p50 time per scan by 20-60% (docs/mri.md, In detail, the side check): not adopted.
 SIDE_CHECK_SURFACE_MM = 2.0
+# A bone fit whose pose is this unlikely (piano.mri.bones.BoneFit.pose_nll) is checked against the other side's
+# too, however close it sits to the mask, and of the two fits the one with the lower bone surface plus
+# SIDE_POSE_MM_PER_NLL times its pose_nll wins (a hand of the wrong side lays its bones on the mask only with
+# fingers bent as hands seldom bend). Chosen on 240 tuning scans (8000000-159, shifted 8500000-79, both sides
+# fitted on each; median pose_nll 112 for the true side's fit, 185 for the other's): 230 -> 236 of 240 sides right,
+# 67 -> 94 second fits; weights 0.015-0.03 mm and limits 100-140 give the same 236 (the four left: neither fit
+# trusted, the true side's 11-75 mm off). The three wrong sides the surface limit never checked were fits 1.74,
+# 1.95 and 1.97 mm from the mask with pose_nll 148-208.
+SIDE_CHECK_POSE_NLL = 140.0
+SIDE_POSE_MM_PER_NLL = 0.02
 
 
 # A finger a person rejects ("not this one") loses the bone voxels this close (mm) to its bones as fitted.
@@ -746,6 +775,8 @@ class MriTrust:
     bone_surface_max_mm: float = BONE_SURFACE_MAX_MM
     finger_surface_trust_mm: float = FINGER_SURFACE_TRUST_MM
     side_check_surface_mm: float = SIDE_CHECK_SURFACE_MM
+    side_check_pose_nll: float = SIDE_CHECK_POSE_NLL
+    side_pose_mm_per_nll: float = SIDE_POSE_MM_PER_NLL
     restart_surface_mm: float = float("inf")  # no restarts; RESTART_SURFACE_MM restarts poor fits
     joint_sigma_edges_mm: tuple[float, ...] = JOINT_SIGMA_EDGES_MM
     joint_sigma_mm: tuple[float, ...] = JOINT_SIGMA_MM
@@ -784,10 +815,13 @@ def _json_of(path: Path) -> dict:
 
 
 def side_was_checked(result: HandResult) -> bool:
-    """Whether :func:`predict` bone-fitted the other side too: the side came from that fit, or the encoder's
-    side was kept with a fit farther than :data:`SIDE_CHECK_SURFACE_MM` from the mask."""
-    source, surface = result.extras.get("side_source"), result.extras.get("bone_surface_mm", 0.0)
-    return source == "bone_fit" or (source == "encoder" and surface > SIDE_CHECK_SURFACE_MM)
+    """Whether :func:`predict` (with the default limits) bone-fitted the other side too: the side came from that
+    fit, or the encoder's side was kept with a fit farther than :data:`SIDE_CHECK_SURFACE_MM` from the mask or a
+    pose less likely than :data:`SIDE_CHECK_POSE_NLL`."""
+    extras = result.extras
+    source, surface = extras.get("side_source"), extras.get("bone_surface_mm", 0.0)
+    doubt = surface > SIDE_CHECK_SURFACE_MM or extras.get("bone_pose_nll", 0.0) > SIDE_CHECK_POSE_NLL
+    return source == "bone_fit" or (source == "encoder" and doubt)
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:

@@ -69,6 +69,20 @@ def test_linearised_points_move_as_the_layer_vertices(model, bone_fit) -> None:
     np.testing.assert_allclose(motion.along(direction), np.einsum("ksc,sc->ks", motion.at(), direction), atol=1e-12)
 
 
+def test_pose_nll_prefers_hands_bent_as_hands_bend(model, demo_poses, bone_fit) -> None:
+    """Fingers curled into the palm are a likely pose, the same fingers bent backwards (as a hand of the wrong
+    side must bend them to lie on a curled hand's bones) an unlikely one; the global rotation does not count."""
+    frames = bone_fit.fitter.frames
+    angles = np.zeros((19, 3))
+    angles[:, 0] = np.radians(40.0)
+    curled = angles_to_theta(frames, angles, np.zeros(3))
+    bent_back = angles_to_theta(frames, -angles, np.zeros(3))
+    turned = curled.copy()
+    turned[0] = [0.4, -1.2, 2.0]
+    assert bone_fit.pose_nll(curled) < bone_fit.pose_nll(bent_back)
+    assert bone_fit.pose_nll(turned) == pytest.approx(bone_fit.pose_nll(curled))
+
+
 def test_trilinear_gradient_is_the_sampled_fields_slope() -> None:
     """The distance field's gradient (the fits' Jacobian) is the slope of the field's own trilinear samples,
     per part of a stacked field, and 0 beyond the grid along an axis."""

@@ -339,6 +339,27 @@ def test_an_untrusted_bone_fit_is_retried_as_the_other_side(model, demo_poses, s
     assert untrusted.extras["refinement"] == "joints"
 
 
+def test_an_implausible_pose_has_its_side_checked(model, demo_poses, monkeypatch) -> None:
+    """A wrong-side fit is checked against the other side's when its pose is unlikely, however close its bones
+    sit to the mask (:data:`piano.mri.pipeline.SIDE_CHECK_POSE_NLL`), and the better side wins."""
+    theta = demo_poses[0].copy()
+    theta[0] = [0.3, 1.0, -0.5]
+    volume, _, verts, trans = _phantom(model, theta, np.linspace(100, -100, 10), "right")
+    grids, centres = _spy_on_grids(monkeypatch)
+    encoder = SideConfusedEncoder(volume, theta, np.linspace(100, -100, 10), trans, verts, "right")
+    encoder.centres = centres
+    bonenet = OracleBoneNet(model, verts, grids)
+    by_pose = mri.MriTrust(side_check_surface_mm=float("inf"), side_check_pose_nll=0.0)
+    never = mri.MriTrust(side_check_surface_mm=float("inf"), side_check_pose_nll=float("inf"))
+    (checked,) = mri.predict(volume, encoder, model, bonenet=bonenet, trust=by_pose)
+    assert checked.side == "right" and checked.extras["side_source"] == "bone_fit"
+    assert checked.extras["bone_pose_nll"] > 0.0
+    centres.clear()
+    encoder.calls = 0
+    (kept,) = mri.predict(volume, encoder, model, bonenet=bonenet, trust=never)
+    assert kept.side == "left" and kept.extras["side_source"] == "encoder"
+
+
 class OracleBoneNet:
     """Answers the true bone mask on whatever grid the pipeline resampled the scan to (recorded by a spy on
     :func:`piano.mri.bones.map_grid`), as logits."""
@@ -407,7 +428,7 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     # Limits are passed, never patched: a stricter trust limit keeps the encoder's estimate.
     centres.clear()
     encoder.calls = 0
-    strict = mri.MriTrust(bone_surface_max_mm=0.0, side_check_surface_mm=float("inf"))
+    strict = mri.MriTrust(bone_surface_max_mm=0.0, side_check_surface_mm=float("inf"), side_check_pose_nll=float("inf"))
     (kept,) = mri.predict(volume, encoder, model, bonenet=OracleBoneNet(model, verts, grids), trust=strict)
     assert kept.extras["refinement"] == "joints" and len(kept.extras["fingers_uncertain"]) == 5
     # A fit above the restart limit is fitted again from other starts; here it was right already and stays.
