@@ -13,8 +13,9 @@ Wall-clock p50/p90 over repeats after one warm-up; peak memory is the process's 
 (``ru_maxrss``: python, onnxruntime, the model and all buffers).
 
 A second scan of the same size (:data:`CHECKED_SEED`) is one whose first bone fit is poor, so its side is
-checked by a second bone fit (``piano.mri.pipeline.SIDE_CHECK_SURFACE_MM``; the encoder names the wrong side for it):
-the slow path (6 of the 40 scans of this size with seeds 7000001-40 take it, 36 of the 102 tuning scans).
+checked by a second bone fit (``piano.mri.pipeline.SIDE_CHECK_SURFACE_MM``, ``SIDE_CHECK_POSE_NLL``; the encoder
+names the wrong side for it): the slow path (8 of the 40 scans of this size with seeds 7000001-40 take it, 94 of the
+240 tuning scans).
 Its total is measured in the same interleaved loop.
 """
 
@@ -135,8 +136,8 @@ def main() -> None:
         f"Target p50 total < 2 s: {'met' if p50['total'] < 2 else 'not met'}."
         + (
             f" Without the bone refinement (same run, interleaved): total p50 {plain_p50:.3f} s. A scan whose side"
-            f" is checked by a second bone fit (seed {CHECKED_SEED}, same size; 6 of 40 scans of this size and 36"
-            f" of 102 tuning scans take this path): total p50 {statistics.median(c['total'] for c in checked):.3f} s,"
+            f" is checked by a second bone fit (seed {CHECKED_SEED}, same size; 8 of 40 scans of this size and 94"
+            f" of 240 tuning scans take this path): total p50 {statistics.median(c['total'] for c in checked):.3f} s,"
             f" p90 {float(np.percentile([c['total'] for c in checked], 90)):.3f} s."
             if bonenet is not None
             else ""
