@@ -162,6 +162,11 @@ class PosePrior:
         mean = self.curl(angles)[..., None, None] * self.fist
         return ((angles - mean) / self.scatter).reshape(*angles.shape[:-2], -1)
 
+    def nll(self, angles: np.ndarray) -> np.ndarray:
+        """The negative log-density ``[...]`` of anatomical angles ``[..., 19, 3]`` (radians) under the prior, up to
+        a constant: how unlikely the pose is among hands."""
+        return 0.5 * np.sum(self.residual(angles) ** 2, axis=-1)
+
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)

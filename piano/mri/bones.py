@@ -532,11 +532,10 @@ class BoneFit:
 
     def pose_nll(self, theta: np.ndarray) -> float:
         """The negative log-density (up to a constant) of the pose ``theta [20, 3]`` under the pose prior of the
-        synthetic hands (:class:`piano.anatomy.PosePrior`; the global rotation does not count). A hand of one side
+        synthetic hands (:meth:`piano.anatomy.PosePrior.nll`; the global rotation does not count). A hand of one side
         fitted to the other side's bones can lay them on the mask only with fingers bent as hands seldom bend, so
         this tells the sides apart where the bone surface distance alone cannot (``piano.mri.pipeline``)."""
-        angles = theta_to_angles(self.fitter.frames, np.asarray(theta, np.float64))
-        return float(0.5 * np.sum(self.fitter.pose_prior.residual(angles) ** 2))
+        return float(self.fitter.pose_prior.nll(theta_to_angles(self.fitter.frames, np.asarray(theta, np.float64))))
 
     def point_parts(self, bones: BoneMap) -> np.ndarray:
         """The part (index into :class:`MaskFields`) of each of :attr:`points`: its part with the map's

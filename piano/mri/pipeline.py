@@ -477,7 +477,7 @@ def predict(
         bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer, trust, finger_pose)
         kept_bones: BoneMap | None = bones
-        if _side_in_doubt(est, trust) and other is not None:
+        if _side_in_doubt(est.surface_mm, est.pose_nll, trust) and other is not None:
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly or only bent as hands seldom bend): the other side's estimate, refined
             # the same way, wins if its fit is better, even where neither is trusted (the side is then still the
@@ -577,9 +577,10 @@ def _estimate(pred: CropPrediction, mirrored: bool, coarse: Volume, affine: np.n
     return _Estimate(mirrored, pred, affine, theta, pred.beta, trans, out)
 
 
-def _side_in_doubt(est: _Estimate, trust: MriTrust) -> bool:
-    """Whether ``est``'s bone fit is poor or implausible enough to be checked against the other side's."""
-    return est.surface_mm > trust.side_check_surface_mm or est.pose_nll > trust.side_check_pose_nll
+def _side_in_doubt(surface_mm: float, pose_nll: float, trust: MriTrust) -> bool:
+    """Whether a bone fit this far from the mask (``bone_surface_mm``) and with this pose (``bone_pose_nll``) is
+    poor or implausible enough to be checked against the other side's."""
+    return surface_mm > trust.side_check_surface_mm or pose_nll > trust.side_check_pose_nll
 
 
 def _side_score(est: _Estimate, trust: MriTrust) -> float:
@@ -819,9 +820,8 @@ def side_was_checked(result: HandResult) -> bool:
     fit, or the encoder's side was kept with a fit farther than :data:`SIDE_CHECK_SURFACE_MM` from the mask or a
     pose less likely than :data:`SIDE_CHECK_POSE_NLL`."""
     extras = result.extras
-    source, surface = extras.get("side_source"), extras.get("bone_surface_mm", 0.0)
-    doubt = surface > SIDE_CHECK_SURFACE_MM or extras.get("bone_pose_nll", 0.0) > SIDE_CHECK_POSE_NLL
-    return source == "bone_fit" or (source == "encoder" and doubt)
+    doubt = _side_in_doubt(extras.get("bone_surface_mm", 0.0), extras.get("bone_pose_nll", 0.0), MriTrust())
+    return extras.get("side_source") == "bone_fit" or (extras.get("side_source") == "encoder" and doubt)
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:
