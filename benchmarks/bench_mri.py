@@ -155,7 +155,8 @@ def main() -> None:
         + (
             "the bone net on the scan resampled to 2 mm around the estimate, "
             + ("the finger pose net's joints as the bone fit's start, " if finger_pose is not None else "")
-            + "PIANO fitted onto the bone mask (finger search, 4 rounds of Levenberg-Marquardt), layer"
+            + "PIANO fitted onto the bone mask (finger search, 4 rounds of Levenberg-Marquardt), fitted again from "
+            "there with the pose prior (4 rounds, no search), layer"
             + (
                 ", the fine bone net on 1 mm grids over the fitted bones, PIANO refitted to its evidence (two "
                 "passes), the labels from that evidence."

@@ -57,9 +57,10 @@ class Diagnostics(TypedDict, total=False):
     Both pipelines: ``joint_sigma_mm [25, 3]`` each joint's standard deviation (mm) per axis of the frame.
 
     MRI (``world_ras_mm``): ``refinement`` ("bones": fitted to the bone map, "joints": the encoder's
-    estimate), ``side_source`` (encoder / bone_fit / centroids / request), ``bone_surface_mm`` (mean distance
-    of the fitted bones from the bone map's boundaries), ``bone_coverage``, ``bone_pose_nll`` (how unlikely
-    the fitted pose is among hands: the pose prior's negative log-density, up to a constant),
+    estimate), ``side_source`` (encoder / bone_fit / centroids / request), ``side_checked`` (the other side's
+    hand was fitted to the bones too: the first side's fit was poor or its pose unlikely), ``bone_surface_mm``
+    (mean distance of the fitted bones from the bone map's boundaries), ``bone_coverage``, ``bone_pose_nll``
+    (how unlikely the fitted pose is among hands: the pose prior's negative log-density, up to a constant),
     ``bone_fit_restarted`` (the first bone fit was poor and the fit was made again from other starts),
     ``finger_surface_mm`` (per finger,
     ``None`` where not seen), ``fingers_uncertain`` (finger names not to rely on), ``p_right`` (the encoder's
@@ -85,6 +86,7 @@ class Diagnostics(TypedDict, total=False):
     # MRI
     refinement: str
     side_source: str
+    side_checked: bool
     bone_surface_mm: float
     bone_coverage: float
     bone_pose_nll: float

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -529,6 +529,15 @@ class BoneFit:
         ]
         self.bone_part = part_of_bone(model)
         self.vertex_finger = self.bone_part[vertex_bone]
+        self._with_pose_prior: dict[float, BoneFit] = {}
+
+    def with_pose_prior(self, weight: float) -> BoneFit:
+        """A bone fit of the same model whose fits also weigh the pose prior of the synthetic hands
+        (:class:`piano.fitting.Priors` ``pose_weight``), built once per weight."""
+        if weight not in self._with_pose_prior:
+            priors = replace(self.fitter.priors, pose_weight=weight)
+            self._with_pose_prior[weight] = BoneFit(self.model, Fitter(self.model, self.fitter.n_shape, priors))
+        return self._with_pose_prior[weight]
 
     def pose_nll(self, theta: np.ndarray) -> float:
         """The negative log-density (up to a constant) of the pose ``theta [20, 3]`` under the pose prior of the

@@ -21,7 +21,11 @@ Steps (each a public function so the service, the CLI, training and evaluation s
    around the estimate, the bone net's bone mask, PIANO fitted onto its boundaries (fingers searched). With
    ``side="auto"``, a poor fit (:data:`SIDE_CHECK_SURFACE_MM`) or an unlikely pose (:data:`SIDE_CHECK_POSE_NLL`)
    is tried again as the other side's hand (from the encoder's other view), which wins if its fit is better
-   (bone surface and pose together), trusted or not: ``extras["side_source"]`` says ``"bone_fit"`` then.
+   (bone surface and pose together), trusted or not: ``extras["side_source"]`` says ``"bone_fit"`` then
+   (``extras["side_checked"]``: whether the other side was fitted). The side is decided on fits without the
+   pose prior, whose implausible bending gives a wrong side away; the winner's trusted fit is then fitted once
+   more with the prior (:attr:`MriTrust.polish_pose_weight`), which pulls fingers stuck between local minima
+   towards the way hands bend.
 6. With a fine bone net, :mod:`piano.mri.labels` and :mod:`piano.mri.finefit` — the scan resampled to 1 mm over
    each part of the fitted hand, PIANO refitted to the fine net's bone voxels, and those voxels in the input's own
    grid named by the nearest refitted bone (``artifacts["labels"]``).
@@ -440,13 +444,15 @@ def predict(
     Returns:
         One :class:`HandResult` in ``frame="world_ras_mm"``; its ``extras`` say how it was made:
         ``refinement`` (``"bones"`` or ``"joints"``), ``side_source`` (``"encoder"``, ``"bone_fit"`` or
-        ``"request"``) and, with a bone net, ``bone_surface_mm``, ``bone_coverage`` and ``bone_pose_nll`` of the
-        kept side's fit, its ``finger_surface_mm`` and the ``fingers_uncertain`` (see :func:`finger_quality`),
-        ``bone_fit_restarted`` (the first fit was poor, above :attr:`MriTrust.restart_surface_mm`, and was fitted
-        again from other starts); ``joint_sigma_mm [25, 3]`` each joint's standard deviation per world axis
-        (:data:`JOINT_SIGMA_MM`); ``labels_source`` (``"evidence"`` or ``"piano_fit"``) and, from evidence,
-        ``labels_fit_bones`` (the bones rasterised from the fit instead: too little evidence), ``fine_refit`` and
-        ``fine_surface_mm`` (the refit to the fine maps was kept; the bones' mean distance from that evidence).
+        ``"request"``), ``side_checked`` (the other side was bone-fitted too) and, with a bone net,
+        ``bone_surface_mm``, ``bone_coverage`` and ``bone_pose_nll`` of the kept side's fit (after the polish with
+        the pose prior, :data:`POLISH_POSE_WEIGHT`), its ``finger_surface_mm`` and the ``fingers_uncertain``
+        (see :func:`finger_quality`), ``bone_fit_restarted`` (the first fit was poor, above
+        :attr:`MriTrust.restart_surface_mm`, and was fitted again from other starts); ``joint_sigma_mm [25, 3]``
+        each joint's standard deviation per world axis (:data:`JOINT_SIGMA_MM`); ``labels_source``
+        (``"evidence"`` or ``"piano_fit"``) and, from evidence, ``labels_fit_bones`` (the bones rasterised from the
+        fit instead: too little evidence), ``fine_refit`` and ``fine_surface_mm`` (the refit to the fine maps was
+        kept; the bones' mean distance from that evidence).
 
     Raises:
         NoHandFoundError: no hand-sized foreground, or the encoder's hand confidence is below 0.5.
@@ -472,12 +478,15 @@ def predict(
     args = (coarse, affine, encoder, layer, fitter if refine else None, recenter)
     est = _estimate(first, mirrored, *args)
     side_source = "request" if side != "auto" else "encoder"
+    kept_bones: BoneMap | None = None
+    side_checked = False
     if bonenet is not None:
         bone_fit = bone_fit or BoneFit(model, fitter)
         bones = bone_map(bonenet, volume, est.world_vertices, model)
         est = _bone_refined(est, bones, bone_fit, layer, trust, finger_pose)
-        kept_bones: BoneMap | None = bones
-        if _side_in_doubt(est.surface_mm, est.pose_nll, trust) and other is not None:
+        kept = bones
+        if other is not None and _side_in_doubt(est.surface_mm, est.pose_nll, trust):
+            side_checked = True
             # A poor fit is often the other side's hand (a right hand turned over is a fair likeness of a left
             # one, but its bones fit badly or only bent as hands seldom bend): the other side's estimate, refined
             # the same way, wins if its fit is better, even where neither is trusted (the side is then still the
@@ -489,9 +498,10 @@ def predict(
             alt = _bone_refined(alt, bones, bone_fit, layer, trust, finger_pose)
             better = _side_score(alt, trust) < _side_score(est, trust)
             if better and hand_confidence(alt.pred, trust) >= trust.min_confidence:
-                est, side_source, kept_bones = alt, "bone_fit", bones
-    else:
-        kept_bones = None
+                est, side_source, kept = alt, "bone_fit", bones
+        if est.refinement == "bones" and trust.polish_pose_weight > 0:
+            est = _polished(est, kept, bone_fit, layer, trust)
+        kept_bones = kept
     artifacts = Artifacts(bone_map=kept_bones) if kept_bones is not None else Artifacts()
     labels: Diagnostics = {"labels_source": "piano_fit"}
     if fine_bonenet is not None and est.refinement == "bones":
@@ -515,6 +525,7 @@ def predict(
                 "foreground_ml": location.volume_ml,
                 "refinement": est.refinement,
                 "side_source": side_source,
+                "side_checked": side_checked,
                 "joint_sigma_mm": np.full((N_JOINTS, 3), trust.encoder_joint_sigma_mm),  # replaced by a bone fit's
                 **est.bone_quality,
                 **labels,
@@ -609,13 +620,30 @@ def _bone_refined(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: Nump
     restarted = fitted.surface_mm > trust.restart_surface_mm
     if restarted:  # a poor fit, most often fingers started bent the wrong way: fitted again from other starts
         fitted = bone_fit.fit_restarted(bones, fitted, est.theta, est.beta, est.trans, est.mirrored)
+    return _with_bone_fit(est, fitted, restarted, bone_fit.model, layer, trust)
+
+
+def _polished(est: _Estimate, bones: BoneMap, bone_fit: BoneFit, layer: NumpyPiano, trust: MriTrust) -> _Estimate:
+    """``est``'s trusted bone fit fitted once more from where it ended, with the pose prior weighed
+    (:attr:`MriTrust.polish_pose_weight`, no finger search); kept if still trusted, else ``est`` as it is."""
+    polisher = bone_fit.with_pose_prior(trust.polish_pose_weight)
+    fitted = polisher.fit(bones, est.theta, est.beta, est.trans, est.mirrored, search=False)
+    if fitted.surface_mm > trust.bone_surface_max_mm:
+        return est
+    return _with_bone_fit(est, fitted, bool(est.bone_quality.get("bone_fit_restarted")), bone_fit.model, layer,
+                          trust)  # fmt: skip
+
+
+def _with_bone_fit(est: _Estimate, fitted: BoneFitResult, restarted: bool, model: PianoModel, layer: NumpyPiano,
+                   trust: MriTrust) -> _Estimate:  # fmt: skip
+    """``est`` with the bone fit's quality recorded, and its parameters replaced by the fit's if it is trusted."""
     trusted = fitted.surface_mm <= trust.bone_surface_max_mm
     quality: Diagnostics = {"bone_surface_mm": fitted.surface_mm, "bone_coverage": fitted.coverage,
                             "bone_pose_nll": fitted.pose_nll, "bone_fit_restarted": restarted,
                             **finger_quality(fitted, trusted, trust)}  # fmt: skip
     if not trusted:
         return dataclasses.replace(est, bone_quality=quality)
-    quality["joint_sigma_mm"] = trust.joint_sigma(bone_fit.model, fitted)
+    quality["joint_sigma_mm"] = trust.joint_sigma(model, fitted)
     theta, beta, trans = fitted.fit.theta, fitted.fit.beta, fitted.fit.trans
     out = layer(theta[None], beta[None], trans[None])
     return dataclasses.replace(est, theta=theta, beta=beta, trans=trans, out=out, refinement="bones",
@@ -697,6 +725,16 @@ SIDE_CHECK_SURFACE_MM = 2.0
 # 1.95 and 1.97 mm from the mask with pose_nll 148-208.
 SIDE_CHECK_POSE_NLL = 140.0
 SIDE_POSE_MM_PER_NLL = 0.02
+# The side decided, the winner's trusted bone fit is fitted once more from where it ended with the pose prior
+# weighed this much (piano.fitting.Priors.pose_weight; 0: not at all), no finger search: a fit stuck between
+# local minima has fingers bent as hands seldom bend, and the prior pulls them towards the way hands bend while
+# the bones stay on the mask (a fit that leaves them is not kept). The side itself is decided on fits without the
+# prior: pulled towards likely poses, a wrong side's fit no longer shows the bending that gives it away (the
+# prior in every fit: 236 -> 228 of 240 tuning scans' sides right). Chosen on 240 tuning scans (8000000-159,
+# shifted 8500000-79, no fine net): mean joint error 9.03 mm without it, 8.59 at weight 1 (36 scans better and 4
+# worse by more than 1 mm, median 5.64 -> 5.13 mm), 8.61 at 0.5, 8.83 at 2, 8.56 when the winner is fitted again
+# from its start with the prior instead (a whole second fit); sides 236 in each, about 0.15 s more per scan.
+POLISH_POSE_WEIGHT = 1.0
 
 
 # A finger a person rejects ("not this one") loses the bone voxels this close (mm) to its bones as fitted.
@@ -717,7 +755,8 @@ def refit(
     kept by the service) with a person's corrections: ``joints`` (joint index -> where it is, world RAS mm)
     held with :data:`piano.mri.bones.JOINT_TARGET_WEIGHT`, and for each of ``reject_fingers`` the bone voxels
     within :data:`REJECT_RADIUS_MM` of that finger's bones set aside, then the finger searched for again.
-    Starts from the result's own parameters; the side stays.
+    Starts from the result's own parameters; the side stays. The fit weighs the pose prior as :func:`predict`'s
+    polish does (:attr:`MriTrust.polish_pose_weight`), so the fingers nobody moved stay where it left them.
 
     Raises:
         InvalidInputError: ``bad_refit`` for an unknown finger.
@@ -727,6 +766,8 @@ def refit(
         raise InvalidInputError(f"unknown finger(s) {unknown}; fingers are {list(FINGER_NAMES)}", code="bad_refit")
     bone_fit = bone_fit or BoneFit(model, Fitter(model, 10))
     trust = trust or MriTrust()
+    if trust.polish_pose_weight > 0:
+        bone_fit = bone_fit.with_pose_prior(trust.polish_pose_weight)
     mirrored = result.side == "left"
     sign = layer_sign(mirrored)
     if reject_fingers:
@@ -778,6 +819,7 @@ class MriTrust:
     side_check_surface_mm: float = SIDE_CHECK_SURFACE_MM
     side_check_pose_nll: float = SIDE_CHECK_POSE_NLL
     side_pose_mm_per_nll: float = SIDE_POSE_MM_PER_NLL
+    polish_pose_weight: float = POLISH_POSE_WEIGHT
     restart_surface_mm: float = float("inf")  # no restarts; RESTART_SURFACE_MM restarts poor fits
     joint_sigma_edges_mm: tuple[float, ...] = JOINT_SIGMA_EDGES_MM
     joint_sigma_mm: tuple[float, ...] = JOINT_SIGMA_MM
@@ -816,12 +858,10 @@ def _json_of(path: Path) -> dict:
 
 
 def side_was_checked(result: HandResult) -> bool:
-    """Whether :func:`predict` (with the default limits) bone-fitted the other side too: the side came from that
-    fit, or the encoder's side was kept with a fit farther than :data:`SIDE_CHECK_SURFACE_MM` from the mask or a
-    pose less likely than :data:`SIDE_CHECK_POSE_NLL`."""
-    extras = result.extras
-    doubt = _side_in_doubt(extras.get("bone_surface_mm", 0.0), extras.get("bone_pose_nll", 0.0), MriTrust())
-    return extras.get("side_source") == "bone_fit" or (extras.get("side_source") == "encoder" and doubt)
+    """Whether :func:`predict` bone-fitted the other side too (``extras["side_checked"]``): the encoder's side
+    had a fit farther than :attr:`MriTrust.side_check_surface_mm` from the mask or a pose less likely than
+    :attr:`MriTrust.side_check_pose_nll`."""
+    return bool(result.extras.get("side_checked", False))
 
 
 def from_principal_frame(pred: CropPrediction, q: np.ndarray) -> CropPrediction:

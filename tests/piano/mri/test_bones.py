@@ -83,6 +83,14 @@ def test_pose_nll_prefers_hands_bent_as_hands_bend(model, demo_poses, bone_fit) 
     assert bone_fit.pose_nll(turned) == pytest.approx(bone_fit.pose_nll(curled))
 
 
+def test_a_bone_fit_with_the_pose_prior_is_built_once_per_weight(bone_fit) -> None:
+    """The polishing fit weighs the pose prior and keeps every other prior; it is built once per weight."""
+    polisher = bone_fit.with_pose_prior(1.0)
+    assert polisher.fitter.priors.pose_weight == 1.0 and bone_fit.fitter.priors.pose_weight == 0.0
+    assert polisher.fitter.priors.limit_weight == bone_fit.fitter.priors.limit_weight
+    assert bone_fit.with_pose_prior(1.0) is polisher and bone_fit.with_pose_prior(2.0) is not polisher
+
+
 def test_trilinear_gradient_is_the_sampled_fields_slope() -> None:
     """The distance field's gradient (the fits' Jacobian) is the slope of the field's own trilinear samples,
     per part of a stacked field, and 0 beyond the grid along an axis."""

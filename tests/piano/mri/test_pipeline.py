@@ -360,6 +360,28 @@ def test_an_implausible_pose_has_its_side_checked(model, demo_poses, monkeypatch
     assert kept.side == "left" and kept.extras["side_source"] == "encoder"
 
 
+def test_the_trusted_fit_is_fitted_again_with_the_pose_prior(model, demo_poses, monkeypatch) -> None:
+    """The side decided, the trusted bone fit is fitted once more with the pose prior
+    (:attr:`piano.mri.pipeline.MriTrust.polish_pose_weight`): a more likely pose, the bones still on the mask."""
+    theta = demo_poses[2].copy()
+    theta[0] = [0.4, -0.8, 0.3]
+    beta = np.linspace(-80, 120, 10)
+    volume, joints, verts, trans = _phantom(model, theta, beta, "right")
+    grids, centres = _spy_on_grids(monkeypatch)
+    encoder = OracleEncoder(volume, theta, beta, trans, verts, "right")
+    encoder.centres = centres
+    bonenet = OracleBoneNet(model, verts, grids)
+    (plain,) = mri.predict(volume, encoder, model, bonenet=bonenet, trust=mri.MriTrust(polish_pose_weight=0.0))
+    centres.clear()
+    encoder.calls = 0
+    (polished,) = mri.predict(volume, encoder, model, bonenet=bonenet)
+    assert plain.extras["refinement"] == polished.extras["refinement"] == "bones"
+    assert polished.extras["bone_pose_nll"] < plain.extras["bone_pose_nll"]
+    assert polished.extras["bone_surface_mm"] < 1.5
+    assert np.linalg.norm(polished.joints - joints, axis=1).mean() < 1.5
+    assert not polished.extras["side_checked"] and not mri.side_was_checked(polished)
+
+
 class OracleBoneNet:
     """Answers the true bone mask on whatever grid the pipeline resampled the scan to (recorded by a spy on
     :func:`piano.mri.bones.map_grid`), as logits."""
@@ -402,7 +424,9 @@ def test_bone_refinement_recovers_a_misplaced_hand_and_finger(model, demo_poses,
     err_before = np.linalg.norm(before.joints - joints, axis=1)
     err = np.linalg.norm(result.joints - joints, axis=1)
     assert err_before.max() > 20.0  # the index fingertip
-    assert err.mean() < 1.5 and err.max() < 4.0
+    # the worst joint is the thumb's tip: the polish with the pose prior pulls it a few millimetres towards the way
+    # thumbs bend, even on an exact mask
+    assert err.mean() < 1.5 and err.max() < 5.0
     assert result.extras["bone_surface_mm"] < 1.5
     assert result.extras["bone_fit_restarted"] is False  # a good fit is not fitted again
     # Every finger sits on its bones: none is reported uncertain; the JSON says so per finger.
