@@ -733,7 +733,8 @@ SIDE_POSE_MM_PER_NLL = 0.02
 # prior in every fit: 236 -> 228 of 240 tuning scans' sides right). Chosen on 240 tuning scans (8000000-159,
 # shifted 8500000-79, no fine net): mean joint error 9.03 mm without it, 8.59 at weight 1 (36 scans better and 4
 # worse by more than 1 mm, median 5.64 -> 5.13 mm), 8.61 at 0.5, 8.83 at 2, 8.56 when the winner is fitted again
-# from its start with the prior instead (a whole second fit); sides 236 in each, about 0.15 s more per scan.
+# from its start with the prior instead (a whole second fit); sides 236 in each. It costs one bone fit without the
+# finger search: 0.17 s a scan at the tuning scans' median, 0.4-0.5 s on the 384x384x128 scan of mri_bench.md.
 POLISH_POSE_WEIGHT = 1.0
 
 
