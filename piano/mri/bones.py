@@ -32,6 +32,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy import ndimage
@@ -254,7 +255,12 @@ class BoneMap:
         """:class:`MaskFields` of the whole mask (one part) or, with :attr:`parts`, of each of the six parts.
 
         A part's fields are computed on its bounding box plus the clip distance (beyond it they are the clip
-        value anyway): six small distance transforms instead of six of the whole grid."""
+        value anyway): six small distance transforms instead of six of the whole grid. They are computed once
+        per map: every fit on it (the other side's, the polish with the pose prior, restarts) reads the same."""
+        return self._fields
+
+    @cached_property
+    def _fields(self) -> MaskFields:
         mask = self.mask
         if self.parts is None:
             edge = np.argwhere(self.edge(mask)) * SPACING_MM + self.origin
